@@ -1,0 +1,1 @@
+"""Benchmarks that print measured numbers: ``python -m dwamlib bench NAME``."""

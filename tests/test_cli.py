@@ -1,0 +1,38 @@
+"""The real commands, run with tiny sizes."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+
+def run(*args, **kw):
+    return subprocess.run(
+        [sys.executable, "-m", "dwamlib", *args],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+        **kw,
+    )
+
+
+def test_demo_writes_its_figure_and_summary(tmp_path):
+    out = tmp_path / "demo"
+    res = run("demo", "--out", str(out))
+    assert (out / "flow_history_two_speeds.png").stat().st_size > 10_000
+    summary = json.loads((out / "demo_summary.json").read_text())
+    assert summary["max_rendering_difference_scaled_field"] <= 1
+    np.testing.assert_allclose(summary["speed_ratio"], 2.0, rtol=0.1)
+    assert "speed ratio" in res.stdout
+
+
+def test_bench_motion_prints_its_numbers():
+    res = run("bench", "motion", "--quick", "--size", "64")
+    assert "ms / query" in res.stdout and "frames/s" in res.stdout
+
+
+def test_unknown_command_fails_clearly():
+    res = subprocess.run([sys.executable, "-m", "dwamlib", "fly"], capture_output=True, text=True)
+    assert res.returncode == 2 and "invalid choice" in res.stderr
