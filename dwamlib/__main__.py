@@ -23,8 +23,33 @@ def _parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="the motion demo: scale invariance at two speeds")
     demo.add_argument("--out", default="results/demo", help="output folder (default %(default)s)")
 
+    col = sub.add_parser("collect", help="record scripted-expert demonstrations")
+    col.add_argument("--tasks", default="all", help="comma-separated task names, or 'all'")
+    col.add_argument(
+        "--episodes", type=int, default=None, help="episodes per task (default 40, 2 in quick mode)"
+    )
+    col.add_argument("--out", required=True, help="dataset folder (created; resumed if present)")
+    col.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    col.add_argument("--image-size", type=int, default=64, help="square camera resolution")
+    col.add_argument("--cameras", default="head,side", help="comma-separated cameras")
+    col.add_argument("--motion", default=None, help="domino-1|2|3 instead of the task's motion")
+    col.add_argument("--seed-offset", type=int, default=0, help="first seed")
+
+    view = sub.add_parser("view", help="serve the viser 3D viewer on localhost")
+    view.add_argument("--task", default="tt_cube")
+    view.add_argument("--seed", type=int, default=0)
+    view.add_argument("--episode", default=None, help="an episode .npz to replay")
+    view.add_argument("--port", type=int, default=8080)
+    view.add_argument(
+        "--seconds",
+        type=float,
+        default=None,
+        help="stop after this long (default: run until Ctrl-C)",
+    )
+
     bench = sub.add_parser("bench", help="benchmarks that print measured numbers")
-    bench.add_argument("name", choices=["motion"], help="what to measure")
+    bench.add_argument("name", choices=["motion", "sim"], help="what to measure")
+    bench.add_argument("--seeds", type=int, default=50, help="expert seeds per task (sim)")
     bench.add_argument(
         "--quick",
         action="store_true",
@@ -42,11 +67,37 @@ def main(argv: list[str] | None = None) -> int:
         from dwamlib import demo
 
         demo.run(args.out)
+    elif args.command == "collect":
+        from dwamlib.dataset import CollectConfig, collect
+        from dwamlib.sim import TASKS
+
+        tasks = list(TASKS) if args.tasks == "all" else args.tasks.split(",")
+        episodes = args.episodes or (2 if quick_mode() else 40)
+        cfg = CollectConfig(
+            image_size=(args.image_size, args.image_size),
+            cameras=tuple(args.cameras.split(",")),
+            motion=args.motion,
+        )
+        summary = collect(
+            tasks, episodes, args.out, cfg=cfg, workers=args.workers, seed_offset=args.seed_offset
+        )
+        print(
+            f"{summary['episodes']} episodes in {summary['out']} ({summary['successes']} "
+            f"successful; {summary['collected']} new, {summary['skipped']} already there)"
+        )
+    elif args.command == "view":
+        from dwamlib.viz.live import serve
+
+        serve(args.task, seed=args.seed, episode=args.episode, port=args.port, seconds=args.seconds)
     elif args.command == "bench":
         if args.name == "motion":
             from dwamlib.bench import motion
 
             motion.run(num_frames=args.frames, size=args.size, quick=args.quick)
+        elif args.name == "sim":
+            from dwamlib.bench import sim
+
+            sim.run(seeds=args.seeds, quick=args.quick)
     return 0
 
 

@@ -1,0 +1,213 @@
+"""Loading demonstrations, sampling training windows, and building batches.
+
+``DemoDataset(root, split="train")`` reads a folder written by ``python -m dwamlib collect``.
+``WindowSampler`` draws, each epoch, ``windows_per_episode`` chunk boundaries from every episode
+without replacement (paper appendix: 10 windows per episode per epoch), optionally sharded across
+data-parallel ranks. ``make_batch`` assembles the model inputs at those boundaries: the current
+images, the flow history with its descriptors and masks, the state, the 16-step action chunk and
+the future frames that the video expert predicts.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dwamlib.dataset.format import Episode, load_episode
+from dwamlib.motion import DescriptorStats, EpisodeMotion, MotionConfig
+
+
+@dataclass(frozen=True)
+class BatchConfig:
+    chunk: int = 16  # H: actions per chunk
+    future_frames: int = 4  # future frames of the flow camera for the video target
+    future_stride: int = 4  # policy steps between future frames
+    cameras: tuple[str, ...] = ("head",)  # current images handed to the model
+
+    def __post_init__(self) -> None:
+        for name in ("chunk", "future_stride"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"BatchConfig.{name}={v!r} must be an integer >= 1")
+        if not isinstance(self.future_frames, int) or self.future_frames < 0:
+            raise ValueError(f"BatchConfig.future_frames={self.future_frames!r} must be >= 0")
+
+
+class DemoDataset:
+    """Episodes of one split, loaded lazily with a small cache."""
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        split: str = "train",
+        *,
+        successes_only: bool = True,
+        tasks: list[str] | None = None,
+        cache_size: int = 64,
+    ):
+        self.root = Path(root)
+        mpath = self.root / "manifest.json"
+        if not mpath.exists():
+            raise FileNotFoundError(
+                f"{mpath} not found: is {self.root} a dwamlib dataset? "
+                "Create one with `python -m dwamlib collect`."
+            )
+        self.manifest = json.loads(mpath.read_text())
+        if split not in ("train", "validation", "all"):
+            raise ValueError(f"split must be 'train', 'validation' or 'all', got {split!r}")
+        self.split = split
+        self.motion_cfg = MotionConfig.from_dict(self.manifest["motion"])
+        self.flow_camera = self.manifest["flow_camera"]
+        entries = self.manifest["episodes"]
+        self.entries = [
+            e
+            for e in entries
+            if (split == "all" or e["split"] == split)
+            and (e["success"] or not successes_only)
+            and (tasks is None or e["task"] in tasks)
+        ]
+        stats_path = self.root / "descriptor_stats.json"
+        self.descriptor_stats = DescriptorStats.load(stats_path) if stats_path.exists() else None
+        self._cache: OrderedDict[int, tuple[Episode, EpisodeMotion]] = OrderedDict()
+        self._cache_size = cache_size
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def __getitem__(self, i: int) -> tuple[Episode, EpisodeMotion]:
+        if i in self._cache:
+            self._cache.move_to_end(i)
+            return self._cache[i]
+        name = self.entries[i]["name"]
+        ep = load_episode(self.root / "episodes" / f"{name}.npz")
+        em = EpisodeMotion.load(self.root / "motion" / f"{name}.npz", self.motion_cfg)
+        if len(em) != len(ep):
+            raise ValueError(f"{name}: motion has {len(em)} steps, the episode {len(ep)}")
+        self._cache[i] = (ep, em)
+        if len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return ep, em
+
+    def lengths(self) -> np.ndarray:
+        return np.array([e["steps"] for e in self.entries])
+
+    def fingerprint(self) -> str:
+        """A short hash of the episode list (stored with checkpoints)."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for e in self.entries:
+            h.update(f"{e['name']}:{e['steps']}:{e['success']};".encode())
+        return h.hexdigest()[:16]
+
+
+class WindowSampler:
+    """Per epoch, ``windows_per_episode`` distinct chunk boundaries from every episode.
+
+    Iterating yields (episode index, step) pairs in a shuffled order; with ``world_size`` > 1 each
+    rank gets a disjoint, equally long share of the epoch.
+    """
+
+    def __init__(
+        self,
+        lengths: np.ndarray,
+        windows_per_episode: int = 10,
+        *,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+    ):
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} is outside world_size {world_size}")
+        self.lengths = np.asarray(lengths, int)
+        self.k, self.seed, self.rank, self.world_size = windows_per_episode, seed, rank, world_size
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def epoch_items(self, epoch: int | None = None) -> list[tuple[int, int]]:
+        rng = np.random.default_rng([self.seed, self.epoch if epoch is None else epoch])
+        items = []
+        for i, n in enumerate(self.lengths):
+            steps = rng.choice(n, size=min(self.k, n), replace=False)
+            items.extend((i, int(s)) for s in steps)
+        order = rng.permutation(len(items))
+        items = [items[j] for j in order]
+        per_rank = len(items) // self.world_size
+        return items[self.rank * per_rank : (self.rank + 1) * per_rank]
+
+    def __iter__(self):
+        return iter(self.epoch_items())
+
+    def __len__(self) -> int:
+        return int(np.minimum(self.lengths, self.k).sum()) // self.world_size
+
+
+def make_batch(
+    dataset: DemoDataset, items: list[tuple[int, int]], cfg: BatchConfig = BatchConfig()
+) -> dict[str, np.ndarray]:
+    """Model inputs at the given (episode, step) boundaries, as numpy arrays.
+
+    Keys (B = len(items), V = cameras, K = history intervals, F = future frames):
+        images (B, V, H, W, 3) uint8       current frames
+        flow_rgb (B, K, h, w, 3) uint8     history-flow renderings R_1..R_K
+        features (B, K, 12) float32        raw descriptors
+        features_std (B, K, 12) float32    standardised with the dataset's statistics (if fitted)
+        interval_valid, acceleration_valid (B, K) bool
+        state (B, 8) float32
+        actions (B, H, 8) float32          the chunk a_t..a_{t+H-1}, the last action repeated
+        action_mask (B, H) bool            False where the chunk ran past the episode's end
+        future (B, F, H, W, 3) uint8       flow-camera frames at t + stride, ..., t + F stride
+        instruction, task: lists of str; episode, step: (B,) int64
+    """
+    out: dict[str, list] = {
+        k: []
+        for k in (
+            "images",
+            "flow_rgb",
+            "features",
+            "interval_valid",
+            "acceleration_valid",
+            "state",
+            "actions",
+            "action_mask",
+            "future",
+            "instruction",
+            "task",
+            "episode",
+            "step",
+        )
+    }
+    for i, t in items:
+        ep, em = dataset[i]
+        n = len(ep)
+        if not 0 <= t < n:
+            raise IndexError(f"step {t} outside episode {i} of {n} steps")
+        obs = em.observation(t)
+        out["images"].append(np.stack([ep.images[c][t] for c in cfg.cameras]))
+        out["flow_rgb"].append(obs.flow_rgb)
+        out["features"].append(obs.features)
+        out["interval_valid"].append(obs.interval_valid)
+        out["acceleration_valid"].append(obs.acceleration_valid)
+        out["state"].append(ep.state[t])
+        idx = np.arange(t, t + cfg.chunk)
+        out["actions"].append(ep.action[np.minimum(idx, n - 1)])
+        out["action_mask"].append(idx < n)
+        fut = np.minimum(t + cfg.future_stride * np.arange(1, cfg.future_frames + 1), n - 1)
+        out["future"].append(ep.images[dataset.flow_camera][fut])
+        out["instruction"].append(ep.instruction)
+        out["task"].append(ep.task)
+        out["episode"].append(i)
+        out["step"].append(t)
+    batch = {k: (v if k in ("instruction", "task") else np.stack(v)) for k, v in out.items()}
+    if dataset.descriptor_stats is not None:
+        batch["features_std"] = dataset.descriptor_stats.standardise(
+            batch["features"], batch["interval_valid"], batch["acceleration_valid"]
+        )
+    return batch

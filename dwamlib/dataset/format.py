@@ -1,0 +1,138 @@
+"""The on-disk demonstration format.
+
+A dataset folder holds:
+
+    manifest.json                 format version, cameras, image size, motion config, episodes
+    episodes/<task>_s<seed>.npz   one episode, written atomically
+    motion/<task>_s<seed>.npz     its precomputed history flow (``dwamlib.motion.EpisodeMotion``)
+    descriptor_stats.json         descriptor statistics fitted on the training split
+
+An episode file is a numpy ``.npz`` (no pickle) with, for T control steps at 20 Hz:
+
+    image_<camera>   (T, H, W, 3) uint8   what the camera saw before the action
+    state            (T, 8) float32       7 joint positions (rad) + gripper opening in [0, 1]
+    action           (T, 8) float32       the command sent at that step
+    time             (T,) float64         physical simulator time in seconds
+    qpos             (T, nq) float64      the full simulator state, for 3D replay
+    meta             JSON string          task, level, seed, instruction, success, failure reason,
+                                          manipulation score, the episode parameters
+
+Episodes are split into training and validation by seed pair (seeds 2k and 2k + 1 stay together,
+so an ambiguous pair is never split): pair k is in validation when k % 10 == 9.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dwamlib.utils.io import atomic_write_bytes
+
+FORMAT_VERSION = 1
+
+
+@dataclass
+class Episode:
+    images: dict[str, np.ndarray]
+    state: np.ndarray
+    action: np.ndarray
+    time: np.ndarray
+    qpos: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.time)
+
+    @property
+    def task(self) -> str:
+        return self.meta["task"]
+
+    @property
+    def seed(self) -> int:
+        return int(self.meta["seed"])
+
+    @property
+    def success(self) -> bool:
+        return bool(self.meta.get("success", False))
+
+    @property
+    def instruction(self) -> str:
+        return self.meta["instruction"]
+
+    def validate(self) -> None:
+        t = len(self.time)
+        for name, arr, shape in (("state", self.state, (t, 8)), ("action", self.action, (t, 8))):
+            if arr.shape != shape:
+                raise ValueError(f"episode {name} has shape {arr.shape}, expected {shape}")
+        for cam, im in self.images.items():
+            if im.dtype != np.uint8 or im.ndim != 4 or im.shape[0] != t or im.shape[3] != 3:
+                raise ValueError(
+                    f"episode image_{cam} must be (T, H, W, 3) uint8, got {im.shape} {im.dtype}"
+                )
+        if self.qpos.shape[0] != t:
+            raise ValueError(f"episode qpos has {self.qpos.shape[0]} rows, expected {t}")
+        if t and (np.diff(self.time) < 0).any():
+            raise ValueError("episode timestamps go backwards")
+
+
+def episode_name(task: str, seed: int) -> str:
+    return f"{task}_s{int(seed):06d}"
+
+
+def split_of(seed: int) -> str:
+    """'train' or 'validation', by seed pair (an ambiguous pair is never split)."""
+    return "validation" if (int(seed) // 2) % 10 == 9 else "train"
+
+
+def save_episode(path: str | os.PathLike, ep: Episode) -> Path:
+    """Write an episode atomically (a crash never leaves a half-written file)."""
+    ep.validate()
+    arrays = {f"image_{c}": im for c, im in ep.images.items()}
+    arrays.update(
+        state=ep.state.astype(np.float32),
+        action=ep.action.astype(np.float32),
+        time=ep.time.astype(np.float64),
+        qpos=ep.qpos.astype(np.float64),
+        meta=np.array(json.dumps(ep.meta, sort_keys=True)),
+        format_version=np.array(FORMAT_VERSION),
+    )
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def load_episode(path: str | os.PathLike) -> Episode:
+    """Read an episode file; a truncated or foreign file raises ``ValueError`` naming it."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            version = int(z["format_version"])
+            if version != FORMAT_VERSION:
+                raise ValueError(
+                    f"{path}: episode format {version}, this dwamlib reads {FORMAT_VERSION}"
+                )
+            images = {k[len("image_") :]: z[k] for k in z.files if k.startswith("image_")}
+            ep = Episode(
+                images, z["state"], z["action"], z["time"], z["qpos"], json.loads(str(z["meta"]))
+            )
+    except FileNotFoundError:
+        raise FileNotFoundError(f"episode file not found: {path}") from None
+    except (zipfile.BadZipFile, KeyError, EOFError, OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path} is not a readable dwamlib episode: {e}") from None
+    ep.validate()
+    return ep
+
+
+def is_complete(path: str | os.PathLike) -> bool:
+    """True when ``path`` is a readable episode (used to resume a collection)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return "meta" in z.files and "format_version" in z.files
+    except Exception:
+        return False

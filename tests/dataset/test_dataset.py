@@ -1,0 +1,130 @@
+"""Demonstrations: round trip, resumable collection, window sampling, batches."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from dwamlib.dataset import (
+    BatchConfig,
+    CollectConfig,
+    DemoDataset,
+    WindowSampler,
+    collect,
+    load_episode,
+    make_batch,
+    record_episode,
+    save_episode,
+    split_of,
+)
+from dwamlib.motion import MotionConfig, motion_observation
+
+CFG = CollectConfig(image_size=(32, 32), cameras=("head", "side"))
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos")
+    collect(["tt_cube", "line_cube"], 3, out, cfg=CFG, workers=1, progress=False)
+    return out
+
+
+def test_episode_round_trip(tmp_path):
+    ep = record_episode("tt_ball", 4, CFG)
+    assert ep.success and ep.meta["task"] == "tt_ball" and ep.meta["seed"] == 4
+    assert ep.images["head"].shape[1:] == (32, 32, 3)
+    assert np.all(np.diff(ep.time) > 0) and ep.time[1] - ep.time[0] == pytest.approx(0.05)
+    path = save_episode(tmp_path / "ep.npz", ep)
+    back = load_episode(path)
+    for c in ep.images:
+        np.testing.assert_array_equal(back.images[c], ep.images[c])
+    np.testing.assert_array_equal(back.action, ep.action)
+    np.testing.assert_array_equal(back.qpos, ep.qpos)
+    np.testing.assert_array_equal(back.time, ep.time)
+    assert back.meta == json.loads(json.dumps(ep.meta))
+
+
+def test_corrupt_episode_raises_naming_the_file(tmp_path):
+    bad = tmp_path / "broken.npz"
+    bad.write_bytes(b"PK\x03\x04 not really a zip")
+    with pytest.raises(ValueError, match="broken.npz"):
+        load_episode(bad)
+
+
+def test_collection_writes_a_dataset(dataset_dir):
+    manifest = json.loads((dataset_dir / "manifest.json").read_text())
+    assert len(manifest["episodes"]) == 6
+    assert all(e["success"] for e in manifest["episodes"])
+    assert (dataset_dir / "descriptor_stats.json").exists()
+    assert len(list((dataset_dir / "motion").glob("*.npz"))) == 6
+
+
+def test_interrupted_collection_resumes(tmp_path):
+    out = tmp_path / "demos"
+    collect(["tt_snack"], 2, out, cfg=CFG, workers=1, progress=False)
+    first = out / "episodes" / "tt_snack_s000000.npz"
+    stamp = first.stat().st_mtime_ns
+    # an interrupted run leaves a half-written temporary file and no episode 2
+    (out / "episodes" / ".tt_snack_s000002.npz.abc.tmp").write_bytes(b"half")
+    summary = collect(["tt_snack"], 3, out, cfg=CFG, workers=1, progress=False)
+    assert summary["collected"] == 1 and summary["skipped"] == 2
+    assert first.stat().st_mtime_ns == stamp  # finished episodes untouched
+    assert load_episode(out / "episodes" / "tt_snack_s000002.npz").seed == 2
+    # a truncated episode is recollected, not trusted
+    second = out / "episodes" / "tt_snack_s000001.npz"
+    second.write_bytes(second.read_bytes()[:100])
+    summary = collect(["tt_snack"], 3, out, cfg=CFG, workers=1, progress=False)
+    assert summary["collected"] == 1
+    assert load_episode(second).seed == 1
+
+
+def test_split_keeps_ambiguous_pairs_together():
+    splits = [split_of(s) for s in range(40)]
+    assert all(splits[2 * k] == splits[2 * k + 1] for k in range(20))
+    assert splits.count("validation") == 4
+
+
+def test_window_sampler_draws_without_replacement_and_shards():
+    lengths = np.array([30, 50, 7])
+    s = WindowSampler(lengths, 10, seed=1)
+    items = s.epoch_items(0)
+    assert len(items) == 10 + 10 + 7 == len(s)
+    for i, n in enumerate(lengths):
+        steps = [t for e, t in items if e == i]
+        assert len(set(steps)) == len(steps) == min(10, n) and max(steps) < n
+    assert items != s.epoch_items(1)
+    ranks = [
+        WindowSampler(lengths, 10, seed=1, rank=r, world_size=2).epoch_items(0) for r in (0, 1)
+    ]
+    assert not set(ranks[0]) & set(ranks[1]) and len(ranks[0]) == len(ranks[1]) == 13
+    with pytest.raises(ValueError, match="rank"):
+        WindowSampler(lengths, rank=2, world_size=2)
+
+
+def test_batches_carry_the_model_inputs(dataset_dir):
+    ds = DemoDataset(dataset_dir)
+    assert len(ds) == 6 and ds.descriptor_stats is not None
+    ep, _ = ds[0]
+    n = len(ep)
+    items = [(0, 0), (0, n - 3), (1, 20)]
+    b = make_batch(ds, items, BatchConfig(chunk=16, future_frames=4, cameras=("head", "side")))
+    assert b["images"].shape == (3, 2, 32, 32, 3)
+    assert b["flow_rgb"].shape == (3, 4, 64, 64, 3) and b["features"].shape == (3, 4, 12)
+    assert b["actions"].shape == (3, 16, 8) and b["state"].shape == (3, 8)
+    np.testing.assert_array_equal(b["actions"][1, :3], ep.action[n - 3 :])
+    np.testing.assert_array_equal(b["actions"][1, 3:], np.repeat(ep.action[-1:], 13, 0))
+    assert b["action_mask"][1].sum() == 3 and b["action_mask"][0].all()
+    np.testing.assert_array_equal(b["future"][0, 0], ep.images["head"][4])
+    assert not b["interval_valid"][0].any()  # step 0: nothing before the episode
+    # the stored history equals recomputing it from the frames
+    offline = motion_observation(ep.images["head"], ep.time, n - 3, MotionConfig())
+    np.testing.assert_array_equal(b["flow_rgb"][1], offline.flow_rgb)
+    np.testing.assert_allclose(b["features"][1], offline.features)
+    assert np.isfinite(b["features_std"]).all()
+
+
+def test_missing_dataset_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="dwamlib collect"):
+        DemoDataset(tmp_path)
+    assert os.path.isdir(tmp_path)
