@@ -36,3 +36,36 @@ def test_bench_motion_prints_its_numbers():
 def test_unknown_command_fails_clearly():
     res = subprocess.run([sys.executable, "-m", "dwamlib", "fly"], capture_output=True, text=True)
     assert res.returncode == 2 and "invalid choice" in res.stderr
+
+
+def test_collect_command_is_resumable(tmp_path):
+    out = tmp_path / "demos"
+    args = (
+        "collect",
+        "--tasks",
+        "tt_cube,line_car",
+        "--episodes",
+        "2",
+        "--out",
+        str(out),
+        "--workers",
+        "2",
+        "--image-size",
+        "32",
+    )
+    res = run(*args)
+    assert "4 episodes" in res.stdout and "4 new" in res.stdout
+    res = run(*args)
+    assert "0 new, 4 already there" in res.stdout
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert {e["task"] for e in manifest["episodes"]} == {"tt_cube", "line_car"}
+
+
+def test_bench_sim_quick_prints_the_table():
+    res = run("bench", "sim", "--quick")
+    assert "real time" in res.stdout and "| line_car | 1 |" in res.stdout
+
+
+def test_view_command_serves_and_stops():
+    res = run("view", "--task", "tt_ball", "--port", "0", "--seconds", "2")
+    assert "viewer at http://127.0.0.1:" in res.stdout

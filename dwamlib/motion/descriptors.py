@@ -93,7 +93,8 @@ def kinematic_descriptors(
     accel = np.zeros((n, 3))
     acceleration_valid = np.zeros(n, bool)
     if n > 1:
-        dc = centre[1:] - centre[:-1]
+        with np.errstate(over="ignore", invalid="ignore"):
+            dc = centre[1:] - centre[:-1]
         ok = interval_valid[1:] & interval_valid[:-1] & np.isfinite(dc) & (dc > 0)
         safe_dc = np.where(ok, dc, 1.0)
         with np.errstate(over="ignore", invalid="ignore"):
