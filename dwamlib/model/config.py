@@ -1,0 +1,264 @@
+"""Model configuration with the paper's values and named presets (DESIGN section 4).
+
+``ModelConfig.paper()`` is the paper's configuration (appendix "Model Configuration"): a 12-layer
+Wan2.2-style video expert (d 2048, FFN 8192, 16 heads of 128) and a 12-layer action expert
+(d 768, FFN 3072) that shares the attention space of the video expert in every layer (joint
+world-action attention), 16-step action chunks, K = 4 kinematic tokens and 4 registers.
+``tiny()`` keeps that structure at a size that trains on a 2-core CPU; ``teacher_tiny()`` is the
+larger video model that the tiny video expert is distilled from.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+VARIANTS = ("static", "flow_only", "kinematic_only", "full")
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    """A causal video VAE with Wan2.2's structure: 2x2 patchify, causal 3D convolutions, 1+4k."""
+
+    latent_channels: int = 16  # Wan2.2: 48
+    base_channels: int = 16
+    spatial_downsamples: int = 2  # after the 2x2 patchify: total spatial factor 2 * 2^n
+    temporal_downsamples: int = 2  # 1 + 4k frames -> 1 + k latents
+    image_size: tuple[int, int] = (64, 64)
+
+    @property
+    def spatial_factor(self) -> int:
+        return 2 * 2**self.spatial_downsamples
+
+    @property
+    def temporal_factor(self) -> int:
+        return 2**self.temporal_downsamples
+
+    def latent_frames(self, frames: int) -> int:
+        f = self.temporal_factor
+        if frames < 1 or (frames - 1) % f:
+            raise ValueError(f"the VAE encodes 1 + {f}k frames, got {frames}")
+        return 1 + (frames - 1) // f
+
+    def latent_size(self) -> tuple[int, int]:
+        h, w = self.image_size
+        f = self.spatial_factor
+        if h % f or w % f:
+            raise ValueError(f"image size {self.image_size} is not divisible by {f}")
+        return h // f, w // f
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    # video expert (Wan2.2 block)
+    video_layers: int = 12
+    video_dim: int = 2048
+    video_ffn: int = 8192
+    heads: int = 16  # attention heads, shared by both experts (joint attention)
+    head_dim: int = 128
+    patch: tuple[int, int, int] = (1, 2, 2)  # (t, h, w) patch of the latent grid
+    latent_channels: int = 48
+    latent_grid: tuple[int, int] = (12, 10)  # (h, w) of one latent frame
+    condition_latent_frames: int = 2  # VAE([R_1..R_K, O_t]): 5 frames -> 2 latents
+    future_latent_frames: int = 2  # paper: 8 future frames -> 2 latents
+    text_dim: int = 4096  # UMT5-XXL; 384 for the sentence encoder used here
+    text_tokens: int = 32  # maximum text tokens kept
+    # action expert
+    action_layers: int = 12
+    action_dim: int = 768
+    action_ffn: int = 3072
+    chunk: int = 16  # H
+    state_size: int = 8  # 8 for the FR3 (7 joints + gripper), 14 for DOMINO's dual arm
+    action_size: int = 8
+    history_count: int = 4  # K kinematic tokens
+    registers: int = 4
+    descriptor_size: int = 12
+    # flow matching
+    train_timesteps: int = 1000
+    shift: float = 5.0
+    sampling_steps: int = 10
+    cached_video_steps: int = 2  # full video forwards at action steps {0, 1}
+    variant: str = "full"
+    vae: VAEConfig = VAEConfig(
+        latent_channels=48, image_size=(192, 160), spatial_downsamples=3, base_channels=96
+    )
+
+    def __post_init__(self) -> None:
+        def need(cond, field, why):
+            if not cond:
+                raise ValueError(f"ModelConfig.{field}={getattr(self, field)!r} is invalid: {why}")
+
+        for f in (
+            "video_layers",
+            "video_dim",
+            "video_ffn",
+            "heads",
+            "head_dim",
+            "action_layers",
+            "action_dim",
+            "action_ffn",
+            "chunk",
+            "state_size",
+            "action_size",
+            "text_dim",
+            "text_tokens",
+            "train_timesteps",
+            "sampling_steps",
+        ):
+            need(
+                isinstance(getattr(self, f), int) and getattr(self, f) >= 1,
+                f,
+                "must be an integer >= 1",
+            )
+        need(
+            self.action_layers == self.video_layers,
+            "action_layers",
+            f"joint attention pairs every layer: must equal video_layers={self.video_layers}",
+        )
+        need(
+            self.head_dim % 2 == 0 and self.head_dim >= 8,
+            "head_dim",
+            "must be even and >= 8 for 3D RoPE",
+        )
+        need(
+            self.video_dim == self.heads * self.head_dim,
+            "video_dim",
+            f"Wan's attention works in the model width: must equal heads x head_dim = "
+            f"{self.heads * self.head_dim}",
+        )
+        need(self.history_count >= 1, "history_count", "must be >= 1")
+        need(self.registers >= 0, "registers", "must be >= 0")
+        need(self.variant in VARIANTS, "variant", f"must be one of {VARIANTS}")
+        need(self.shift > 0, "shift", "must be > 0")
+        need(
+            0 <= self.cached_video_steps <= self.sampling_steps,
+            "cached_video_steps",
+            "must lie in [0, sampling_steps]",
+        )
+        need(
+            self.condition_latent_frames >= 1 and self.future_latent_frames >= 1,
+            "future_latent_frames",
+            "condition and future latent frames must be >= 1",
+        )
+        pt, ph, pw = self.patch
+        h, w = self.latent_grid
+        need(h % ph == 0 and w % pw == 0, "latent_grid", f"must be divisible by patch {self.patch}")
+        need(pt == 1, "patch", "the temporal patch must be 1")
+
+    # ----------------------------------------------------------------------------------------
+    @property
+    def attn_dim(self) -> int:
+        return self.heads * self.head_dim
+
+    @property
+    def uses_flow(self) -> bool:
+        """History-flow frames in the condition (black frames for kinematic_only)."""
+        return self.variant != "static"
+
+    @property
+    def uses_kinematic_tokens(self) -> bool:
+        return self.variant in ("kinematic_only", "full")
+
+    @property
+    def tokens_per_latent_frame(self) -> int:
+        return (self.latent_grid[0] // self.patch[1]) * (self.latent_grid[1] // self.patch[2])
+
+    @property
+    def condition_frames(self) -> int:
+        """Frames given to the VAE for the condition: [R_1..R_K, O_t], or [O_t] for static."""
+        return self.history_count + 1 if self.uses_flow else 1
+
+    @property
+    def condition_tokens(self) -> int:
+        lf = self.condition_latent_frames if self.uses_flow else 1
+        return lf * self.tokens_per_latent_frame
+
+    @property
+    def future_tokens(self) -> int:
+        return self.future_latent_frames * self.tokens_per_latent_frame
+
+    @property
+    def action_tokens(self) -> int:
+        """1 state + H actions + K kinematic (if used) + registers."""
+        k = self.history_count if self.uses_kinematic_tokens else 0
+        return 1 + self.chunk + k + self.registers
+
+    def with_variant(self, variant: str) -> ModelConfig:
+        return replace(self, variant=variant)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelConfig:
+        d = dict(d)
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"ModelConfig got unknown fields: {sorted(unknown)}")
+        if "vae" in d and isinstance(d["vae"], dict):
+            v = dict(d["vae"])
+            v["image_size"] = tuple(v["image_size"])
+            d["vae"] = VAEConfig(**v)
+        for k in ("patch", "latent_grid"):
+            if k in d:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+    # ----------------------------------------------------------------------------------------
+    # presets
+    @classmethod
+    def paper(cls, **overrides) -> ModelConfig:
+        """The paper's configuration (849.2M video + 139.6M action parameters)."""
+        return cls(**overrides)
+
+    @classmethod
+    def tiny(cls, **overrides) -> ModelConfig:
+        """Trains on a 2-core CPU: 64x64 images -> 8x8x16 latents; video wider than action."""
+        base = dict(
+            video_layers=4,
+            video_dim=128,
+            video_ffn=384,
+            heads=4,
+            head_dim=32,
+            latent_channels=16,
+            latent_grid=(8, 8),
+            condition_latent_frames=2,
+            future_latent_frames=1,
+            text_dim=384,
+            text_tokens=16,
+            action_layers=4,
+            action_dim=64,
+            action_ffn=192,
+            vae=VAEConfig(),
+        )
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
+    def teacher_tiny(cls, **overrides) -> ModelConfig:
+        """The larger video model of the tiny preset (distillation teacher): 8 layers, d 192."""
+        base = dict(
+            video_layers=8,
+            video_dim=192,
+            video_ffn=576,
+            heads=6,
+            head_dim=32,
+            latent_channels=16,
+            latent_grid=(8, 8),
+            condition_latent_frames=2,
+            future_latent_frames=1,
+            text_dim=384,
+            text_tokens=16,
+            action_layers=8,
+            action_dim=64,
+            action_ffn=192,
+            vae=VAEConfig(),
+        )
+        base.update(overrides)
+        return cls(**base)
+
+
+PRESETS = {
+    "paper": ModelConfig.paper,
+    "tiny": ModelConfig.tiny,
+    "teacher_tiny": ModelConfig.teacher_tiny,
+}

@@ -1,0 +1,109 @@
+"""From observations (or dataset batches) to the model's inputs.
+
+The condition video is ``[R_1, ..., R_K, O_t]`` along time (paper "History-Flow Conditioning"):
+the K history-flow renderings and the current head image, encoded by the frozen VAE. Variants:
+``static`` encodes ``[O_t]`` alone; ``kinematic_only`` replaces the renderings by black frames
+with the same geometry (paper "w/o flow").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from dwamlib.model.config import ModelConfig
+from dwamlib.model.dynamicwam import WAMInputs
+
+
+@dataclass
+class Normalizer:
+    """Per-dimension mean/std of states or actions (fitted on the training split)."""
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    def __post_init__(self):
+        self.mean = np.asarray(self.mean, np.float32)
+        self.std = np.maximum(np.asarray(self.std, np.float32), 1e-4)
+
+    @classmethod
+    def fit(cls, x: np.ndarray) -> Normalizer:
+        x = np.asarray(x, np.float64).reshape(-1, np.shape(x)[-1])
+        return cls(x.mean(0), x.std(0))
+
+    @classmethod
+    def identity(cls, dim: int) -> Normalizer:
+        return cls(np.zeros(dim), np.ones(dim))
+
+    def normalise(self, x):
+        return (np.asarray(x, np.float32) - self.mean) / self.std
+
+    def denormalise(self, x):
+        return np.asarray(x, np.float32) * self.std + self.mean
+
+    def to_dict(self) -> dict:
+        return {"mean": self.mean.tolist(), "std": self.std.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Normalizer:
+        return cls(np.asarray(d["mean"]), np.asarray(d["std"]))
+
+
+def _resize(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    if frames.shape[-3:-1] == tuple(size):
+        return frames
+    flat = frames.reshape(-1, *frames.shape[-3:])
+    out = np.stack([cv2.resize(f, (size[1], size[0]), interpolation=cv2.INTER_AREA) for f in flat])
+    return out.reshape(*frames.shape[:-3], size[0], size[1], 3)
+
+
+def condition_video(current: np.ndarray, flow_rgb: np.ndarray, cfg: ModelConfig) -> torch.Tensor:
+    """current (B, H, W, 3) uint8 and flow_rgb (B, K, h, w, 3) uint8 -> (B, T, 3, H', W') in
+    [0, 1] at the VAE's image size, T = K + 1 (or 1 for ``static``)."""
+    size = cfg.vae.image_size
+    cur = _resize(np.asarray(current), size)[:, None]
+    if not cfg.uses_flow:
+        frames = cur
+    else:
+        flow = _resize(np.asarray(flow_rgb), size)
+        if cfg.variant == "kinematic_only":
+            flow = np.zeros_like(flow)
+        frames = np.concatenate([flow, cur], axis=1)
+    return torch.from_numpy(frames).permute(0, 1, 4, 2, 3).float() / 255.0
+
+
+def future_video(current: np.ndarray, future: np.ndarray, cfg: ModelConfig) -> torch.Tensor:
+    """[O_t, future frames] for the VAE (B, 1 + F, 3, H, W); its latents after the first are the
+    video target (the causal VAE encodes the first frame alone)."""
+    size = cfg.vae.image_size
+    frames = np.concatenate(
+        [_resize(np.asarray(current), size)[:, None], _resize(np.asarray(future), size)], axis=1
+    )
+    return torch.from_numpy(frames).permute(0, 1, 4, 2, 3).float() / 255.0
+
+
+def make_inputs(
+    cond_latents: torch.Tensor,
+    text: torch.Tensor,
+    text_mask: torch.Tensor,
+    state: np.ndarray,
+    features_std: np.ndarray,
+    interval_valid: np.ndarray,
+    acceleration_valid: np.ndarray,
+    device="cpu",
+) -> WAMInputs:
+    def t(x, dtype=torch.float32):
+        return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
+
+    return WAMInputs(
+        cond_latents.to(device),
+        text.to(device),
+        text_mask.to(device),
+        t(state),
+        t(features_std),
+        t(interval_valid, torch.bool),
+        t(acceleration_valid, torch.bool),
+    )

@@ -1,0 +1,163 @@
+"""``dwamlib.policy.Policy``: raw observations in, actions in robot units out.
+
+A policy bundles the trained predictor, the frozen VAE, the text encoder, the descriptor
+statistics and the state/action normalisation; all of it travels in one checkpoint folder
+(safetensors weights + JSON metadata, no pickle). Each query reads the streaming
+``MotionHistory`` (which the control loop feeds with every head-camera frame), builds the
+condition video, encodes it, and samples a 16-step chunk with cached inference.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dwamlib.model.checkpoint import load_checkpoint, load_state_strict, save_checkpoint
+from dwamlib.model.config import ModelConfig
+from dwamlib.model.dynamicwam import DynamicWAM
+from dwamlib.model.inputs import Normalizer, condition_video, make_inputs
+from dwamlib.model.text import TextEncoder
+from dwamlib.model.vae import CausalVideoVAE
+from dwamlib.motion import DescriptorStats, MotionConfig, MotionHistory
+
+
+@dataclass
+class QueryTiming:
+    """Milliseconds spent in each part of the last query."""
+
+    motion: float = 0.0
+    vae: float = 0.0
+    text: float = 0.0
+    denoise: float = 0.0
+    total: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+class Policy:
+    def __init__(
+        self,
+        model: DynamicWAM,
+        vae: CausalVideoVAE,
+        *,
+        descriptor_stats: DescriptorStats,
+        state_norm: Normalizer,
+        action_norm: Normalizer,
+        motion_cfg: MotionConfig = MotionConfig(),
+        text_encoder: TextEncoder | None = None,
+        camera: str = "head",
+        meta: dict | None = None,
+    ):
+        self.model = model.eval()
+        self.vae = vae.freeze()
+        self.cfg = model.cfg
+        self.descriptor_stats = descriptor_stats
+        self.state_norm, self.action_norm = state_norm, action_norm
+        self.motion_cfg = motion_cfg
+        self.text = text_encoder or TextEncoder(max_tokens=model.cfg.text_tokens)
+        self.camera = camera
+        self.meta = meta or {}
+        self.timing = QueryTiming()
+
+    def new_history(self) -> MotionHistory:
+        return MotionHistory(self.motion_cfg)
+
+    @torch.no_grad()
+    def __call__(
+        self,
+        images: dict[str, np.ndarray],
+        state: np.ndarray,
+        history: MotionHistory,
+        instruction: str,
+        *,
+        num_steps: int | None = None,
+        cache: bool = True,
+        generator: torch.Generator | None = None,
+    ) -> np.ndarray:
+        """Actions (H, 8) in robot units for the current observation."""
+        if self.camera not in images:
+            raise KeyError(f"the policy needs the {self.camera!r} camera, got {list(images)}")
+        t0 = time.perf_counter()
+        obs = history.observation()
+        feats = self.descriptor_stats.standardise(
+            obs.features, obs.interval_valid, obs.acceleration_valid
+        )
+        t1 = time.perf_counter()
+        video = condition_video(images[self.camera][None], obs.flow_rgb[None], self.cfg)
+        cond = self.vae.encode(video)
+        t2 = time.perf_counter()
+        text, mask = self.text.encode([instruction])
+        t3 = time.perf_counter()
+        x = make_inputs(
+            cond,
+            text,
+            mask,
+            self.state_norm.normalise(state)[None],
+            feats[None],
+            obs.interval_valid[None],
+            obs.acceleration_valid[None],
+        )
+        a = self.model.predict(x, num_steps=num_steps, cache=cache, generator=generator)
+        t4 = time.perf_counter()
+        self.timing = QueryTiming(
+            1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2), 1e3 * (t4 - t3), 1e3 * (t4 - t0)
+        )
+        return self.action_norm.denormalise(a[0].numpy())
+
+    # ----------------------------------------------------------------------------------------
+    def save(self, folder: str | os.PathLike, extra_meta: dict | None = None) -> Path:
+        tensors = {f"model.{k}": v for k, v in self.model.state_dict().items()}
+        tensors.update({f"vae.{k}": v for k, v in self.vae.state_dict().items()})
+        meta = dict(
+            kind="dwamlib-policy",
+            model=self.cfg.to_dict(),
+            descriptor_stats=self.descriptor_stats.to_dict(),
+            state_norm=self.state_norm.to_dict(),
+            action_norm=self.action_norm.to_dict(),
+            motion=self.motion_cfg.to_dict(),
+            camera=self.camera,
+            **{**self.meta, **(extra_meta or {})},
+        )
+        return save_checkpoint(folder, tensors, meta)
+
+    @classmethod
+    def load(cls, folder: str | os.PathLike, text_encoder: TextEncoder | None = None) -> Policy:
+        tensors, meta = load_checkpoint(folder)
+        if meta.get("kind") != "dwamlib-policy":
+            raise ValueError(
+                f"{folder} is not a dwamlib policy checkpoint (kind {meta.get('kind')!r})"
+            )
+        cfg = ModelConfig.from_dict(meta["model"])
+        model, vae = DynamicWAM(cfg), CausalVideoVAE(cfg.vae)
+        load_state_strict(model, tensors, "model.", str(folder))
+        load_state_strict(vae, tensors, "vae.", str(folder))
+        rest = {
+            k: v
+            for k, v in meta.items()
+            if k
+            not in (
+                "kind",
+                "model",
+                "descriptor_stats",
+                "state_norm",
+                "action_norm",
+                "motion",
+                "camera",
+                "weights_sha256",
+            )
+        }
+        return cls(
+            model,
+            vae,
+            descriptor_stats=DescriptorStats.from_dict(meta["descriptor_stats"]),
+            state_norm=Normalizer.from_dict(meta["state_norm"]),
+            action_norm=Normalizer.from_dict(meta["action_norm"]),
+            motion_cfg=MotionConfig.from_dict(meta["motion"]),
+            text_encoder=text_encoder,
+            camera=meta["camera"],
+            meta=rest,
+        )
