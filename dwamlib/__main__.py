@@ -48,7 +48,13 @@ def _parser() -> argparse.ArgumentParser:
     )
 
     bench = sub.add_parser("bench", help="benchmarks that print measured numbers")
-    bench.add_argument("name", choices=["motion", "sim"], help="what to measure")
+    bench.add_argument("name", choices=["motion", "sim", "latency"], help="what to measure")
+    bench.add_argument("--queries", type=int, default=200, help="policy queries (latency)")
+    bench.add_argument(
+        "--paper-cpu",
+        action="store_true",
+        help="also time one forward of the paper configuration on the CPU (latency)",
+    )
     bench.add_argument("--seeds", type=int, default=50, help="expert seeds per task (sim)")
     bench.add_argument(
         "--quick",
@@ -98,6 +104,10 @@ def main(argv: list[str] | None = None) -> int:
             from dwamlib.bench import sim
 
             sim.run(seeds=args.seeds, quick=args.quick)
+        elif args.name == "latency":
+            from dwamlib.bench import latency
+
+            latency.run(queries=args.queries, quick=args.quick, paper_cpu=args.paper_cpu)
     return 0
 
 

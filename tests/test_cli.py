@@ -69,3 +69,9 @@ def test_bench_sim_quick_prints_the_table():
 def test_view_command_serves_and_stops():
     res = run("view", "--task", "tt_ball", "--port", "0", "--seconds", "2")
     assert "viewer at http://127.0.0.1:" in res.stdout
+
+
+def test_bench_latency_quick_prints_the_breakdown():
+    res = run("bench", "latency", "--quick")
+    for part in ("motion", "VAE encoding", "text", "denoising, cached", "uncached / cached"):
+        assert part in res.stdout

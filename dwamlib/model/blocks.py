@@ -28,9 +28,7 @@ class RMSNorm(nn.Module):
         self.weight = nn.Parameter(torch.ones(dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x32 = x.float()
-        out = x32 * torch.rsqrt(x32.pow(2).mean(-1, keepdim=True) + self.eps)
-        return (out * self.weight.float()).to(x.dtype)
+        return F.rms_norm(x, (x.shape[-1],), self.weight.to(x.dtype), self.eps)
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -79,20 +77,21 @@ class PreAttention:
 
 
 class _SelfAttentionProjections(nn.Module):
+    """q, k, v projections (one fused matrix: the same parameters as three) and the output."""
+
     def __init__(self, dim: int, attn_dim: int, heads: int):
         super().__init__()
         self.heads = heads
-        self.q = nn.Linear(dim, attn_dim)
-        self.k = nn.Linear(dim, attn_dim)
-        self.v = nn.Linear(dim, attn_dim)
+        self.qkv_proj = nn.Linear(dim, 3 * attn_dim)
         self.o = nn.Linear(attn_dim, dim)
         self.norm_q = RMSNorm(attn_dim)
         self.norm_k = RMSNorm(attn_dim)
 
     def qkv(self, x: torch.Tensor, angles: torch.Tensor | None):
-        q = _heads(self.norm_q(self.q(x)), self.heads)
-        k = _heads(self.norm_k(self.k(x)), self.heads)
-        v = _heads(self.v(x), self.heads)
+        q, k, v = self.qkv_proj(x).chunk(3, dim=-1)
+        q = _heads(self.norm_q(q), self.heads)
+        k = _heads(self.norm_k(k), self.heads)
+        v = _heads(v, self.heads)
         if angles is not None:
             q, k = apply_rope(q, angles), apply_rope(k, angles)
         return q, k, v

@@ -215,9 +215,9 @@ class ModelConfig:
         """Trains on a 2-core CPU: 64x64 images -> 8x8x16 latents; video wider than action."""
         base = dict(
             video_layers=4,
-            video_dim=128,
-            video_ffn=384,
-            heads=4,
+            video_dim=192,  # 6 heads of 32: the video stream dominates the compute, as in the paper
+            video_ffn=576,
+            heads=6,
             head_dim=32,
             latent_channels=16,
             latent_grid=(8, 8),
@@ -235,12 +235,12 @@ class ModelConfig:
 
     @classmethod
     def teacher_tiny(cls, **overrides) -> ModelConfig:
-        """The larger video model of the tiny preset (distillation teacher): 8 layers, d 192."""
+        """The larger video model of the tiny preset (distillation teacher): 8 layers, d 256."""
         base = dict(
             video_layers=8,
-            video_dim=192,
-            video_ffn=576,
-            heads=6,
+            video_dim=256,
+            video_ffn=768,
+            heads=8,
             head_dim=32,
             latent_channels=16,
             latent_grid=(8, 8),

@@ -152,26 +152,43 @@ class ActionExpert(nn.Module):
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
 
-    def embed(self, x: WAMInputs, actions: torch.Tensor, sigma_a: torch.Tensor):
-        """Token sequence (B, La, d) and per-token sigmas (B, La)."""
-        cfg, b = self.cfg, actions.shape[0]
+    def context(self, x: WAMInputs) -> dict[str, torch.Tensor]:
+        """The tokens that do not change while the actions are denoised (state, kinematic,
+        registers) with their timestep-0 embeddings; computed once per query."""
+        cfg, b = self.cfg, x.state.shape[0]
         t = self.type_embedding
-        parts = [
-            self.state_in(x.state)[:, None] + t[self.STATE],
-            self.action_in(actions) + self.action_position + t[self.ACTION],
-        ]
-        sig = [torch.zeros(b, 1), sigma_a[:, None].expand(b, cfg.chunk)]
+        head = self.state_in(x.state)[:, None] + t[self.STATE]
+        tail = []
         if self.kinematic is not None:
-            parts.append(
+            tail.append(
                 self.kinematic(x.features, x.interval_valid, x.acceleration_valid)
                 + t[self.KINEMATIC]
             )
-            sig.append(torch.zeros(b, cfg.history_count))
         if cfg.registers:
-            parts.append(self.registers[None].expand(b, -1, -1) + t[self.REGISTER])
-            sig.append(torch.zeros(b, cfg.registers))
-        sig = torch.cat([s.to(actions.device, actions.dtype) for s in sig], dim=1)
-        return torch.cat(parts, dim=1), sig
+            tail.append(self.registers[None].expand(b, -1, -1) + t[self.REGISTER])
+        tail = torch.cat(tail, dim=1) if tail else head[:, :0]
+        zero = torch.zeros(b, 1, device=head.device, dtype=head.dtype)
+        e0, e06 = self.time(zero)
+        return {"head": head, "tail": tail, "e0": e0, "e06": e06}
+
+    def embed(
+        self, x: WAMInputs, actions: torch.Tensor, sigma_a: torch.Tensor, ctx: dict | None = None
+    ):
+        """Token sequence (B, La, d) and its time embeddings e (B, La, d), e6 (B, La, 6, d)."""
+        cfg = self.cfg
+        ctx = ctx or self.context(x)
+        acts = self.action_in(actions) + self.action_position + self.type_embedding[self.ACTION]
+        tokens = torch.cat([ctx["head"], acts, ctx["tail"]], dim=1)
+        ea, ea6 = self.time(sigma_a[:, None].to(acts.dtype))  # (B, 1, d): one sigma per chunk
+        n_tail = ctx["tail"].shape[1]
+        e = torch.cat(
+            [ctx["e0"], ea.expand(-1, cfg.chunk, -1), ctx["e0"].expand(-1, n_tail, -1)], dim=1
+        )
+        e6 = torch.cat(
+            [ctx["e06"], ea6.expand(-1, cfg.chunk, -1, -1), ctx["e06"].expand(-1, n_tail, -1, -1)],
+            dim=1,
+        )
+        return tokens, e, e6
 
     def decode(self, h: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
         """Only the state and action positions of the last hidden states are read."""
@@ -205,14 +222,14 @@ class DynamicWAM(nn.Module):
         cached_kv: list | None = None,
         return_kv: bool = False,
         return_qk: bool = False,
+        action_context: dict | None = None,
     ) -> WAMOutput:
         """Velocities for the noisy future latents (B, C, Ff, h, w) and actions (B, H, A).
 
         With ``cached_kv`` the video stream is not run: the action stream attends to the cached
         per-layer video keys and values and ``u_video`` is None.
         """
-        xa, sig_a = self.action.embed(x, actions, sigma_a)
-        ea, ea6 = self.action.time(sig_a)
+        xa, ea, ea6 = self.action.embed(x, actions, sigma_a, action_context)
         run_video = cached_kv is None
         if run_video:
             fc, ff = x.cond_latents.shape[2], future.shape[2]
@@ -312,22 +329,25 @@ class DynamicWAM(nn.Module):
         z, a = noise[0].to(dev, dt), noise[1].to(dev, dt)
         sig = sigma_schedule(steps, cfg.shift, cfg.train_timesteps).to(dev, dt)
         kv, video_est, last_full = None, None, None
+        ctx = self.action.context(x)
         for i in range(steps):
             s, s_next = sig[i], sig[i + 1]
             sb = s.expand(b)
             if i < full_steps:
-                out = self(x, z, sb, a, sb, return_kv=cache and i == full_steps - 1)
+                out = self(
+                    x, z, sb, a, sb, return_kv=cache and i == full_steps - 1, action_context=ctx
+                )
                 video_est = z - s * out.u_video
                 last_full = (z, sb, a)
                 z = z + (s_next - s) * out.u_video
                 if cache and i == full_steps - 1:
                     kv = out.video_kv
             elif cache:
-                out = self(x, None, None, a, sb, cached_kv=kv)
+                out = self(x, None, None, a, sb, cached_kv=kv, action_context=ctx)
             else:  # the reference: recompute the last full video forward for its keys and values
                 zr, sr, ar = last_full
                 ref = self(x, zr, sr, ar, sr, return_kv=True)
-                out = self(x, None, None, a, sb, cached_kv=ref.video_kv)
+                out = self(x, None, None, a, sb, cached_kv=ref.video_kv, action_context=ctx)
             a = a + (s_next - s) * out.u_action
         return (a, video_est) if return_video else a
 

@@ -202,3 +202,15 @@ class WanVAEAdapter(nn.Module):
         z = z * self.latent_std.view(1, -1, 1, 1, 1) + self.latent_mean.view(1, -1, 1, 1, 1)
         x = self.vae.decode(z).sample
         return ((x + 1) / 2).permute(0, 2, 1, 3, 4)
+
+
+def vae_loss(vae: CausalVideoVAE, video: torch.Tensor, kl_weight: float = 1e-4,
+             generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    """Reconstruction (L1 + L2 on [0, 1] frames) plus a small KL term, for Stage 0a."""
+    mu, logvar = vae.encode_distribution(video)
+    eps = torch.randn(mu.shape, generator=generator).to(mu)
+    z = mu + torch.exp(0.5 * logvar) * eps
+    recon = vae.decode_raw(z)
+    rec = (recon - video).abs().mean() + (recon - video).pow(2).mean()
+    kl = 0.5 * (mu.pow(2) + logvar.exp() - 1 - logvar).mean()
+    return {"loss": rec + kl_weight * kl, "reconstruction": rec, "kl": kl}
