@@ -204,8 +204,12 @@ class WanVAEAdapter(nn.Module):
         return ((x + 1) / 2).permute(0, 2, 1, 3, 4)
 
 
-def vae_loss(vae: CausalVideoVAE, video: torch.Tensor, kl_weight: float = 1e-4,
-             generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+def vae_loss(
+    vae: CausalVideoVAE,
+    video: torch.Tensor,
+    kl_weight: float = 1e-4,
+    generator: torch.Generator | None = None,
+) -> dict[str, torch.Tensor]:
     """Reconstruction (L1 + L2 on [0, 1] frames) plus a small KL term, for Stage 0a."""
     mu, logvar = vae.encode_distribution(video)
     eps = torch.randn(mu.shape, generator=generator).to(mu)

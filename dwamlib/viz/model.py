@@ -7,8 +7,14 @@ from matplotlib.patches import Rectangle
 
 from dwamlib.model.config import ModelConfig
 
-COLOURS = {"condition": "#4c78a8", "future": "#9ecae9", "state": "#f58518", "action": "#ffbf79",
-           "kinematic": "#54a24b", "register": "#b5b5b5"}
+COLOURS = {
+    "condition": "#4c78a8",
+    "future": "#9ecae9",
+    "state": "#f58518",
+    "action": "#ffbf79",
+    "kinematic": "#54a24b",
+    "register": "#b5b5b5",
+}
 
 
 def token_layout(cfg: ModelConfig) -> dict[str, list[tuple[str, int]]]:
@@ -34,14 +40,23 @@ def plot_token_layout(cfg: ModelConfig, title: str | None = None):
             for i in range(n):
                 ax.add_patch(Rectangle((x + i, y), 0.92, 0.8, color=COLOURS[kind]))
             # short runs alternate their labels between two heights so they do not overlap
-            ax.text(x + n / 2, y + 0.85 + 0.3 * (j % 2), f"{kind} x{n}", ha="center",
-                    va="bottom", fontsize=8)
+            ax.text(
+                x + n / 2,
+                y + 0.85 + 0.3 * (j % 2),
+                f"{kind} x{n}",
+                ha="center",
+                va="bottom",
+                fontsize=8,
+            )
             x += n
-        ax.text(-1, y + 0.4, f"{stream} stream\n({x} tokens)", ha="right", va="center",
-                fontsize=9)
+        ax.text(-1, y + 0.4, f"{stream} stream\n({x} tokens)", ha="right", va="center", fontsize=9)
     ax.set_xlim(-12, total + 1)
     ax.set_ylim(-0.3, 2.5)
     ax.axis("off")
-    ax.set_title(title or f"token layout ({cfg.variant}); every layer attends jointly over all "
-                 f"{sum(n for r in layout.values() for _, n in r)} tokens", fontsize=10)
+    ax.set_title(
+        title
+        or f"token layout ({cfg.variant}); every layer attends jointly over all "
+        f"{sum(n for r in layout.values() for _, n in r)} tokens",
+        fontsize=10,
+    )
     return fig
