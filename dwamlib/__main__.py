@@ -47,6 +47,29 @@ def _parser() -> argparse.ArgumentParser:
         help="stop after this long (default: run until Ctrl-C)",
     )
 
+    tr = sub.add_parser("train", help="train a stage (vae, teacher, 1, 2, 3) or the pipeline")
+    tr.add_argument("--data", required=True, help="a dataset folder from `collect`")
+    tr.add_argument("--out", required=True, help="run folder (resumed if it exists)")
+    tr.add_argument("--pipeline", action="store_true", help="every stage and variant in order")
+    tr.add_argument("--stage", choices=["vae", "teacher", "1", "2", "3"], default=None)
+    tr.add_argument("--preset", choices=["tiny"], default="tiny")
+    tr.add_argument("--variant", default="full", help="static|flow_only|kinematic_only|full")
+    tr.add_argument("--steps", type=int, default=None, help="override the stage's steps")
+    tr.add_argument("--batch-size", type=int, default=None)
+    tr.add_argument("--vae", default=None, help="the Stage-0a run folder (stages after it)")
+    tr.add_argument("--teacher", default=None, help="the Stage-0b run folder (Stage 1)")
+    tr.add_argument(
+        "--init",
+        default=None,
+        help="Stage 2: the distill run folder; Stage 3: the Stage-2 run folder",
+    )
+    tr.add_argument(
+        "--quick",
+        action="store_true",
+        default=quick_mode(),
+        help="a few steps per stage (default on when DWAM_QUICK is set)",
+    )
+
     bench = sub.add_parser("bench", help="benchmarks that print measured numbers")
     bench.add_argument("name", choices=["motion", "sim", "latency"], help="what to measure")
     bench.add_argument("--queries", type=int, default=200, help="policy queries (latency)")
@@ -91,6 +114,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{summary['episodes']} episodes in {summary['out']} ({summary['successes']} "
             f"successful; {summary['collected']} new, {summary['skipped']} already there)"
         )
+    elif args.command == "train":
+        from dwamlib.train.cli import train_command
+
+        train_command(args)
     elif args.command == "view":
         from dwamlib.viz.live import serve
 

@@ -75,3 +75,22 @@ def test_bench_latency_quick_prints_the_breakdown():
     res = run("bench", "latency", "--quick")
     for part in ("motion", "VAE encoding", "text", "denoising, cached", "uncached / cached"):
         assert part in res.stdout
+
+
+def test_train_pipeline_quick_runs_every_stage_and_resumes(tmp_path):
+    data = tmp_path / "demos"
+    run("collect", "--tasks", "tt_cube", "--episodes", "2", "--out", str(data), "--workers", "1")
+    out = tmp_path / "runs"
+    res = run("train", "--pipeline", "--quick", "--data", str(data), "--out", str(out))
+    for variant in ("static", "flow_only", "kinematic_only", "full"):
+        assert (out / f"{variant}_s3" / "policy" / "weights.safetensors").exists()
+        assert variant in res.stdout
+    recon = json.loads((out / "distill" / "reconstruction.json").read_text())
+    assert recon["steps"] == 10 and recon["psnr_db"] > 0
+    stamp = (out / "full_s3" / "policy" / "weights.safetensors").stat().st_mtime_ns
+    run("train", "--pipeline", "--quick", "--data", str(data), "--out", str(out))  # all done
+    assert (out / "full_s3" / "policy" / "weights.safetensors").stat().st_mtime_ns == stamp
+    from dwamlib.policy import Policy
+
+    policy = Policy.load(out / "full_s3" / "policy")
+    assert policy.cfg.variant == "full" and policy.meta["stage"] == 3

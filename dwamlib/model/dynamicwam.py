@@ -98,6 +98,43 @@ class VideoExpert(nn.Module):
         return out.reshape(b, cfg.latent_channels, frames * pt, hh * ph, ww * pw)
 
 
+def video_forward(
+    expert: VideoExpert,
+    cond: torch.Tensor,
+    future: torch.Tensor,
+    sigma_v: torch.Tensor,
+    text: torch.Tensor,
+    text_mask: torch.Tensor | None,
+    return_hidden: bool = False,
+):
+    """The video expert on its own (self-attention over video tokens only): the teacher of
+    Stage 0b and the student of Stage 1. Returns (u_video, hidden states after each block)."""
+    cfg = expert.cfg
+    fc, ff = cond.shape[2], future.shape[2]
+    xv = torch.cat([expert.tokens(cond), expert.tokens(future)], dim=1)
+    lc = xv.shape[1] - ff * cfg.tokens_per_latent_frame
+    sig = torch.cat(
+        [
+            torch.zeros(xv.shape[0], lc, device=xv.device, dtype=sigma_v.dtype),
+            sigma_v[:, None].expand(-1, xv.shape[1] - lc),
+        ],
+        dim=1,
+    )
+    ev, ev6 = expert.time(sig)
+    ph, pw = cfg.patch[1:]
+    grid = (fc + ff, cfg.latent_grid[0] // ph, cfg.latent_grid[1] // pw)
+    angles = rope_angles(grid, cfg.head_dim).to(xv.device)
+    context = expert.text_embedding(text)
+    hidden = []
+    for blk in expert.blocks:
+        pv = blk.pre_attention(xv, ev6, angles)
+        att = torch.nn.functional.scaled_dot_product_attention(pv.q, pv.k, pv.v)
+        xv = blk.post_attention(xv, att, pv, context, text_mask)
+        if return_hidden:
+            hidden.append(xv)
+    return expert.decode(xv[:, lc:], ev[:, lc:], ff), hidden
+
+
 class KinematicTokens(nn.Module):
     """Kinematic token = MLP(standardised m_k) + interval-position embedding (+ type embedding,
     added by the action expert); learned embeddings stand in for invalid intervals (the whole MLP
@@ -276,21 +313,26 @@ class DynamicWAM(nn.Module):
         action_mask: torch.Tensor | None = None,
         lambda_v: float = 1.0,
         generator: torch.Generator | None = None,
+        noise: tuple[torch.Tensor, ...] | None = None,
     ) -> dict[str, torch.Tensor]:
-        """Joint flow-matching loss L_a + lambda_v L_v with independent noise levels."""
-        b = actions.shape[0]
+        """Joint flow-matching loss L_a + lambda_v L_v with independent noise levels.
+
+        ``noise`` = (s_v (B,), s_a (B,), eps_v, eps_a), e.g. a slice of ``draw_noise`` for the
+        global batch; by default it is drawn from ``generator``.
+        """
+        if noise is None:
+            noise = draw_noise(self.cfg, actions.shape[0], generator)
         dev = actions.device
-        s_a = sample_sigmas(b, self.cfg.shift, self.cfg.train_timesteps, generator).to(dev)
-        s_v = sample_sigmas(b, self.cfg.shift, self.cfg.train_timesteps, generator).to(dev)
-        eps_a = torch.randn(actions.shape, generator=generator).to(dev)
-        eps_v = torch.randn(future_latents.shape, generator=generator).to(dev)
+        s_v, s_a, eps_v, eps_a = (n.to(dev) for n in noise)
         out = self(
             x, add_noise(future_latents, eps_v, s_v), s_v, add_noise(actions, eps_a, s_a), s_a
         )
         err_a = (out.u_action - velocity_target(actions, eps_a)).pow(2).mean(-1)  # (B, H)
         if action_mask is not None:
+            # the mean over each sample's valid actions, then over samples: every sample weighs
+            # the same, so equal shares of a batch on several processes average exactly
             m = action_mask.to(err_a.dtype)
-            l_a = (err_a * m).sum() / m.sum().clamp_min(1.0)
+            l_a = ((err_a * m).sum(-1) / m.sum(-1).clamp_min(1.0)).mean()
         else:
             l_a = err_a.mean()
         l_v = (out.u_video - velocity_target(future_latents, eps_v)).pow(2).mean()
@@ -350,6 +392,21 @@ class DynamicWAM(nn.Module):
                 out = self(x, None, None, a, sb, cached_kv=ref.video_kv, action_context=ctx)
             a = a + (s_next - s) * out.u_action
         return (a, video_est) if return_video else a
+
+
+def draw_noise(
+    cfg: ModelConfig,
+    b: int,
+    generator: torch.Generator | None = None,
+    future_frames: int | None = None,
+) -> tuple[torch.Tensor, ...]:
+    """(s_v, s_a, eps_v, eps_a) for a batch of b: shifted discrete noise levels and noise."""
+    ff = future_frames or cfg.future_latent_frames
+    s_v = sample_sigmas(b, cfg.shift, cfg.train_timesteps, generator)
+    s_a = sample_sigmas(b, cfg.shift, cfg.train_timesteps, generator)
+    eps_v = torch.randn(b, cfg.latent_channels, ff, *cfg.latent_grid, generator=generator)
+    eps_a = torch.randn(b, cfg.chunk, cfg.action_size, generator=generator)
+    return s_v, s_a, eps_v, eps_a
 
 
 def parameter_counts(model: nn.Module) -> dict[str, int]:

@@ -1,0 +1,132 @@
+"""Training batches from a demonstration dataset, deterministic in the global step.
+
+``ItemStream`` lays the epochs of a ``WindowSampler`` end to end, so global step k always reads
+the same B windows; each process takes its slice of them. ``LatentBatcher`` turns windows into
+model inputs with the frozen VAE and the text encoder, caching the latents of every window it has
+encoded (the VAE is frozen, so they never change).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from dwamlib.dataset import BatchConfig, DemoDataset, WindowSampler, make_batch
+from dwamlib.model.config import ModelConfig
+from dwamlib.model.dynamicwam import WAMInputs
+from dwamlib.model.inputs import Normalizer, condition_video, future_video
+from dwamlib.model.text import TextEncoder
+
+
+class ItemStream:
+    def __init__(self, sampler: WindowSampler):
+        self.sampler = sampler
+        self.per_epoch = len(sampler.epoch_items(0))
+        if self.per_epoch == 0:
+            raise ValueError("the dataset has no windows to sample")
+        self._cache: dict[int, list] = {}
+
+    def _epoch(self, e: int) -> list:
+        if e not in self._cache:
+            self._cache = {e: self.sampler.epoch_items(e)}
+        return self._cache[e]
+
+    def global_items(self, step: int, batch: int) -> list[tuple[int, int]]:
+        out = []
+        for i in range(step * batch, (step + 1) * batch):
+            out.append(self._epoch(i // self.per_epoch)[i % self.per_epoch])
+        return out
+
+
+def local_slice(n: int, rank: int, world: int) -> slice:
+    if n % world:
+        raise ValueError(f"the global batch {n} does not split over {world} processes")
+    per = n // world
+    return slice(rank * per, (rank + 1) * per)
+
+
+class LatentBatcher:
+    """Model inputs for windows of a dataset (condition latents per variant, future latents)."""
+
+    def __init__(
+        self,
+        dataset: DemoDataset,
+        vae,
+        model_cfg: ModelConfig,
+        text: TextEncoder | None = None,
+        batch_cfg: BatchConfig | None = None,
+        seed: int = 0,
+        windows_per_episode: int = 10,
+    ):
+        self.ds, self.vae, self.cfg = dataset, vae, model_cfg
+        self.text = text or TextEncoder(max_tokens=model_cfg.text_tokens)
+        self.batch_cfg = batch_cfg or BatchConfig(
+            chunk=model_cfg.chunk, future_frames=4, future_stride=4
+        )
+        if dataset.descriptor_stats is None:
+            raise ValueError(f"{dataset.root} has no descriptor statistics")
+        self.stream = ItemStream(WindowSampler(dataset.lengths(), windows_per_episode, seed=seed))
+        states, actions = [], []
+        for i in range(len(dataset)):
+            ep, _ = dataset[i]
+            states.append(ep.state)
+            actions.append(ep.action)
+        self.state_norm = Normalizer.fit(np.concatenate(states))
+        self.action_norm = Normalizer.fit(np.concatenate(actions))
+        self._latents: dict[tuple, torch.Tensor] = {}
+
+    def _encode(self, key: tuple, video_fn) -> torch.Tensor:
+        if key not in self._latents:
+            with torch.no_grad():
+                self._latents[key] = self.vae.encode(video_fn())[0]
+        return self._latents[key]
+
+    def inputs(self, items: list[tuple[int, int]], variant: str | None = None):
+        """(WAMInputs, future latents (B, C, Ff, h, w), actions (B, H, A), action mask (B, H))."""
+        cfg = self.cfg if variant is None else self.cfg.with_variant(variant)
+        b = make_batch(self.ds, items, self.batch_cfg)
+        kind = (
+            "static"
+            if not cfg.uses_flow
+            else ("black" if cfg.variant == "kinematic_only" else "flow")
+        )
+        cond = torch.stack(
+            [
+                self._encode(
+                    ("cond", kind, e, t),
+                    lambda j=j: condition_video(
+                        b["images"][j : j + 1, 0], b["flow_rgb"][j : j + 1], cfg
+                    ),
+                )
+                for j, (e, t) in enumerate(items)
+            ]
+        )
+        fut = torch.stack(
+            [
+                self._encode(
+                    ("future", e, t),
+                    lambda j=j: future_video(
+                        b["images"][j : j + 1, 0], b["future"][j : j + 1], cfg
+                    ),
+                )[:, 1:]
+                for j, (e, t) in enumerate(items)
+            ]
+        )
+        text, mask = self.text.encode(b["instruction"])
+        x = WAMInputs(
+            cond,
+            text,
+            mask,
+            torch.from_numpy(self.state_norm.normalise(b["state"])),
+            torch.from_numpy(b["features_std"]),
+            torch.from_numpy(b["interval_valid"]),
+            torch.from_numpy(b["acceleration_valid"]),
+        )
+        actions = torch.from_numpy(self.action_norm.normalise(b["actions"]))
+        return x, fut, actions, torch.from_numpy(b["action_mask"])
+
+    def step_inputs(
+        self, step: int, batch: int, rank: int = 0, world: int = 1, variant: str | None = None
+    ):
+        items = self.stream.global_items(step, batch)[local_slice(batch, rank, world)]
+        return self.inputs(items, variant)

@@ -1,0 +1,177 @@
+"""``python -m dwamlib train --pipeline``: every stage and every variant, in order, resumable.
+
+    runs/<name>/vae              Stage 0a
+    runs/<name>/teacher          Stage 0b (teacher_tiny)
+    runs/<name>/distill          Stage 1 (+ reconstruction.json)
+    runs/<name>/<variant>_s2     Stage 2, video expert frozen
+    runs/<name>/<variant>_s3     Stage 3, joint; <variant>_s3/policy is the trained policy
+
+Order of the variants: ``flow_only`` first (its action expert initialises ``kinematic_only`` and
+``full``, as in the paper), then ``static``, ``kinematic_only``, ``full``. Every variant gets the
+same Stage-2 and Stage-3 budget. A stage whose ``final`` (or ``policy``) folder exists is skipped;
+an interrupted stage resumes from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from dwamlib.dataset import DemoDataset
+from dwamlib.model.checkpoint import load_checkpoint
+from dwamlib.model.config import ModelConfig
+from dwamlib.model.dynamicwam import DynamicWAM
+from dwamlib.train import stages
+from dwamlib.train.data import LatentBatcher
+from dwamlib.train.trainer import TrainConfig
+from dwamlib.utils.io import atomic_write_json
+
+VARIANT_ORDER = ("flow_only", "static", "kinematic_only", "full")
+
+
+@dataclass
+class PipelineConfig:
+    vae: TrainConfig = field(
+        default_factory=lambda: TrainConfig(steps=600, batch_size=16, lr=2e-3, warmup=30)
+    )
+    teacher: TrainConfig = field(
+        default_factory=lambda: TrainConfig(steps=600, batch_size=16, lr=1e-3, warmup=30)
+    )
+    distill: TrainConfig = field(
+        default_factory=lambda: TrainConfig(steps=600, batch_size=16, lr=1e-3, warmup=30)
+    )
+    stage2: TrainConfig = field(
+        default_factory=lambda: TrainConfig(steps=800, batch_size=16, lr=1e-3, warmup=40)
+    )
+    stage3: TrainConfig = field(
+        default_factory=lambda: TrainConfig(steps=400, batch_size=16, lr=5e-4, warmup=20)
+    )
+    lambda_anneal_steps: int = 100  # paper: 2,000 of 40,000 Stage-3 steps
+    video_lr_ratio: float = 0.2  # paper: 1e-5 / 5e-5
+    pca_windows: int = 512
+    pca_components: int = 32
+    reconstruction_windows: int = 32
+    variants: tuple[str, ...] = VARIANT_ORDER
+
+    @classmethod
+    def quick(cls) -> PipelineConfig:
+        """A few steps per stage: checks that everything runs (CI, notebooks)."""
+
+        def t(steps, lr):
+            return TrainConfig(
+                steps=steps, batch_size=8, lr=lr, warmup=2, ckpt_every=steps, log_every=2
+            )
+
+        return cls(
+            vae=t(20, 2e-3),
+            teacher=t(10, 1e-3),
+            distill=t(10, 1e-3),
+            stage2=t(10, 1e-3),
+            stage3=t(6, 5e-4),
+            lambda_anneal_steps=3,
+            pca_windows=32,
+            reconstruction_windows=8,
+        )
+
+
+def run_pipeline(
+    data: str | Path, out: str | Path, cfg: PipelineConfig | None = None, progress: bool = True
+) -> dict:
+    """Train every stage and variant; returns the policy folders and the Stage-1 metrics."""
+    cfg = cfg or PipelineConfig()
+    for tcfg in (cfg.vae, cfg.teacher, cfg.distill, cfg.stage2, cfg.stage3):
+        tcfg.progress = progress
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "pipeline_config.json", asdict(cfg))
+    train = DemoDataset(data, "train")
+    val = DemoDataset(data, "validation")
+    # Stage 0a
+    if (out / "vae" / "final").exists():
+        vae = stages.load_vae(out / "vae")
+    else:
+        vae = stages.train_vae(train, out / "vae", cfg.vae)
+    batcher = LatentBatcher(train, vae, ModelConfig.tiny(), seed=cfg.stage2.seed)
+    # Stage 0b
+    if (out / "teacher" / "final").exists():
+        teacher = stages.load_video_expert(out / "teacher", "teacher.")
+    else:
+        teacher = stages.train_teacher(batcher, out / "teacher", cfg.teacher)
+    # Stage 1
+    if (out / "distill" / "final").exists():
+        student_video = stages.load_video_expert(out / "distill", "video.")
+    else:
+        student_video = stages.distill(
+            batcher,
+            teacher,
+            out / "distill",
+            cfg.distill,
+            components=cfg.pca_components,
+            pca_windows=cfg.pca_windows,
+        ).expert
+    recon_path = out / "distill" / "reconstruction.json"
+    if not recon_path.exists():
+        vb = LatentBatcher(val, vae, ModelConfig.tiny(), text=batcher.text) if len(val) else None
+        src = vb or batcher
+        items = src.stream.global_items(0, min(cfg.reconstruction_windows, src.stream.per_epoch))
+        metrics = stages.reconstruction_metrics(student_video, src, items)
+        metrics["split"] = "validation" if vb else "train (no validation episodes)"
+        atomic_write_json(recon_path, metrics)
+    # Stages 2 and 3 for every variant
+    policies = {}
+    donor_action = None
+    for variant in cfg.variants:
+        s3 = out / f"{variant}_s3"
+        if (s3 / "policy" / "meta.json").exists():
+            policies[variant] = str(s3 / "policy")
+            if variant == "flow_only":
+                donor_action = _action_state(s3 / "policy")
+            continue
+        init_action = donor_action if variant in ("kinematic_only", "full") else None
+        model = stages.build_policy_model(
+            ModelConfig.tiny(variant=variant), student_video.state_dict(), init_action
+        )
+        s2 = out / f"{variant}_s2"
+        if (s2 / "policy" / "meta.json").exists():
+            model = _load_model(s2 / "policy")
+        else:
+            model = stages.train_policy(
+                batcher, s2, cfg.stage2, variant=variant, stage=2, model=model
+            )
+        model = stages.train_policy(
+            batcher,
+            s3,
+            cfg.stage3,
+            variant=variant,
+            stage=3,
+            model=model,
+            lambda_anneal_steps=cfg.lambda_anneal_steps,
+            video_lr_ratio=cfg.video_lr_ratio,
+        )
+        policies[variant] = str(s3 / "policy")
+        if variant == "flow_only":
+            donor_action = {k: v.clone() for k, v in model.action.state_dict().items()}
+    summary = {"policies": policies, "reconstruction": _read_json(recon_path)}
+    atomic_write_json(out / "pipeline_summary.json", summary)
+    return summary
+
+
+def _read_json(path: Path) -> dict:
+    import json
+
+    return json.loads(path.read_text())
+
+
+def _load_model(policy_dir: Path) -> DynamicWAM:
+    from dwamlib.model.checkpoint import load_state_strict
+
+    tensors, meta = load_checkpoint(policy_dir)
+    model = DynamicWAM(ModelConfig.from_dict(meta["model"]))
+    load_state_strict(model, tensors, "model.", str(policy_dir))
+    return model
+
+
+def _action_state(policy_dir: Path) -> dict[str, torch.Tensor]:
+    return _load_model(policy_dir).action.state_dict()

@@ -1,0 +1,227 @@
+"""The generic trainer shared by every stage.
+
+AdamW (weight decay 1e-3), gradient clipping at 1.0, linear warmup then cosine decay to a minimum
+LR ratio, parameter groups with their own learning rates (video vs action), optional bf16
+autocast, gradient accumulation, seeding, data parallelism over ``torch.distributed`` (gloo on
+CPU, nccl on GPU; launched by ``torchrun``), a tqdm bar with the losses, a CSV log, atomic
+checkpoints with keep-last-N and exact resumption.
+
+Determinism: the loss function receives the global step and draws its data and noise from
+generators seeded by it, so an interrupted run resumed from its checkpoint takes exactly the same
+steps as an uninterrupted one, and N processes sharing a global batch take the same steps as one.
+Gradients are averaged over processes with ``all_reduce`` (what DDP does), so every rank holds the
+same parameters.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+
+from dwamlib.train.schedules import lr_factor
+from dwamlib.train.state import latest_checkpoint, load_train_state, save_train_state
+from dwamlib.utils.io import atomic_write_json
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 200
+    batch_size: int = 16  # global batch (split across processes)
+    lr: float = 3e-4
+    weight_decay: float = 1e-3
+    grad_clip: float = 1.0
+    warmup: int = 20
+    min_lr_ratio: float = 0.1
+    grad_accum: int = 1
+    bf16: bool = False
+    seed: int = 0
+    log_every: int = 10
+    ckpt_every: int = 100
+    keep_last: int = 3
+    progress: bool = True
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "grad_accum", "ckpt_every", "log_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"TrainConfig.{name}={v!r} must be an integer >= 1")
+        if self.lr <= 0 or not math.isfinite(self.lr):
+            raise ValueError(f"TrainConfig.lr={self.lr!r} must be > 0")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise ValueError(f"TrainConfig.min_lr_ratio={self.min_lr_ratio!r} must lie in [0, 1]")
+
+
+def distributed() -> tuple[int, int]:
+    """(rank, world size); (0, 1) outside torchrun."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def init_distributed() -> tuple[int, int]:
+    """Initialise the process group when launched by torchrun (gloo on CPU, nccl on GPU)."""
+    if "RANK" in os.environ and "WORLD_SIZE" in os.environ and not dist.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        dist.init_process_group(backend)
+    return distributed()
+
+
+LossFn = Callable[[int, int, int, int], dict[str, torch.Tensor]]
+"""loss_fn(step, micro, rank, world) -> {"loss": scalar, other logged terms...}."""
+
+
+class Trainer:
+    def __init__(
+        self,
+        run: str | Path,
+        cfg: TrainConfig,
+        modules: dict[str, torch.nn.Module],
+        param_groups: list[dict],
+        loss_fn: LossFn,
+        meta: dict | None = None,
+        on_step: Callable[[int, dict], None] | None = None,
+    ):
+        self.run, self.cfg = Path(run), cfg
+        self.modules, self.loss_fn, self.on_step = modules, loss_fn, on_step
+        self.meta = dict(meta or {})
+        self.meta["train"] = asdict(cfg)
+        groups = [g for g in param_groups if g["params"]]
+        if not groups:
+            raise ValueError("nothing to train: every parameter group is empty")
+        for g in groups:
+            g.setdefault("lr", cfg.lr)
+            g["base_lr"] = g["lr"]
+        self.params = [p for g in groups for p in g["params"]]
+        self.optimizer = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.step = 0
+        self.history: list[dict] = []
+        self.rank, self.world = distributed()
+
+    # ----------------------------------------------------------------------------------------
+    def _expect(self) -> dict:
+        keys = ("stage", "model", "teacher", "fingerprint", "variant")
+        return {k: self.meta[k] for k in keys if k in self.meta}
+
+    def resume(self) -> bool:
+        """Continue from the run's newest checkpoint, if any. Returns whether it did."""
+        folder = latest_checkpoint(self.run)
+        if folder is None:
+            return False
+        meta = load_train_state(folder, self.modules, self.optimizer, self._expect())
+        self.step = int(meta["step"])
+        self.history = list(meta.get("history", []))
+        return True
+
+    def save(self) -> Path:
+        return save_train_state(
+            self.run,
+            self.step,
+            self.modules,
+            self.optimizer,
+            {**self.meta, "history": self.history},
+            self.cfg.keep_last,
+        )
+
+    def _set_lr(self) -> float:
+        f = lr_factor(self.step, self.cfg.steps, self.cfg.warmup, self.cfg.min_lr_ratio)
+        for g in self.optimizer.param_groups:
+            g["lr"] = g["base_lr"] * f
+        return f
+
+    def _all_reduce(self) -> None:
+        if self.world == 1:
+            return
+        for p in self.params:
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
+            dist.all_reduce(p.grad, op=dist.ReduceOp.SUM)
+            p.grad /= self.world
+
+    def fit(self, resume: bool = True) -> list[dict]:
+        """Train until ``cfg.steps``; returns the history of logged losses."""
+        from tqdm.auto import tqdm
+
+        cfg = self.cfg
+        if resume:
+            self.resume()
+        for m in self.modules.values():
+            m.train()
+        self.run.mkdir(parents=True, exist_ok=True)
+        log_path = self.run / "log.csv"
+        bar = tqdm(
+            total=cfg.steps,
+            initial=self.step,
+            desc=self.meta.get("stage", "train"),
+            disable=not cfg.progress or self.rank != 0,
+            unit="step",
+        )
+        while self.step < cfg.steps:
+            lr_f = self._set_lr()
+            self.optimizer.zero_grad(set_to_none=True)
+            logged: dict[str, float] = {}
+            for micro in range(cfg.grad_accum):
+                with torch.autocast(
+                    "cpu" if not torch.cuda.is_available() else "cuda",
+                    dtype=torch.bfloat16,
+                    enabled=cfg.bf16,
+                ):
+                    losses = self.loss_fn(self.step, micro, self.rank, self.world)
+                (losses["loss"] / cfg.grad_accum).backward()
+                for k, v in losses.items():
+                    logged[k] = logged.get(k, 0.0) + float(v.detach()) / cfg.grad_accum
+            self._all_reduce()
+            gnorm = torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
+            self.optimizer.step()
+            self.step += 1
+            logged.update(
+                step=self.step,
+                lr=lr_f * self.optimizer.param_groups[0]["base_lr"],
+                grad_norm=float(gnorm),
+            )
+            if self.on_step:
+                self.on_step(self.step, logged)
+            if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                self.history.append(logged)
+                if self.rank == 0:
+                    new = not log_path.exists()
+                    with open(log_path, "a", newline="") as f:
+                        w = csv.DictWriter(f, fieldnames=sorted(logged))
+                        if new:
+                            w.writeheader()
+                        w.writerow({k: logged[k] for k in sorted(logged)})
+            bar.set_postfix(
+                {k: f"{v:.4f}" for k, v in logged.items() if k not in ("step", "lr", "grad_norm")},
+                refresh=False,
+            )
+            bar.update()
+            if self.rank == 0 and (self.step % cfg.ckpt_every == 0 or self.step == cfg.steps):
+                self.save()
+        bar.close()
+        if self.rank == 0:
+            atomic_write_json(self.run / "history.json", self.history)
+        return self.history
+
+
+def plot_history(history: list[dict], keys: list[str] | None = None, ax=None, title=None):
+    """Loss curves from a trainer history (or several keys of it)."""
+    import matplotlib.pyplot as plt
+
+    if ax is None:
+        _, ax = plt.subplots(figsize=(6, 3.2))
+    keys = keys or [k for k in history[0] if k not in ("step", "lr", "grad_norm")]
+    steps = [h["step"] for h in history]
+    for k in keys:
+        ax.plot(steps, [h[k] for h in history], label=k)
+    ax.set_xlabel("step")
+    ax.set_yscale("log")
+    ax.legend()
+    if title:
+        ax.set_title(title)
+    return ax

@@ -1,0 +1,241 @@
+"""The trainer and the stages: what changes, losses fall, data parallel = one process, resume."""
+
+import json
+import os
+import socket
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+from safetensors.torch import load_file, save_file
+
+from dwamlib.model import DynamicWAM, ModelConfig
+from dwamlib.model.checkpoint import CheckpointError
+from dwamlib.model.dynamicwam import VideoExpert
+from dwamlib.train import stages
+from dwamlib.train.trainer import TrainConfig
+
+
+def tc(steps, **kw):
+    base = dict(
+        steps=steps, batch_size=4, warmup=2, ckpt_every=100, log_every=1, progress=False, lr=2e-3
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def snapshot(module):
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def changed(before, module):
+    after = module.state_dict()
+    return {k for k in before if not torch.equal(before[k], after[k])}
+
+
+def fresh_model(variant="full"):
+    torch.manual_seed(0)
+    return DynamicWAM(ModelConfig.tiny(variant=variant))
+
+
+def test_stage2_changes_only_the_action_expert(batcher, tmp_path):
+    model = fresh_model()
+    v0, a0, vae0 = snapshot(model.video), snapshot(model.action), snapshot(batcher.vae)
+    stages.train_policy(batcher, tmp_path / "s2", tc(1), variant="full", stage=2, model=model)
+    assert not changed(v0, model.video)  # every video parameter bit-identical
+    moved = changed(a0, model.action)
+    assert any(k.startswith("kinematic.") for k in moved) and any("blocks" in k for k in moved)
+    assert not changed(vae0, batcher.vae)
+
+
+def test_stage3_changes_both_experts_and_never_the_vae(batcher, tmp_path):
+    model = fresh_model()
+    v0, a0, vae0 = snapshot(model.video), snapshot(model.action), snapshot(batcher.vae)
+    stages.train_policy(batcher, tmp_path / "s3", tc(1), variant="full", stage=3, model=model)
+    assert changed(v0, model.video) and changed(a0, model.action)
+    assert not changed(vae0, batcher.vae)
+
+
+def test_initialisation_keeps_video_and_action_but_not_kinematic(batcher):
+    donor = fresh_model("flow_only")
+    torch.manual_seed(1)
+    model = stages.build_policy_model(
+        ModelConfig.tiny(), donor.video.state_dict(), donor.action.state_dict()
+    )
+    for k, v in donor.video.state_dict().items():
+        assert torch.equal(model.video.state_dict()[k], v)
+    for k, v in donor.action.state_dict().items():
+        assert torch.equal(model.action.state_dict()[k], v)
+    assert model.action.kinematic is not None and donor.action.kinematic is None
+
+
+class _FixedItems:
+    """Always the same windows: a small fixed batch."""
+
+    def __init__(self, stream, n):
+        self.items = stream.global_items(0, n)
+        self.per_epoch = n
+
+    def global_items(self, step, batch):
+        return self.items[:batch]
+
+
+@pytest.mark.parametrize("stage", ["teacher", "distill", "policy2", "policy3"])
+def test_the_loss_falls_on_a_small_fixed_batch(batcher, tmp_path, stage, monkeypatch):
+    monkeypatch.setattr(batcher, "stream", _FixedItems(batcher.stream, 4))
+    cfg = tc(30, lr=3e-3, warmup=3)
+    if stage == "teacher":
+        stages.train_teacher(
+            batcher, tmp_path / "t", cfg, ModelConfig.teacher_tiny(video_layers=2, action_layers=2)
+        )
+        hist = json.loads((tmp_path / "t" / "history.json").read_text())
+        key = "loss"
+    elif stage == "distill":
+        teacher = VideoExpert(ModelConfig.teacher_tiny())
+        stages.distill(batcher, teacher, tmp_path / "d", cfg, pca_windows=4)
+        hist = json.loads((tmp_path / "d" / "history.json").read_text())
+        key = "gt"
+    else:
+        n = int(stage[-1])
+        stages.train_policy(
+            batcher, tmp_path / "p", cfg, variant="full", stage=n, model=fresh_model()
+        )
+        hist = json.loads((tmp_path / "p" / "history.json").read_text())
+        key = "action"
+    first = sum(h[key] for h in hist[:5]) / 5
+    last = sum(h[key] for h in hist[-5:]) / 5
+    assert last < 0.8 * first, (stage, first, last)
+
+
+def test_vae_stage_loss_falls(demo_root, tmp_path):
+    from dwamlib.dataset import DemoDataset
+
+    stages.train_vae(DemoDataset(demo_root), tmp_path / "vae", tc(25, lr=3e-3, batch_size=4))
+    hist = json.loads((tmp_path / "vae" / "history.json").read_text())
+    assert hist[-1]["reconstruction"] < 0.7 * hist[0]["reconstruction"]
+    vae = stages.load_vae(tmp_path / "vae")
+    assert all(not p.requires_grad for p in vae.parameters())
+
+
+def test_interrupted_run_resumes_identically(batcher, tmp_path):
+    full = fresh_model()
+    stages.train_policy(
+        batcher, tmp_path / "a", tc(6, ckpt_every=3), variant="full", stage=3, model=full
+    )
+
+    class Killed(Exception):
+        pass
+
+    def kill_at_4(step, logged):
+        if step == 4:
+            raise Killed
+
+    from dwamlib.train import trainer as trainer_mod
+
+    original = trainer_mod.Trainer.__init__
+
+    def patched(self, *a, **kw):
+        original(self, *a, **kw)
+        self.on_step = kill_at_4
+
+    part = fresh_model()
+    trainer_mod.Trainer.__init__ = patched
+    try:
+        with pytest.raises(Killed):
+            stages.train_policy(
+                batcher, tmp_path / "b", tc(6, ckpt_every=3), variant="full", stage=3, model=part
+            )
+    finally:
+        trainer_mod.Trainer.__init__ = original
+    assert (tmp_path / "b" / "checkpoints" / "latest").read_text().strip() == "step_0000003"
+    resumed = fresh_model()  # a new process would start from scratch and resume from disk
+    stages.train_policy(
+        batcher, tmp_path / "b", tc(6, ckpt_every=3), variant="full", stage=3, model=resumed
+    )
+    for k, v in full.state_dict().items():
+        assert torch.equal(resumed.state_dict()[k], v), k
+
+
+def test_mismatching_or_corrupted_checkpoint_raises(batcher, tmp_path):
+    stages.train_policy(
+        batcher, tmp_path / "r", tc(2, ckpt_every=1), variant="full", stage=2, model=fresh_model()
+    )
+    with pytest.raises(CheckpointError, match="variant"):
+        stages.train_policy(
+            batcher,
+            tmp_path / "r",
+            tc(3),
+            variant="flow_only",
+            stage=2,
+            model=fresh_model("flow_only"),
+        )
+    w = tmp_path / "r" / "checkpoints" / "step_0000002" / "weights.safetensors"
+    w.write_bytes(w.read_bytes()[:-50])
+    with pytest.raises(CheckpointError, match="step_0000002/weights.safetensors is damaged"):
+        stages.train_policy(
+            batcher, tmp_path / "r", tc(3), variant="full", stage=2, model=fresh_model()
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# data parallel: two gloo processes on the same global batch end where one process ends
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _worker(rank, world, port, demo_root, cache, out):
+    os.environ["DWAM_CACHE"] = cache
+    import torch.distributed as dist
+
+    from dwamlib.dataset import DemoDataset
+    from dwamlib.model import CausalVideoVAE, VAEConfig
+    from dwamlib.train.data import LatentBatcher
+
+    torch.set_num_threads(1)
+    if world > 1:
+        dist.init_process_group(
+            "gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world
+        )
+    torch.manual_seed(0)
+    vae = CausalVideoVAE(VAEConfig()).freeze()
+    b = LatentBatcher(DemoDataset(demo_root), vae, ModelConfig.tiny())
+    model = fresh_model()
+    stages.train_policy(
+        b, f"{out}/run{world}_{rank}", tc(3, batch_size=4), variant="full", stage=3, model=model
+    )
+    if rank == 0:
+        save_file(
+            {k: v.contiguous() for k, v in model.state_dict().items()},
+            f"{out}/params_{world}.safetensors",
+        )
+    if world > 1:
+        dist.destroy_process_group()
+
+
+def test_two_gloo_processes_equal_one(demo_root, text_cache, tmp_path, batcher):
+    batcher.text.encode([e["instruction"] for e in batcher.ds.entries])  # fill the disk cache
+    ctx = mp.get_context("spawn")
+    port = _free_port()
+    procs = [
+        ctx.Process(
+            target=_worker, args=(r, 2, port, str(demo_root), str(text_cache), str(tmp_path))
+        )
+        for r in range(2)
+    ]
+    for p in procs:
+        p.start()
+    _worker(0, 1, 0, str(demo_root), str(text_cache), str(tmp_path))
+    for p in procs:
+        p.join(timeout=300)
+        assert p.exitcode == 0
+    one, two = (
+        load_file(tmp_path / "params_1.safetensors"),
+        load_file(tmp_path / "params_2.safetensors"),
+    )
+    worst = max((one[k] - two[k]).abs().max().item() for k in one)
+    assert worst < 1e-5, worst  # tolerance: float32 summation order of the all-reduce
+    assert any(not torch.equal(one[k], fresh_model().state_dict()[k]) for k in one)
