@@ -41,7 +41,7 @@ def fresh_model(variant="full"):
 def test_stage2_changes_only_the_action_expert(batcher, tmp_path):
     model = fresh_model()
     v0, a0, vae0 = snapshot(model.video), snapshot(model.action), snapshot(batcher.vae)
-    stages.train_policy(batcher, tmp_path / "s2", tc(1), variant="full", stage=2, model=model)
+    stages.train_policy(batcher, tmp_path / "s2", tc(3), variant="full", stage=2, model=model)
     assert not changed(v0, model.video)  # every video parameter bit-identical
     moved = changed(a0, model.action)
     assert any(k.startswith("kinematic.") for k in moved) and any("blocks" in k for k in moved)
@@ -51,7 +51,7 @@ def test_stage2_changes_only_the_action_expert(batcher, tmp_path):
 def test_stage3_changes_both_experts_and_never_the_vae(batcher, tmp_path):
     model = fresh_model()
     v0, a0, vae0 = snapshot(model.video), snapshot(model.action), snapshot(batcher.vae)
-    stages.train_policy(batcher, tmp_path / "s3", tc(1), variant="full", stage=3, model=model)
+    stages.train_policy(batcher, tmp_path / "s3", tc(3), variant="full", stage=3, model=model)
     assert changed(v0, model.video) and changed(a0, model.action)
     assert not changed(vae0, batcher.vae)
 
