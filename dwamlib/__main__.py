@@ -71,7 +71,9 @@ def _parser() -> argparse.ArgumentParser:
     )
 
     bench = sub.add_parser("bench", help="benchmarks that print measured numbers")
-    bench.add_argument("name", choices=["motion", "sim", "latency"], help="what to measure")
+    bench.add_argument(
+        "name", choices=["motion", "sim", "latency", "train"], help="what to measure"
+    )
     bench.add_argument("--queries", type=int, default=200, help="policy queries (latency)")
     bench.add_argument(
         "--paper-cpu",
@@ -135,6 +137,10 @@ def main(argv: list[str] | None = None) -> int:
             from dwamlib.bench import latency
 
             latency.run(queries=args.queries, quick=args.quick, paper_cpu=args.paper_cpu)
+        elif args.name == "train":
+            from dwamlib.bench import train
+
+            train.run(quick=args.quick)
     return 0
 
 

@@ -94,3 +94,9 @@ def test_train_pipeline_quick_runs_every_stage_and_resumes(tmp_path):
 
     policy = Policy.load(out / "full_s3" / "policy")
     assert policy.cfg.variant == "full" and policy.meta["stage"] == 3
+
+
+def test_bench_train_quick_prints_every_stage():
+    res = run("bench", "train", "--quick")
+    for stage in ("vae", "teacher", "distill", "stage2", "stage3"):
+        assert f"| {stage} |" in res.stdout
