@@ -213,22 +213,9 @@ class ModelConfig:
     @classmethod
     def tiny(cls, **overrides) -> ModelConfig:
         """Trains on a 2-core CPU: 64x64 images -> 8x8x16 latents; video wider than action."""
+        # 6 heads of 32: the video stream dominates the compute, as in the paper
         base = dict(
-            video_layers=4,
-            video_dim=192,  # 6 heads of 32: the video stream dominates the compute, as in the paper
-            video_ffn=576,
-            heads=6,
-            head_dim=32,
-            latent_channels=16,
-            latent_grid=(8, 8),
-            condition_latent_frames=2,
-            future_latent_frames=1,
-            text_dim=384,
-            text_tokens=16,
-            action_layers=4,
-            action_dim=64,
-            action_ffn=192,
-            vae=VAEConfig(),
+            _TINY_COMMON, video_layers=4, video_dim=192, video_ffn=576, heads=6, action_layers=4
         )
         base.update(overrides)
         return cls(**base)
@@ -237,24 +224,25 @@ class ModelConfig:
     def teacher_tiny(cls, **overrides) -> ModelConfig:
         """The larger video model of the tiny preset (distillation teacher): 8 layers, d 256."""
         base = dict(
-            video_layers=8,
-            video_dim=256,
-            video_ffn=768,
-            heads=8,
-            head_dim=32,
-            latent_channels=16,
-            latent_grid=(8, 8),
-            condition_latent_frames=2,
-            future_latent_frames=1,
-            text_dim=384,
-            text_tokens=16,
-            action_layers=8,
-            action_dim=64,
-            action_ffn=192,
-            vae=VAEConfig(),
+            _TINY_COMMON, video_layers=8, video_dim=256, video_ffn=768, heads=8, action_layers=8
         )
         base.update(overrides)
         return cls(**base)
+
+
+# what the tiny student and its teacher share: the latent space, the text, the action expert
+_TINY_COMMON = dict(
+    head_dim=32,
+    latent_channels=16,
+    latent_grid=(8, 8),
+    condition_latent_frames=2,
+    future_latent_frames=1,
+    text_dim=384,
+    text_tokens=16,
+    action_dim=64,
+    action_ffn=192,
+    vae=VAEConfig(),
+)
 
 
 PRESETS = {

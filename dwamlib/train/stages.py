@@ -127,16 +127,15 @@ def load_vae(run: str | Path) -> CausalVideoVAE:
 # ---------------------------------------------------------------------------------------------
 
 
-def _video_fm(expert, x, fut, s_v, eps_v, return_hidden=False, sigma_weight=None):
-    u, hidden = video_forward(
-        expert,
-        x.cond_latents,
-        add_noise(fut, eps_v, s_v),
-        s_v,
-        x.text,
-        x.text_mask,
-        return_hidden=return_hidden,
+def _run_video(expert, x, noisy, s_v, return_hidden=False):
+    """The video expert alone on noisy future latents, conditioned on ``x``."""
+    return video_forward(
+        expert, x.cond_latents, noisy, s_v, x.text, x.text_mask, return_hidden=return_hidden
     )
+
+
+def _video_fm(expert, x, fut, s_v, eps_v, return_hidden=False, sigma_weight=None):
+    u, hidden = _run_video(expert, x, add_noise(fut, eps_v, s_v), s_v, return_hidden)
     err = (u - velocity_target(fut, eps_v)).pow(2).mean(dim=(1, 2, 3, 4))  # (B,)
     w = torch.ones_like(err) if sigma_weight is None else sigma_weight
     return (w * err).mean(), hidden
@@ -232,15 +231,7 @@ def fit_pca(
             b = fut.shape[0]
             s_v = shift_sigma(torch.rand(b, generator=g))
             eps = torch.randn(fut.shape, generator=g)
-            _, hidden = video_forward(
-                teacher,
-                x.cond_latents,
-                add_noise(fut, eps, s_v),
-                s_v,
-                x.text,
-                x.text_mask,
-                return_hidden=True,
-            )
+            _, hidden = _run_video(teacher, x, add_noise(fut, eps, s_v), s_v, True)
             for k in feats:
                 feats[k].append(hidden[int(k) - 1].reshape(-1, hidden[0].shape[-1]))
     for k, proj in student.pca.items():
@@ -280,15 +271,7 @@ def distill(
             student.expert, x, fut, s_v, eps, return_hidden=True, sigma_weight=gt_weight(s_v)
         )
         with torch.no_grad():
-            _, t_hidden = video_forward(
-                teacher,
-                x.cond_latents,
-                add_noise(fut, eps, s_v),
-                s_v,
-                x.text,
-                x.text_mask,
-                return_hidden=True,
-            )
+            _, t_hidden = _run_video(teacher, x, add_noise(fut, eps, s_v), s_v, True)
         hw, mw = hidden_weight(s_v), motion_weight(s_v)
         l_h = sum(
             (
@@ -353,9 +336,7 @@ def reconstruction_metrics(
     z = torch.randn(fut.shape, generator=g)
     sig = sigma_schedule(steps, expert.cfg.shift, expert.cfg.train_timesteps)
     for i in range(steps):
-        u, _ = video_forward(
-            expert, x.cond_latents, z, sig[i].expand(z.shape[0]), x.text, x.text_mask
-        )
+        u, _ = _run_video(expert, x, z, sig[i].expand(z.shape[0]))
         z = z + (sig[i + 1] - sig[i]) * u
     latent_rmse = float((z - fut).pow(2).mean().sqrt())
     b = make_batch(batcher.ds, items, batcher.batch_cfg)
