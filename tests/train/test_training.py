@@ -239,3 +239,13 @@ def test_two_gloo_processes_equal_one(demo_root, text_cache, tmp_path, batcher):
     worst = max((one[k] - two[k]).abs().max().item() for k in one)
     assert worst < 1e-5, worst  # tolerance: float32 summation order of the all-reduce
     assert any(not torch.equal(one[k], fresh_model().state_dict()[k]) for k in one)
+
+
+def test_bf16_autocast_trains(batcher, tmp_path):
+    model = fresh_model()
+    stages.train_policy(
+        batcher, tmp_path / "bf16", tc(3, bf16=True), variant="full", stage=3, model=model
+    )
+    hist = json.loads((tmp_path / "bf16" / "history.json").read_text())
+    assert all(torch.isfinite(torch.tensor(h["loss"])) for h in hist)
+    assert next(model.parameters()).dtype == torch.float32  # master weights stay float32
