@@ -210,6 +210,7 @@ class MovingTargetEnv:
         )
         self.instruction = pool[int(rng.integers(len(pool)))]
         self._d0 = float(np.linalg.norm(self.ee_position() - self.target_position()))
+        self._touch = (False, False, False)  # (left finger, right finger, anything else) on target
         self._hold = 0
         self._hits = 0
         self._touching_carrier = False
@@ -391,7 +392,7 @@ class MovingTargetEnv:
 
     def grasped(self) -> bool:
         """Both fingers touch the target."""
-        left, right, _ = getattr(self, "_touch", (False, False, False))
+        left, right, _ = self._touch
         return left and right
 
     def _record_close(self) -> None:
@@ -406,7 +407,7 @@ class MovingTargetEnv:
 
     def _evaluate(self, clipped_pos: int, clipped_vel: int) -> StepInfo:
         lift = self.lift()
-        left, right, other = getattr(self, "_touch", (False, False, False))
+        left, right, other = self._touch
         held = left and right and not other
         if left and right and lift > 0.005:
             self._ever_grasped = True

@@ -22,7 +22,6 @@ import numpy as np
 from dwamlib.sim.trajectories import (
     Arc,
     Linear,
-    Piecewise,
     Polynomial,
     Static,
     Trajectory,
@@ -163,16 +162,15 @@ def _rail_props(p: TaskParams) -> list[dict]:
         return []
     h = d["heading"]
     x, y = d["start"]
-    return [
-        dict(
-            type=6,
-            size=[0.5, 0.008, 0.002],
-            pos=[x + dy * 0.0, y, 0.001],
-            euler=[0, 0, h],
-            rgba=[0.6, 0.6, 0.62, 1],
-        )
-        for dy in (0,)
-    ]
+    # one rail through the start point along the heading (drawn level: see the module docstring)
+    rail = dict(
+        type=6,
+        size=[0.5, 0.008, 0.002],
+        pos=[x, y, 0.001],
+        euler=[0, 0, h],
+        rgba=[0.6, 0.6, 0.62, 1],
+    )
+    return [rail]
 
 
 def _belt_props(p: TaskParams) -> list[dict]:
@@ -450,4 +448,4 @@ class _Spinning(Trajectory):
         return type(s)(s.pos, s.yaw, s.vel, s.yaw_rate, self.spin_rate * t, self.spin_rate)
 
 
-__all__ = ["TASKS", "TASK_LIST", "TaskParams", "TaskSpec", "get_task", "sample_params", "Piecewise"]
+__all__ = ["TASKS", "TASK_LIST", "TaskParams", "TaskSpec", "get_task", "sample_params"]

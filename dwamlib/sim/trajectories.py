@@ -11,7 +11,7 @@ Also here: the DOMINO-style target-motion generator (levels 1-3, dynamic coeffic
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
@@ -184,7 +184,6 @@ class Workspace:
 
     x: tuple[float, float] = (0.30, 0.75)
     y: tuple[float, float] = (-0.38, 0.38)
-    extra: dict = field(default_factory=dict)
 
     def contains(self, p: np.ndarray, margin: float = 0.0) -> bool:
         return (

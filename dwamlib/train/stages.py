@@ -19,7 +19,7 @@ are written to ``<run>/final``.
 
 from __future__ import annotations
 
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -452,5 +452,4 @@ __all__ = [
     "train_policy",
     "train_teacher",
     "train_vae",
-    "replace",
 ]
