@@ -3,7 +3,7 @@
 ``ItemStream`` lays the epochs of a ``WindowSampler`` end to end, so global step k always reads
 the same B windows; each process takes its slice of them. ``LatentBatcher`` turns windows into
 model inputs with the frozen VAE and the text encoder, caching the latents of every window it has
-encoded (the VAE is frozen, so they never change).
+encoded (the VAE is frozen, so they never change) in a ``LatentStore``.
 """
 
 from __future__ import annotations
@@ -45,6 +45,56 @@ def local_slice(n: int, rank: int, world: int) -> slice:
     return slice(rank * per, (rank + 1) * per)
 
 
+class LatentStore:
+    """Latents keyed by window, copied into large preallocated blocks.
+
+    Keeping thousands of small long-lived tensors (8 KB each for the tiny preset) between the
+    VAE's large temporaries fragments the C heap: a full tiny run grew by ~200 KB of resident
+    memory per cached window. Here every shape gets blocks of ``block`` slots, allocated once,
+    so the cache costs what its latents weigh.
+    """
+
+    def __init__(self, block: int = 1024):
+        if block < 1:
+            raise ValueError(f"block must be >= 1, got {block}")
+        self.block = block
+        self._index: dict[tuple, tuple[tuple, int]] = {}
+        self._blocks: dict[tuple, list[torch.Tensor]] = {}
+        self._used: dict[tuple, int] = {}
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def __contains__(self, key: tuple) -> bool:
+        return key in self._index
+
+    def _slot(self, shape: tuple, n: int) -> torch.Tensor:
+        return self._blocks[shape][n // self.block][n % self.block]
+
+    def get(self, key: tuple) -> torch.Tensor:
+        shape, n = self._index[key]
+        return self._slot(shape, n)
+
+    def put(self, key: tuple, z: torch.Tensor) -> torch.Tensor:
+        """Store a copy of ``z`` (any shape, float) under ``key``; returns the stored view."""
+        if key in self._index:
+            raise KeyError(f"{key} is already stored")
+        shape = (tuple(z.shape), z.dtype)
+        n = self._used.get(shape, 0)
+        blocks = self._blocks.setdefault(shape, [])
+        if n // self.block == len(blocks):
+            blocks.append(torch.empty((self.block, *z.shape), dtype=z.dtype))
+        slot = self._slot(shape, n)
+        slot.copy_(z)
+        self._used[shape] = n + 1
+        self._index[key] = (shape, n)
+        return slot
+
+    def nbytes(self) -> int:
+        """Bytes allocated by the blocks (used and free slots)."""
+        return sum(b.nbytes for blocks in self._blocks.values() for b in blocks)
+
+
 class LatentBatcher:
     """Model inputs for windows of a dataset (condition latents per variant, future latents)."""
 
@@ -73,13 +123,13 @@ class LatentBatcher:
             actions.append(ep.action)
         self.state_norm = Normalizer.fit(np.concatenate(states))
         self.action_norm = Normalizer.fit(np.concatenate(actions))
-        self._latents: dict[tuple, torch.Tensor] = {}
+        self.latents = LatentStore()
 
     def _encode(self, key: tuple, video_fn) -> torch.Tensor:
-        if key not in self._latents:
-            with torch.no_grad():
-                self._latents[key] = self.vae.encode(video_fn())[0]
-        return self._latents[key]
+        if key in self.latents:
+            return self.latents.get(key)
+        with torch.no_grad():
+            return self.latents.put(key, self.vae.encode(video_fn())[0])
 
     def inputs(self, items: list[tuple[int, int]], variant: str | None = None):
         """(WAMInputs, future latents (B, C, Ff, h, w), actions (B, H, A), action mask (B, H))."""
