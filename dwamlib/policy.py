@@ -23,7 +23,8 @@ from dwamlib.model.dynamicwam import DynamicWAM
 from dwamlib.model.inputs import Normalizer, condition_video, make_inputs
 from dwamlib.model.text import TextEncoder
 from dwamlib.model.vae import CausalVideoVAE
-from dwamlib.motion import DescriptorStats, MotionConfig, MotionHistory
+from dwamlib.motion import DescriptorStats, MotionConfig, MotionHistory, MotionObservation
+from dwamlib.rtc.guidance import RTCConfig, guided_denoise, hard_masked_denoise
 
 
 @dataclass
@@ -66,28 +67,50 @@ class Policy:
     def new_history(self) -> MotionHistory:
         return MotionHistory(self.motion_cfg)
 
-    @torch.no_grad()
     def __call__(
         self,
         images: dict[str, np.ndarray],
         state: np.ndarray,
         history: MotionHistory,
         instruction: str,
+        **kw,
+    ) -> np.ndarray:
+        """Actions (H, 8) in robot units for the current observation (see ``query``)."""
+        t0 = time.perf_counter()
+        obs = history.observation()
+        return self.query(images, state, obs, instruction, _motion_start=t0, **kw)
+
+    @torch.no_grad()
+    def query(
+        self,
+        images: dict[str, np.ndarray],
+        state: np.ndarray,
+        motion: MotionObservation,
+        instruction: str,
         *,
+        prev_actions: np.ndarray | None = None,
+        inference_delay: int = 0,
+        rtc: RTCConfig | None = None,
         num_steps: int | None = None,
         cache: bool = True,
         generator: torch.Generator | None = None,
+        _motion_start: float | None = None,
     ) -> np.ndarray:
-        """Actions (H, 8) in robot units for the current observation."""
+        """Actions (H, 8) in robot units from an observation whose motion history is already
+        computed (a real-time loop computes it while holding its history lock).
+
+        With ``rtc`` (method ``guided`` or ``hard``) and ``prev_actions`` (the previous chunk's
+        actions for the steps from this observation on, robot units) the chunk is sampled with
+        real-time chunking, freezing ``inference_delay`` actions (``dwamlib.rtc``).
+        """
         if self.camera not in images:
             raise KeyError(f"the policy needs the {self.camera!r} camera, got {list(images)}")
-        t0 = time.perf_counter()
-        obs = history.observation()
+        t0 = time.perf_counter() if _motion_start is None else _motion_start
         feats = self.descriptor_stats.standardise(
-            obs.features, obs.interval_valid, obs.acceleration_valid
+            motion.features, motion.interval_valid, motion.acceleration_valid
         )
         t1 = time.perf_counter()
-        video = condition_video(images[self.camera][None], obs.flow_rgb[None], self.cfg)
+        video = condition_video(images[self.camera][None], motion.flow_rgb[None], self.cfg)
         cond = self.vae.encode(video)
         t2 = time.perf_counter()
         text, mask = self.text.encode([instruction])
@@ -98,15 +121,45 @@ class Policy:
             mask,
             self.state_norm.normalise(state)[None],
             feats[None],
-            obs.interval_valid[None],
-            obs.acceleration_valid[None],
+            motion.interval_valid[None],
+            motion.acceleration_valid[None],
         )
-        a = self.model.predict(x, num_steps=num_steps, cache=cache, generator=generator)
+        prev = None if prev_actions is None else np.asarray(prev_actions, dtype=np.float64)
+        if rtc is None or rtc.method in ("naive", "blend") or prev is None or len(prev) == 0:
+            a = self.model.predict(x, num_steps=num_steps, cache=cache, generator=generator)
+        else:
+            a = self._rtc_sample(x, prev, inference_delay, rtc, num_steps, cache, generator)
         t4 = time.perf_counter()
         self.timing = QueryTiming(
             1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2), 1e3 * (t4 - t3), 1e3 * (t4 - t0)
         )
         return self.action_norm.denormalise(a[0].numpy())
+
+    def _rtc_sample(self, x, prev, delay, rtc, num_steps, cache, generator) -> torch.Tensor:
+        cfg = self.cfg
+        h, n = cfg.chunk, min(len(prev), cfg.chunk)
+        prefix_end = min(n, h - rtc.execution_horizon) if rtc.method == "guided" else n
+        d = max(0, min(int(delay), prefix_end))
+        shape_v = (1, cfg.latent_channels, cfg.future_latent_frames, *cfg.latent_grid)
+        field = self.model.action_field(
+            x, num_steps, cache, torch.randn(shape_v, generator=generator)
+        )
+        noise = torch.randn(1, h, cfg.action_size, generator=generator).to(field.dtype)
+        y = np.zeros((h, cfg.action_size), dtype=np.float32)
+        y[:n] = self.action_norm.normalise(prev[:n])
+        y = torch.from_numpy(y)[None]
+        if rtc.method == "hard":
+            return hard_masked_denoise(field, noise, y, inference_delay=d, sigmas=field.sigmas)
+        return guided_denoise(
+            field,
+            noise,
+            y,
+            inference_delay=d,
+            prefix_end=prefix_end,
+            schedule=rtc.schedule,
+            max_guidance_weight=rtc.max_guidance_weight,
+            sigmas=field.sigmas,
+        )
 
     # ----------------------------------------------------------------------------------------
     def save(self, folder: str | os.PathLike, extra_meta: dict | None = None) -> Path:

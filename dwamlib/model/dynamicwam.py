@@ -13,7 +13,8 @@ Inference (``predict``): 10 Euler steps on the actions; full video forwards at t
 ``cached_video_steps`` steps (paper: {0, 1}), whose last one leaves the per-layer video keys and
 values in a cache; afterwards only the action stream runs, attending to the cached video keys and
 values (paper: about 550 ms -> 173.7 ms per query). ``cache=False`` is the uncached reference of
-the same procedure: it recomputes that video forward at every later step.
+the same procedure: it recomputes that video forward at every later step. ``action_field`` exposes
+the same procedure as a velocity field ``u(a, sigma)`` for other samplers (real-time chunking).
 """
 
 from __future__ import annotations
@@ -339,6 +340,25 @@ class DynamicWAM(nn.Module):
         return {"loss": l_a + lambda_v * l_v, "action": l_a, "video": l_v}
 
     # ----------------------------------------------------------------------------------------
+    def action_field(
+        self,
+        x: WAMInputs,
+        num_steps: int | None = None,
+        cache: bool = True,
+        video_noise: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        video_every_step: bool = False,
+    ) -> ActionField:
+        """The action velocity field of one query, ``field(a, sigma) -> u``, for a sampler
+        (``predict``, or ``dwamlib.rtc.guided_denoise``) that walks ``field.sigmas``."""
+        cfg = self.cfg
+        if video_noise is None:
+            shape = (x.batch, cfg.latent_channels, cfg.future_latent_frames, *cfg.latent_grid)
+            video_noise = torch.randn(shape, generator=generator)
+        return ActionField(
+            self, x, num_steps or cfg.sampling_steps, video_noise, cache, video_every_step
+        )
+
     @torch.no_grad()
     def predict(
         self,
@@ -357,41 +377,81 @@ class DynamicWAM(nn.Module):
         video denoised alongside): the slow baseline that the cache is measured against.
         """
         cfg = self.cfg
-        steps = num_steps or cfg.sampling_steps
-        full_steps = steps if video_every_step else max(1, min(cfg.cached_video_steps, steps))
-        b, dev = x.batch, x.cond_latents.device
-        ff = cfg.future_latent_frames
-        shape_v = (b, cfg.latent_channels, ff, *cfg.latent_grid)
         if noise is None:
+            shape_v = (x.batch, cfg.latent_channels, cfg.future_latent_frames, *cfg.latent_grid)
             noise = (
                 torch.randn(shape_v, generator=generator),
-                torch.randn(b, cfg.chunk, cfg.action_size, generator=generator),
+                torch.randn(x.batch, cfg.chunk, cfg.action_size, generator=generator),
             )
-        dt = x.cond_latents.dtype
-        z, a = noise[0].to(dev, dt), noise[1].to(dev, dt)
-        sig = sigma_schedule(steps, cfg.shift, cfg.train_timesteps).to(dev, dt)
-        kv, video_est, last_full = None, None, None
-        ctx = self.action.context(x)
-        for i in range(steps):
-            s, s_next = sig[i], sig[i + 1]
-            sb = s.expand(b)
-            if i < full_steps:
-                out = self(
-                    x, z, sb, a, sb, return_kv=cache and i == full_steps - 1, action_context=ctx
-                )
-                video_est = z - s * out.u_video
-                last_full = (z, sb, a)
-                z = z + (s_next - s) * out.u_video
-                if cache and i == full_steps - 1:
-                    kv = out.video_kv
-            elif cache:
-                out = self(x, None, None, a, sb, cached_kv=kv, action_context=ctx)
-            else:  # the reference: recompute the last full video forward for its keys and values
-                zr, sr, ar = last_full
-                ref = self(x, zr, sr, ar, sr, return_kv=True)
-                out = self(x, None, None, a, sb, cached_kv=ref.video_kv, action_context=ctx)
-            a = a + (s_next - s) * out.u_action
-        return (a, video_est) if return_video else a
+        field = self.action_field(x, num_steps, cache, noise[0], video_every_step=video_every_step)
+        a, sig = noise[1].to(field.device, field.dtype), field.sigmas
+        for i in range(field.num_steps):
+            a = a + (sig[i + 1] - sig[i]) * field(a, sig[i])
+        return (a, field.video_estimate) if return_video else a
+
+
+class ActionField:
+    """``u = field(a, sigma)``: the action velocity of one query at a step of ``sigmas``.
+
+    The first ``cached_video_steps`` steps run the joint forward, denoising the future latents
+    alongside (their state advances one Euler step per call of the next step); the last of them
+    leaves the video keys and values in a cache that every later step attends to. Calls must visit
+    the steps in order, each step any number of times (a guided sampler evaluates the field under
+    autograd; the video state and cache it keeps are detached). Gradients flow from ``u`` to
+    ``a`` only.
+    """
+
+    def __init__(self, model, x, num_steps, video_noise, cache=True, video_every_step=False):
+        cfg = model.cfg
+        self.model, self.x, self.cache = model, x, cache
+        self.num_steps = num_steps
+        self.full_steps = (
+            num_steps if video_every_step else max(1, min(cfg.cached_video_steps, num_steps))
+        )
+        self.device, self.dtype = x.cond_latents.device, x.cond_latents.dtype
+        self.sigmas = sigma_schedule(num_steps, cfg.shift, cfg.train_timesteps).to(
+            self.device, self.dtype
+        )
+        self._z = {0: video_noise.to(self.device, self.dtype)}
+        self._kv, self._last_full = None, None
+        self.video_estimate = None
+        self._ctx = model.action.context(x)
+
+    def step_index(self, sigma) -> int:
+        i = int(torch.argmin((self.sigmas[:-1] - sigma).abs()))
+        if abs(float(self.sigmas[i]) - float(sigma)) > 1e-6:
+            raise ValueError(
+                f"sigma {float(sigma):.6g} is not a step of this field's schedule "
+                f"{[round(float(v), 6) for v in self.sigmas[:-1]]}"
+            )
+        return i
+
+    def __call__(self, a: torch.Tensor, sigma) -> torch.Tensor:
+        m, x, i = self.model, self.x, self.step_index(sigma)
+        s = self.sigmas[i]
+        sb = s.expand(x.batch)
+        if i < self.full_steps:
+            if i not in self._z:
+                raise RuntimeError(f"step {i} called before step {i - 1}: visit steps in order")
+            z = self._z[i]
+            keep = self.cache and i == self.full_steps - 1
+            out = m(x, z, sb, a, sb, return_kv=keep, action_context=self._ctx)
+            u_v = out.u_video.detach()
+            self.video_estimate = z - s * u_v
+            self._last_full = (z, sb, a.detach())
+            self._z[i + 1] = z + (self.sigmas[i + 1] - s) * u_v
+            if keep:
+                self._kv = [(k.detach(), v.detach()) for k, v in out.video_kv]
+            return out.u_action
+        if self._last_full is None:
+            raise RuntimeError("the full video steps must run before the cached ones")
+        if self.cache:
+            kv = self._kv
+        else:  # the reference: recompute the last full video forward for its keys and values
+            zr, sr, ar = self._last_full
+            with torch.no_grad():
+                kv = m(x, zr, sr, ar, sr, return_kv=True).video_kv
+        return m(x, None, None, a, sb, cached_kv=kv, action_context=self._ctx).u_action
 
 
 def draw_noise(

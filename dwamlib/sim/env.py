@@ -332,20 +332,21 @@ class MovingTargetEnv:
         info = self._evaluate(clipped_pos, clipped_vel)
         return self.observe(), info
 
-    def advance(self, seconds: float) -> None:
+    def advance(self, seconds: float) -> StepInfo | None:
         """Under the realtime clock, let the world run on for ``seconds`` with the robot holding
-        its last command (the policy is thinking). Does nothing under the sync clock."""
+        its last command (the policy is thinking); returns the episode's state afterwards. Does
+        nothing (and returns None) under the sync clock or once the episode is over."""
         if not math.isfinite(seconds) or seconds < 0:
             raise ValueError(f"seconds must be finite and >= 0, got {seconds!r}")
         if self.clock == "sync" or self._done or seconds == 0:
-            return
+            return None
         n = int(round(seconds / TIMESTEP))
         self.data.ctrl[:7] = self._command
         for i in range(n):
             self._physics_step(i % CONTACT_EVERY == CONTACT_EVERY - 1 or i == n - 1)
             if self._collided:
                 break
-        self._evaluate(0, 0)
+        return self._evaluate(0, 0)
 
     def _physics_step(self, check_contacts: bool = True) -> None:
         # the carrier is re-prescribed every CONTACT_EVERY steps; in between it coasts on the

@@ -1,0 +1,130 @@
+"""The robot seen by the real-time runtime, a MuJoCo-backed implementation and the safety layer.
+
+``Robot`` is what a user implements for their own arm: ``read_state`` (8,) = 7 joint positions
+(rad) + gripper opening in [0, 1], ``read_images`` (camera -> (H, W, 3) uint8), ``command(q,
+gripper)`` for one control period, ``hold()`` to keep the last command for one period, ``now()``
+in seconds, and ``done`` when the episode is over. ``MujocoRobot`` drives a ``MovingTargetEnv``
+under its realtime clock: a command runs one 50 ms control period of physics, a hold lets the world
+move on with the arm still, so the world advances in step with the wall-clock ticks of the loop.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dwamlib.sim.env import CONTROL_DT, MovingTargetEnv, StepInfo
+from dwamlib.sim.robot import DQ_MAX, Q_MAX, Q_MIN
+
+
+class Robot(ABC):
+    @abstractmethod
+    def read_state(self) -> np.ndarray: ...
+
+    @abstractmethod
+    def read_images(self) -> dict[str, np.ndarray]: ...
+
+    @abstractmethod
+    def command(self, q: np.ndarray, gripper: float) -> None: ...
+
+    def hold(self) -> None:
+        """Keep the last command for one control period (the default sends nothing)."""
+        return None
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    @property
+    def done(self) -> bool:
+        return False
+
+    def close(self) -> None:
+        """Release the hardware (the caller's job once the runtime has returned)."""
+        return None
+
+
+class MujocoRobot(Robot):
+    """A ``MovingTargetEnv`` (realtime clock) behind the ``Robot`` interface."""
+
+    def __init__(self, env: MovingTargetEnv, seed: int | None = None):
+        if env.clock != "realtime":
+            raise ValueError(
+                "MujocoRobot needs an environment with clock='realtime' (the world must move "
+                f"while the policy thinks), got clock={env.clock!r}"
+            )
+        self.env = env
+        self.obs = env.reset(seed)
+        self.last_info: StepInfo | None = None
+        self.instruction = self.obs.instruction
+
+    def read_state(self) -> np.ndarray:
+        return self.env.state()
+
+    def read_images(self) -> dict[str, np.ndarray]:
+        return {c: self.env.render(c) for c in self.env.cameras}
+
+    def command(self, q: np.ndarray, gripper: float) -> None:
+        if self.env.done:
+            return
+        _, self.last_info = self.env.step(np.concatenate([np.asarray(q, float), [gripper]]))
+
+    def hold(self) -> None:
+        if not self.env.done:
+            self.last_info = self.env.advance(CONTROL_DT) or self.last_info
+
+    @property
+    def done(self) -> bool:
+        return self.env.done
+
+    def outcome(self) -> dict:
+        info = self.last_info
+        if info is None:
+            return {
+                "success": False,
+                "manipulation_score": 0.0,
+                "failure_reason": None,
+                "sim_time": float(self.env.time),
+            }
+        return {
+            "success": bool(info.success),
+            "manipulation_score": float(self.env.manipulation_score()),
+            "failure_reason": info.failure_reason,
+            "sim_time": float(self.env.time),
+        }
+
+    def close(self) -> None:
+        self.env.close()
+
+
+@dataclass
+class SafetyLayer:
+    """Joint position and velocity limits on every command; non-finite actions are refused.
+
+    Defaults: the FR3's FCI limits (``dwamlib.sim.robot``). ``filter`` returns the command that
+    may be sent, or None when the action must be refused (the runtime then holds position).
+    """
+
+    q_min: np.ndarray = field(default_factory=lambda: Q_MIN.copy())
+    q_max: np.ndarray = field(default_factory=lambda: Q_MAX.copy())
+    dq_max: np.ndarray = field(default_factory=lambda: DQ_MAX.copy())
+    dt: float = CONTROL_DT
+    clipped_position: int = 0
+    clipped_velocity: int = 0
+    refused: int = 0
+
+    def filter(self, action: np.ndarray, last_q: np.ndarray) -> tuple[np.ndarray, float] | None:
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (8,):
+            raise ValueError(f"an action must be (8,) = 7 joints + gripper, got {a.shape}")
+        if not np.isfinite(a).all():
+            self.refused += 1
+            return None
+        q = np.clip(a[:7], self.q_min, self.q_max)
+        self.clipped_position += int(np.sum(q != a[:7]))
+        step = self.dq_max * self.dt
+        dq = np.clip(q - last_q, -step, step)
+        self.clipped_velocity += int(np.sum(np.abs(q - last_q) > step + 1e-12))
+        return last_q + dq, float(np.clip(a[7], 0.0, 1.0))
