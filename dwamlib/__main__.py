@@ -1,7 +1,11 @@
 """Command line: ``python -m dwamlib <command>``.
 
 demo                 the motion demo (two speeds, one picture) -> results/demo
-bench motion         ms per query of the motion pipeline on one thread
+collect              scripted-expert demonstrations -> a dataset folder
+view                 the viser 3D viewer (live expert or a replay)
+train                a training stage, or --pipeline for all of them
+deploy               a trained policy on the MuJoCo robot in real time (sync|realcore|rtc)
+bench motion|sim|latency|train   benchmarks that print measured numbers
 """
 
 from __future__ import annotations
@@ -70,6 +74,27 @@ def _parser() -> argparse.ArgumentParser:
         help="a few steps per stage (default on when DWAM_QUICK is set)",
     )
 
+    dep = sub.add_parser("deploy", help="run a trained policy on the MuJoCo robot in real time")
+    dep.add_argument(
+        "--checkpoint", required=True, help="a policy folder (<run>/<variant>_s3/policy)"
+    )
+    dep.add_argument("--task", default="tt_cube")
+    dep.add_argument("--execution", choices=["sync", "realcore", "rtc"], default="rtc")
+    dep.add_argument("--seconds", type=float, default=15.0, help="episode length limit")
+    dep.add_argument("--seed", type=int, default=0)
+    dep.add_argument(
+        "--clock",
+        choices=["wall", "sim"],
+        default="wall",
+        help="wall: RealCore on the wall clock; sim: the simulator's clock",
+    )
+    dep.add_argument(
+        "--latency", type=float, default=None, help="injected latency, s (--clock sim)"
+    )
+    dep.add_argument("--viewer", action="store_true", help="serve the viser viewer")
+    dep.add_argument("--port", type=int, default=8080)
+    dep.add_argument("--out", default=None, help="write the summary to this JSON file")
+
     bench = sub.add_parser("bench", help="benchmarks that print measured numbers")
     bench.add_argument(
         "name", choices=["motion", "sim", "latency", "train"], help="what to measure"
@@ -124,6 +149,22 @@ def main(argv: list[str] | None = None) -> int:
         from dwamlib.viz.live import serve
 
         serve(args.task, seed=args.seed, episode=args.episode, port=args.port, seconds=args.seconds)
+    elif args.command == "deploy":
+        from dwamlib.deploy.cli import deploy, print_summary
+
+        summary = deploy(
+            args.checkpoint,
+            args.task,
+            execution=args.execution,
+            seconds=args.seconds,
+            seed=args.seed,
+            clock=args.clock,
+            latency=args.latency,
+            viewer=args.viewer,
+            port=args.port,
+            out=args.out,
+        )
+        print_summary(summary)
     elif args.command == "bench":
         if args.name == "motion":
             from dwamlib.bench import motion

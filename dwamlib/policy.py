@@ -64,6 +64,28 @@ class Policy:
         self.meta = meta or {}
         self.timing = QueryTiming()
 
+    @classmethod
+    def untrained(cls, cfg: ModelConfig | None = None, seed: int = 0, action_std: float = 0.02):
+        """A randomly initialised policy whose actions stay near the FR3's home pose (its action
+        normalisation is centred there). It exercises the runtime, the queue and the viewer
+        before a trained checkpoint exists; it has no skill."""
+        from dwamlib.sim.robot import HOME_Q
+
+        torch.manual_seed(seed)
+        cfg = cfg or ModelConfig.tiny(variant="full")
+        model = DynamicWAM(cfg)
+        nn_init = torch.nn.init
+        nn_init.normal_(model.action.head.weight, std=0.1)  # zero-initialised for training
+        mean = np.concatenate([HOME_Q, [1.0]])
+        return cls(
+            model,
+            CausalVideoVAE(cfg.vae),
+            descriptor_stats=DescriptorStats(np.zeros(12), np.ones(12)),
+            state_norm=Normalizer(mean, np.full(8, 0.5)),
+            action_norm=Normalizer(mean, np.full(8, action_std)),
+            meta={"untrained": True, "seed": seed},
+        )
+
     def new_history(self) -> MotionHistory:
         return MotionHistory(self.motion_cfg)
 

@@ -4,6 +4,10 @@
 state in ``data``. ``follow(env)`` draws a live environment after each step, ``replay(episode)``
 plays a recorded episode back from its stored simulator states. Robot meshes are the visual meshes
 (geom group 2), scene geoms group 0; collision meshes are not drawn.
+
+For deployment (``python -m dwamlib deploy --viewer``) the viewer also draws the predicted action
+chunk as the end-effector path it commands (``show_chunk``), the queue and latency state
+(``show_status``) and the flow-history thumbnails the policy saw (``show_flow``).
 """
 
 from __future__ import annotations
@@ -145,6 +149,59 @@ class SimViewer:
                 mujoco.mj_camlight(self.model, data)
                 self.update(data)
                 time.sleep(1.0 / fps)
+
+    # deployment overlays -------------------------------------------------------------------
+    def chunk_path(self, qpos: np.ndarray, q_chunk: np.ndarray) -> np.ndarray:
+        """Grip-site positions (H, 3) reached by the joint targets of a chunk (H, >= 7), by
+        forward kinematics from the simulator state ``qpos``."""
+        from dwamlib.sim.robot import GRIP_SITE, joint_ids
+
+        if not hasattr(self, "_fk"):
+            self._fk = mujoco.MjData(self.model)
+            self._qadr = joint_ids(self.model)[0]
+            self._site = self.model.site(GRIP_SITE).id
+        d = self._fk
+        out = np.zeros((len(q_chunk), 3))
+        for i, q in enumerate(np.asarray(q_chunk)):
+            d.qpos[:] = qpos
+            d.qpos[self._qadr] = q[:7]
+            mujoco.mj_kinematics(self.model, d)
+            out[i] = d.site_xpos[self._site]
+        return out
+
+    def show_chunk(self, qpos: np.ndarray, q_chunk: np.ndarray, executed: int = 0) -> np.ndarray:
+        """Draw a chunk as its end-effector path: the part still to run in green, the part
+        already executed (the first ``executed`` actions) in grey. Returns the path."""
+        path = self.chunk_path(qpos, q_chunk)
+        scene = self.server.scene
+        todo, done = path[executed:], path[: executed + 1]
+        if len(todo) >= 2:
+            self.chunk_node = scene.add_spline_catmull_rom(
+                "/plan/chunk", points=todo, thickness=0.006, color=(40, 200, 90)
+            )
+        if len(done) >= 2:
+            scene.add_spline_catmull_rom(
+                "/plan/executed", points=done, thickness=0.004, color=(150, 150, 150)
+            )
+        scene.add_point_cloud(
+            "/plan/waypoints", path.astype(np.float32), (40, 200, 90), point_size=0.012
+        )
+        return path
+
+    def show_status(self, text: str) -> None:
+        """A markdown panel (queue depth, latency, idle ticks...)."""
+        if getattr(self, "_status", None) is None:
+            self._status = self.server.gui.add_markdown(text)
+        else:
+            self._status.content = text
+
+    def show_flow(self, flow_rgb: np.ndarray) -> None:
+        """Thumbnails of the flow history (K, H, W, 3) uint8 side by side."""
+        strip = np.concatenate(list(np.asarray(flow_rgb, np.uint8)), axis=1)
+        if getattr(self, "_flow", None) is None:
+            self._flow = self.server.gui.add_image(strip, label="flow history (oldest left)")
+        else:
+            self._flow.image = strip
 
     def stop(self) -> None:
         self.server.stop()

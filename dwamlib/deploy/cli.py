@@ -1,0 +1,167 @@
+"""``python -m dwamlib deploy``: a trained policy on the MuJoCo robot, in real time.
+
+    python -m dwamlib deploy --checkpoint runs/tiny/full_s3/policy --task tt_cube \\
+        --execution rtc --viewer
+
+``--clock wall`` (default) runs ``RealCore`` on the wall clock with inference in its own thread;
+``--clock sim`` runs the same execution logic on the simulator's clock (``simulate_execution``),
+with ``--latency`` injecting an inference latency (s). A live line shows the latency, the queue
+depth and the idle ticks; a summary is printed (and written with ``--out``) at the end.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from dwamlib.utils.io import atomic_write_json
+
+
+def _status(k: int, ex, dt: float, latency_ms: float | None, chunks: int) -> str:
+    lat = "-" if latency_ms is None else f"{latency_ms:5.0f} ms"
+    return (
+        f"t {k * dt:5.2f} s | latency {lat} | queue {len(ex.queue):2d} | "
+        f"idle ticks {ex.queue.idle_ticks:3d} | chunks {chunks:3d}"
+    )
+
+
+def deploy(
+    checkpoint: str | Path,
+    task: str,
+    *,
+    execution: str = "rtc",
+    seconds: float = 15.0,
+    seed: int = 0,
+    clock: str = "wall",
+    latency: float | None = None,
+    viewer: bool = False,
+    port: int = 8080,
+    out: str | Path | None = None,
+    live: bool = True,
+) -> dict:
+    from dwamlib.deploy import MujocoRobot, RealCore, simulate_execution
+    from dwamlib.policy import Policy
+    from dwamlib.rtc import RTCConfig
+    from dwamlib.sim import make_env
+
+    if clock not in ("wall", "sim"):
+        raise ValueError(f"clock must be 'wall' or 'sim', got {clock!r}")
+    if latency is not None and clock == "wall":
+        raise ValueError("--latency injects a latency on the simulator's clock: use --clock sim")
+    ckpt = Path(checkpoint)
+    if not (ckpt / "weights.safetensors").exists():
+        raise FileNotFoundError(
+            f"{ckpt} is not a policy folder (no weights.safetensors); train one with "
+            "`python -m dwamlib train --pipeline ...` (it writes <run>/<variant>_s3/policy)"
+        )
+    policy = Policy.load(ckpt)
+    env = make_env(task, seed=seed, clock="realtime", cameras=(policy.camera,))
+    rtc = RTCConfig()
+    view = None
+    if viewer:
+        from dwamlib.viz.viewer import SimViewer
+
+        env.reset(seed)
+        view = SimViewer(env.model, port=port)
+        print(f"viewer at {view.url}", file=sys.stderr)
+
+    def draw(k, ex, chunk, flow):
+        if view is None:
+            return
+        view.follow(env)
+        if chunk is not None and k % 2 == 0:
+            view.show_chunk(env.data.qpos.copy(), chunk[:, :7])
+        if flow is not None and k % 4 == 0:
+            view.show_flow(flow)
+        if k % 2 == 0:
+            view.show_status(
+                f"**{execution}** · queue {len(ex.queue)} · idle ticks {ex.queue.idle_ticks}"
+            )
+
+    def line(text):
+        if live:
+            print("\r" + text, end="", file=sys.stderr, flush=True)
+
+    try:
+        if clock == "wall":
+            robot = MujocoRobot(env, seed)
+
+            def on_tick(k, core):
+                lat = core.trace.chunks[-1]["latency"] * 1e3 if core.trace.chunks else None
+                line(_status(k, core.ex, core.dt, lat, len(core.trace.chunks)))
+                draw(k, core.ex, core.last_chunk, core.last_flow)
+
+            core = RealCore(
+                policy, robot, robot.instruction, execution=execution, rtc=rtc, on_tick=on_tick
+            )
+            summary = core.run(seconds)
+        else:
+
+            def on_tick(k, ex, trace):
+                last = trace.chunks[-1] if trace.chunks else None
+                line(
+                    _status(
+                        k,
+                        ex,
+                        0.05,
+                        None if last is None else last["latency"] * 1e3,
+                        len(trace.chunks),
+                    )
+                )
+                draw(k, ex, None if last is None else last["chunk"], None)
+
+            summary, _ = simulate_execution(
+                policy,
+                env,
+                execution=execution,
+                rtc=rtc,
+                latency=latency,
+                seed=seed,
+                max_seconds=seconds,
+                on_tick=on_tick,
+            )
+    finally:
+        if live:
+            print(file=sys.stderr)
+        if view is not None:
+            view.stop()
+        env.close()
+    summary.update(
+        task=task,
+        execution=execution,
+        clock=clock,
+        seed=seed,
+        checkpoint=str(ckpt),
+        injected_latency=latency,
+    )
+    if out is not None:
+        atomic_write_json(Path(out), summary)
+    return summary
+
+
+def print_summary(summary: dict) -> None:
+    keys = (
+        "success",
+        "manipulation_score",
+        "failure_reason",
+        "ticks",
+        "idle_ticks",
+        "queries",
+        "latency_ms",
+        "latency_p95_ms",
+        "gap_ms",
+        "timing_offset_ms",
+        "boundary_jerk",
+        "jerk",
+        "late_ticks",
+        "timeouts",
+        "clipped_position",
+        "clipped_velocity",
+    )
+    for k in keys:
+        if k in summary:
+            v = summary[k]
+            v = f"{v:.2f}" if isinstance(v, float) and np.isfinite(v) else v
+            print(f"{k:>18}  {v}")

@@ -1,0 +1,64 @@
+"""``python -m dwamlib deploy`` and the execution ablation on a saved (untrained) policy."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from dwamlib.deploy.ablation import execution_ablation, markdown_table
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory, policy):
+    return policy.save(tmp_path_factory.mktemp("ckpt") / "policy")
+
+
+def run(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "dwamlib", *args], capture_output=True, text=True, timeout=600
+    )
+
+
+def test_deploy_sim_clock_with_injected_latency(checkpoint, tmp_path):
+    out = tmp_path / "summary.json"
+    res = run(
+        "deploy",
+        "--checkpoint",
+        str(checkpoint),
+        "--task",
+        "line_cube",
+        "--seconds",
+        "1",
+        "--clock",
+        "sim",
+        "--latency",
+        "0.12",
+        "--execution",
+        "sync",
+        "--out",
+        str(out),
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    s = json.loads(out.read_text())
+    # 20 ticks: 0-2 wait for chunk 0, 3-18 run it, 19 waits for the next one
+    assert s["ticks"] == 20 and s["idle_ticks"] == 4
+    assert "idle_ticks" in res.stdout and "queue" in res.stderr
+
+
+def test_deploy_names_a_missing_checkpoint(tmp_path):
+    res = run("deploy", "--checkpoint", str(tmp_path / "nope"), "--task", "line_cube")
+    assert res.returncode != 0 and "not a policy folder" in res.stderr
+
+
+def test_execution_ablation_rows_and_summary(checkpoint):
+    res = execution_ablation(
+        checkpoint, ["line_cube"], seeds=1, latency=0.12, max_seconds=1.5, workers=1, progress=False
+    )
+    summ = res["execution"]
+    assert list(summ) == ["sync", "realcore", "rtc"]
+    assert all(summ[m]["trials"] == 1 for m in summ)
+    assert summ["sync"]["idle_ticks"] > summ["realcore"]["idle_ticks"] == 3
+    assert summ["sync"]["timing_offset_ms"] == pytest.approx(150.0)
+    assert summ["rtc"]["timing_offset_ms"] == 0.0
+    assert "RealCore + RTC" in markdown_table(summ)
