@@ -320,7 +320,9 @@ def distill(
         run, cfg, {"student": student}, [{"params": student.trainable()}], loss_fn, meta
     )
     trainer.fit(resume=resume)
-    _save_final(run, _prefixed(student.expert, "video."), {**meta, "history": trainer.history})
+    # the PCA statistics of the teacher's activations travel with the distilled expert
+    tensors = {**_prefixed(student.expert, "video."), **_prefixed(student.pca, "pca.")}
+    _save_final(run, tensors, {**meta, "history": trainer.history})
     return student
 
 

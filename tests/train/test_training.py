@@ -10,7 +10,7 @@ import torch.multiprocessing as mp
 from safetensors.torch import load_file, save_file
 
 from dwamlib.model import DynamicWAM, ModelConfig
-from dwamlib.model.checkpoint import CheckpointError
+from dwamlib.model.checkpoint import CheckpointError, load_checkpoint
 from dwamlib.model.dynamicwam import VideoExpert
 from dwamlib.train import stages
 from dwamlib.train.trainer import TrainConfig
@@ -92,9 +92,13 @@ def test_the_loss_falls_on_a_small_fixed_batch(batcher, tmp_path, stage, monkeyp
         key = "loss"
     elif stage == "distill":
         teacher = VideoExpert(ModelConfig.teacher_tiny())
-        stages.distill(batcher, teacher, tmp_path / "d", cfg, pca_windows=4)
+        student = stages.distill(batcher, teacher, tmp_path / "d", cfg, pca_windows=4)
         hist = json.loads((tmp_path / "d" / "history.json").read_text())
         key = "gt"
+        # the PCA statistics are stored with the distilled expert, exactly
+        tensors, _ = load_checkpoint(tmp_path / "d" / "final")
+        for k, v in student.pca.state_dict().items():
+            assert torch.equal(tensors[f"pca.{k}"], v), k
     else:
         n = int(stage[-1])
         stages.train_policy(
