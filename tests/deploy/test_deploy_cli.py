@@ -53,7 +53,13 @@ def test_deploy_names_a_missing_checkpoint(tmp_path):
 
 def test_execution_ablation_rows_and_summary(checkpoint):
     res = execution_ablation(
-        checkpoint, ["line_cube"], seeds=1, latency=0.12, max_seconds=1.5, workers=1, progress=False
+        checkpoint,
+        ["line_cube"],
+        trials=1,
+        latency=0.12,
+        max_seconds=1.5,
+        workers=1,
+        progress=False,
     )
     summ = res["execution"]
     assert list(summ) == ["sync", "realcore", "rtc"]

@@ -1,0 +1,240 @@
+"""Rollout evaluation: N trials per task on fixed seeds disjoint from training (DESIGN section 8).
+
+A trial is one episode of a saved policy on one task and seed under an ``EvalConfig``: the clock
+(``sync``: the world frozen while the policy infers, 16 actions executed per query, DOMINO's
+protocol; ``realtime``: the world moves on by the measured or injected latency), the execution
+mode (``sync`` | ``realcore`` | ``rtc``), a visual shift and the instruction split (held out by
+default). Trials run in parallel processes and are appended to a JSON-lines file as they finish,
+so an interrupted evaluation resumes where it stopped. ``summarise`` reports successes / trials,
+the success rate with its Wilson 95 % interval and the manipulation score, overall, per level and
+per task, and the failure taxonomy of the failed trials.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from dwamlib.sim.tasks import TASKS
+from dwamlib.utils.stats import wilson_interval
+
+EVAL_SEED_OFFSET = 10_000  # collection uses seeds 0 .. episodes-1 per task
+_POLICIES: dict = {}  # per worker process: each policy is loaded once
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    clock: str = "sync"
+    execution: str = "sync"
+    latency: float | None = None  # s injected per query; None: measured (realtime clock)
+    visual_shift: str | None = None
+    instructions: str = "held_out"
+    max_seconds: float | None = None  # None: the task's 30 s
+    num_steps: int | None = None  # denoising steps (None: the model's 10)
+
+    def __post_init__(self):
+        from dwamlib.deploy.core import EXECUTIONS
+
+        if self.clock not in ("sync", "realtime"):
+            raise ValueError(f"EvalConfig.clock must be 'sync' or 'realtime', got {self.clock!r}")
+        if self.execution not in EXECUTIONS:
+            raise ValueError(f"EvalConfig.execution must be one of {EXECUTIONS}")
+        if self.latency is not None and not (np.isfinite(self.latency) and self.latency >= 0):
+            raise ValueError(f"EvalConfig.latency must be >= 0 s, got {self.latency!r}")
+
+    def key(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+
+def _load(folder: str):
+    from dwamlib.policy import Policy
+
+    if folder not in _POLICIES:
+        _POLICIES[folder] = Policy.load(folder)
+    return _POLICIES[folder]
+
+
+def run_trial(job: tuple) -> dict:
+    """One episode: job = (name, policy folder, task, seed, EvalConfig as dict)."""
+    from dwamlib.deploy.core import simulate_execution
+    from dwamlib.sim import make_env
+
+    name, folder, task, seed, cfgd = job
+    cfg = EvalConfig(**cfgd)
+    torch.set_num_threads(1)
+    policy = _load(folder)
+    env = make_env(
+        task,
+        seed=seed,
+        clock=cfg.clock,
+        cameras=(policy.camera,),
+        visual_shift=cfg.visual_shift,
+        instructions=cfg.instructions,
+    )
+    lat = cfg.latency if cfg.clock == "realtime" else 0.0
+    out, trace = simulate_execution(
+        policy,
+        env,
+        execution=cfg.execution,
+        latency=lat,
+        seed=seed,
+        max_seconds=cfg.max_seconds,
+        generator=torch.Generator().manual_seed(seed),
+    )
+    env.close()
+    out.update(name=name, task=task, level=TASKS[task].level, seed=seed, config=cfg.key())
+    return out
+
+
+def _read_rows(path: Path) -> list[dict]:
+    rows = []
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:  # a line cut by an interruption: run that trial again
+                continue
+    return rows
+
+
+def evaluate(
+    policies: dict[str, str | Path],
+    tasks: list[str],
+    trials: int,
+    cfg: EvalConfig | None = None,
+    *,
+    out: str | Path | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+    desc: str = "evaluate",
+) -> list[dict]:
+    """Every (policy, task, trial) episode under ``cfg``; rows as dicts (see ``summarise``).
+
+    ``policies`` maps a name (e.g. a variant) to a policy folder. Seeds are
+    ``EVAL_SEED_OFFSET + i`` for trial i, the same for every policy. With ``out`` (a .jsonl file)
+    finished trials are kept and skipped on a rerun.
+    """
+    cfg = cfg or EvalConfig()
+    for t in tasks:
+        if t not in TASKS:
+            raise ValueError(f"unknown task {t!r}; tasks: {list(TASKS)}")
+    if trials < 1:
+        raise ValueError(f"trials must be >= 1, got {trials}")
+    for name, folder in policies.items():
+        if not (Path(folder) / "weights.safetensors").exists():
+            raise FileNotFoundError(f"policy {name!r}: {folder} has no weights.safetensors")
+    path = Path(out) if out is not None else None
+    done = _read_rows(path) if path is not None else []
+    key = cfg.key()
+    have = {(r["name"], r["task"], r["seed"]) for r in done if r.get("config") == key}
+    jobs = [
+        (name, str(folder), t, EVAL_SEED_OFFSET + i, asdict(cfg))
+        for name, folder in policies.items()
+        for t in tasks
+        for i in range(trials)
+        if (name, t, EVAL_SEED_OFFSET + i) not in have
+    ]
+    rows = [
+        r for r in done if r.get("config") == key and r["name"] in policies and r["task"] in tasks
+    ]
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    sink = open(path, "a") if path is not None else None  # noqa: SIM115
+    bar = tqdm(total=len(jobs), desc=desc, unit="trial", disable=not progress or not jobs)
+    workers = max(1, min(workers or (os.cpu_count() or 1), len(jobs) or 1))
+
+    def keep(r):
+        rows.append(r)
+        if sink is not None:
+            sink.write(json.dumps(r) + "\n")
+            sink.flush()
+            os.fsync(sink.fileno())
+        bar.update()
+        bar.set_postfix(sr=f"{100 * np.mean([x['success'] for x in rows]):.0f}%")
+
+    try:
+        if workers == 1:
+            for j in jobs:
+                keep(run_trial(j))
+        elif jobs:
+            from dwamlib.dataset.collect import _pool_context
+
+            with _pool_context().Pool(workers) as pool:
+                for r in pool.imap_unordered(run_trial, jobs):
+                    keep(r)
+    finally:
+        bar.close()
+        if sink is not None:
+            sink.close()
+    order = {n: i for i, n in enumerate(policies)}
+    rows.sort(key=lambda r: (order[r["name"]], tasks.index(r["task"]), r["seed"]))
+    return rows
+
+
+def _block(rows: list[dict]) -> dict:
+    n, k = len(rows), sum(bool(r["success"]) for r in rows)
+    lo, hi = wilson_interval(k, n)
+    return {
+        "successes": k,
+        "trials": n,
+        "sr": 100.0 * k / n if n else float("nan"),
+        "sr_ci95": [100.0 * lo, 100.0 * hi],
+        "ms": float(np.mean([r["manipulation_score"] for r in rows])) if n else float("nan"),
+    }
+
+
+def _mean(rows, key):
+    v = [r[key] for r in rows if isinstance(r.get(key), int | float) and np.isfinite(r[key])]
+    return float(np.mean(v)) if v else float("nan")
+
+
+def summarise(rows: list[dict], by: str = "name", extra: tuple[str, ...] = ()) -> dict:
+    """{group: {successes, trials, sr, sr_ci95, ms, levels: {1: ...}, tasks: {...}, failures}}
+    with sr in percent; ``extra`` adds the mean of further per-trial numbers (e.g. gap_ms)."""
+    out = {}
+    for g in dict.fromkeys(r[by] for r in rows):
+        rs = [r for r in rows if r[by] == g]
+        block = _block(rs)
+        block["levels"] = {
+            str(lv): _block([r for r in rs if r["level"] == lv])
+            for lv in sorted({r["level"] for r in rs})
+        }
+        block["tasks"] = {
+            t: _block([r for r in rs if r["task"] == t])
+            for t in dict.fromkeys(r["task"] for r in rs)
+        }
+        fails = [r.get("failure_reason") or "other" for r in rs if not r["success"]]
+        block["failures"] = {f: fails.count(f) for f in sorted(set(fails))}
+        for key in extra:
+            block[key] = _mean(rs, key)
+        out[g] = block
+    return out
+
+
+def markdown_table(summary: dict, label: str = "variant", paper: dict | None = None) -> str:
+    """Rows: SR % [95% CI] (successes / trials), MS, per-level SR; a paper column if given."""
+    levels = sorted({lv for b in summary.values() for lv in b.get("levels", {})})
+    head = f"| {label} | SR % [95% CI] | successes / trials | MS | " + " | ".join(
+        f"L{lv} SR %" for lv in levels
+    )
+    head += " | paper SR % |" if paper else " |"
+    sep = "|" + "---|" * (4 + len(levels) + (1 if paper else 0))
+    lines = [head, sep]
+    for g, b in summary.items():
+        lo, hi = b["sr_ci95"]
+        row = (
+            f"| {g} | {b['sr']:.1f} [{lo:.1f}, {hi:.1f}] | {b['successes']} / {b['trials']} | "
+            f"{b['ms']:.1f} | "
+            + " | ".join(
+                f"{b['levels'][lv]['sr']:.0f}" if lv in b["levels"] else "-" for lv in levels
+            )
+        )
+        row += f" | {paper.get(g, '-')} |" if paper else " |"
+        lines.append(row)
+    return "\n".join(lines)

@@ -1,0 +1,68 @@
+"""The rollout evaluator: seeds, resumption, Wilson intervals, per-level blocks."""
+
+import json
+
+import pytest
+
+from dwamlib.eval import EVAL_SEED_OFFSET, EvalConfig, evaluate, markdown_table, summarise
+from dwamlib.policy import Policy
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    return Policy.untrained(seed=0).save(tmp_path_factory.mktemp("pol") / "policy")
+
+
+def test_evaluate_resumes_and_summarises(folder, tmp_path):
+    rows_file = tmp_path / "rows.jsonl"
+    cfg = EvalConfig(max_seconds=1.0)
+    rows = evaluate(
+        {"a": folder}, ["line_cube", "tt_cube"], 2, cfg, out=rows_file, workers=1, progress=False
+    )
+    assert [(r["task"], r["seed"]) for r in rows] == [
+        ("line_cube", EVAL_SEED_OFFSET),
+        ("line_cube", EVAL_SEED_OFFSET + 1),
+        ("tt_cube", EVAL_SEED_OFFSET),
+        ("tt_cube", EVAL_SEED_OFFSET + 1),
+    ]
+    # a cut last line (an interrupted run) is dropped and that trial is run again
+    lines = rows_file.read_text().splitlines()
+    rows_file.write_text("\n".join(lines[:3]) + "\n" + lines[3][:20])
+    again = evaluate(
+        {"a": folder}, ["line_cube", "tt_cube"], 2, cfg, out=rows_file, workers=1, progress=False
+    )
+    assert [r["seed"] for r in again] == [r["seed"] for r in rows]
+    assert [r["manipulation_score"] for r in again] == [r["manipulation_score"] for r in rows]
+    s = summarise(again)["a"]
+    assert s["trials"] == 4 and set(s["levels"]) == {"1", "2"}
+    assert s["levels"]["1"]["trials"] == 2 and s["tasks"]["tt_cube"]["trials"] == 2
+    assert sum(s["failures"].values()) == 4 - s["successes"]
+    assert "a |" in markdown_table(summarise(again))
+
+
+def test_summary_interval_and_rates():
+    rows = [
+        dict(
+            name="x",
+            task="line_cube",
+            level=1,
+            success=i < 3,
+            manipulation_score=50.0,
+            failure_reason=None if i < 3 else "timing_error",
+        )
+        for i in range(10)
+    ]
+    s = summarise(rows)["x"]
+    assert s["sr"] == 30.0 and s["successes"] == 3 and s["failures"] == {"timing_error": 7}
+    lo, hi = s["sr_ci95"]
+    assert lo == pytest.approx(10.78, abs=0.01) and hi == pytest.approx(60.32, abs=0.01)
+    json.dumps(s)
+
+
+def test_bad_inputs_are_named(folder):
+    with pytest.raises(ValueError, match="unknown task"):
+        evaluate({"a": folder}, ["nope"], 1)
+    with pytest.raises(FileNotFoundError, match="weights"):
+        evaluate({"a": "/nonexistent"}, ["line_cube"], 1)
+    with pytest.raises(ValueError, match="clock"):
+        EvalConfig(clock="fast")
