@@ -5,6 +5,8 @@ collect              scripted-expert demonstrations -> a dataset folder
 view                 the viser 3D viewer (live expert or a replay)
 train                a training stage, or --pipeline for all of them
 deploy               a trained policy on the MuJoCo robot in real time (sync|realcore|rtc)
+reproduce [--quick]  collect, train every stage and variant, run the experiments -> results/
+experiment NAME      ablation | execution | latency on trained policies
 bench motion|sim|latency|train   benchmarks that print measured numbers
 """
 
@@ -95,6 +97,32 @@ def _parser() -> argparse.ArgumentParser:
     dep.add_argument("--port", type=int, default=8080)
     dep.add_argument("--out", default=None, help="write the summary to this JSON file")
 
+    rep = sub.add_parser("reproduce", help="collect, train, run the experiments, write results/")
+    rep.add_argument(
+        "--quick",
+        action="store_true",
+        default=quick_mode(),
+        help="a few minutes end to end (default on when DWAM_QUICK is set)",
+    )
+    rep.add_argument("--work", default=None, help="data and runs (default runs/reproduce[_quick])")
+    rep.add_argument("--results", default=None, help="default results (results/quick with --quick)")
+    rep.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+
+    exp = sub.add_parser("experiment", help="one experiment on trained policies")
+    exp.add_argument("name", choices=["ablation", "execution", "latency"])
+    exp.add_argument("--runs", required=True, help="a pipeline run folder (<variant>_s3/policy)")
+    exp.add_argument("--out", required=True, help="folder for <name>.json / .md and the trials")
+    exp.add_argument("--trials", type=int, default=10, help="trials per task")
+    exp.add_argument("--tasks", default="all", help="comma-separated task names, or 'all'")
+    exp.add_argument(
+        "--latency",
+        type=float,
+        default=None,
+        help="execution: injected latency in s (default: the paper's 0.1737)",
+    )
+    exp.add_argument("--max-seconds", type=float, default=None)
+    exp.add_argument("--workers", type=int, default=None)
+
     bench = sub.add_parser("bench", help="benchmarks that print measured numbers")
     bench.add_argument(
         "name", choices=["motion", "sim", "latency", "train"], help="what to measure"
@@ -165,6 +193,20 @@ def main(argv: list[str] | None = None) -> int:
             out=args.out,
         )
         print_summary(summary)
+    elif args.command == "reproduce":
+        from dwamlib.eval.experiments import reproduce
+
+        tag = "_quick" if args.quick else ""
+        reproduce(
+            args.work or f"runs/reproduce{tag}",
+            args.results or ("results/quick" if args.quick else "results"),
+            quick=args.quick,
+            workers=args.workers,
+        )
+    elif args.command == "experiment":
+        from dwamlib.eval.experiments import run_experiment
+
+        run_experiment(args)
     elif args.command == "bench":
         if args.name == "motion":
             from dwamlib.bench import motion

@@ -116,14 +116,17 @@ class Policy:
         num_steps: int | None = None,
         cache: bool = True,
         generator: torch.Generator | None = None,
+        return_future: bool = False,
         _motion_start: float | None = None,
-    ) -> np.ndarray:
+    ):
         """Actions (H, 8) in robot units from an observation whose motion history is already
         computed (a real-time loop computes it while holding its history lock).
 
         With ``rtc`` (method ``guided`` or ``hard``) and ``prev_actions`` (the previous chunk's
         actions for the steps from this observation on, robot units) the chunk is sampled with
         real-time chunking, freezing ``inference_delay`` actions (``dwamlib.rtc``).
+        ``return_future=True`` also returns the future frames the video expert imagined
+        (F, H, W, 3) in [0, 1], decoded with the frozen VAE: (actions, frames).
         """
         if self.camera not in images:
             raise KeyError(f"the policy needs the {self.camera!r} camera, got {list(images)}")
@@ -147,7 +150,11 @@ class Policy:
             motion.acceleration_valid[None],
         )
         prev = None if prev_actions is None else np.asarray(prev_actions, dtype=np.float64)
-        if rtc is None or rtc.method in ("naive", "blend") or prev is None or len(prev) == 0:
+        if return_future:
+            a, z = self.model.predict(
+                x, num_steps=num_steps, cache=cache, generator=generator, return_video=True
+            )
+        elif rtc is None or rtc.method in ("naive", "blend") or prev is None or len(prev) == 0:
             a = self.model.predict(x, num_steps=num_steps, cache=cache, generator=generator)
         else:
             a = self._rtc_sample(x, prev, inference_delay, rtc, num_steps, cache, generator)
@@ -155,7 +162,13 @@ class Policy:
         self.timing = QueryTiming(
             1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2), 1e3 * (t4 - t3), 1e3 * (t4 - t0)
         )
-        return self.action_norm.denormalise(a[0].numpy())
+        actions = self.action_norm.denormalise(a[0].numpy())
+        if not return_future:
+            return actions
+        current = condition_video(images[self.camera][None], motion.flow_rgb[None], self.cfg)
+        first = self.vae.encode(current[:, -1:])  # the current frame alone (causal VAE)
+        frames = self.vae.decode(torch.cat([first, z], dim=2))[0, 1:].clamp(0, 1)
+        return actions, frames.permute(0, 2, 3, 1).numpy()
 
     def _rtc_sample(self, x, prev, delay, rtc, num_steps, cache, generator) -> torch.Tensor:
         cfg = self.cfg
