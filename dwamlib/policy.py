@@ -172,8 +172,10 @@ class Policy:
 
     def _rtc_sample(self, x, prev, delay, rtc, num_steps, cache, generator) -> torch.Tensor:
         cfg = self.cfg
+        # the previous chunk overlaps this one by the n actions it had left at the query:
+        # freeze d of them, let the weights decay until n (s = H - n executed actions)
         h, n = cfg.chunk, min(len(prev), cfg.chunk)
-        prefix_end = min(n, h - rtc.execution_horizon) if rtc.method == "guided" else n
+        prefix_end = n
         d = max(0, min(int(delay), prefix_end))
         shape_v = (1, cfg.latent_channels, cfg.future_latent_frames, *cfg.latent_grid)
         field = self.model.action_field(

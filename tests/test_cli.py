@@ -94,6 +94,26 @@ def test_train_pipeline_quick_runs_every_stage_and_resumes(tmp_path):
 
     policy = Policy.load(out / "full_s3" / "policy")
     assert policy.cfg.variant == "full" and policy.meta["stage"] == 3
+    # the shipped float16 copies: within budget, verifiable, and they act like the originals
+    import numpy as np
+    import torch
+
+    from dwamlib.eval.artefacts import BUDGET_BYTES, ship, verify
+    from dwamlib.motion import MotionHistory
+
+    manifest = ship(out, tmp_path / "data", "test")
+    assert manifest["total_bytes"] < BUDGET_BYTES and not verify(tmp_path / "data")
+    small = Policy.load(tmp_path / "data" / "policies" / "full")
+    hist, frame = MotionHistory(), np.full((64, 64, 3), 90, np.uint8)
+    for t in range(6):
+        hist.push(frame, 0.05 * t)
+    a, b = (
+        p({"head": frame}, np.zeros(8), hist, "pick up the cube", generator=torch.Generator())
+        for p in (policy, small)
+    )
+    assert np.abs(a - b).max() < 1e-2 * (np.abs(a).max() + 1)
+    (tmp_path / "data" / "vae" / "weights.safetensors").write_bytes(b"broken")
+    assert verify(tmp_path / "data") == ["vae/weights.safetensors"]
 
 
 def test_bench_train_quick_prints_every_stage():

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import queue as queue_mod
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -67,11 +68,18 @@ class Trace:
 
 class ChunkExecutor:
     def __init__(
-        self, execution: str = "rtc", rtc: RTCConfig | None = None, dt: float = CONTROL_DT
+        self,
+        execution: str = "rtc",
+        rtc: RTCConfig | None = None,
+        dt: float = CONTROL_DT,
+        latency_margin: float = 1.0,
     ):
         if execution not in EXECUTIONS:
             raise ValueError(f"execution must be one of {EXECUTIONS}, got {execution!r}")
+        if latency_margin < 1.0:
+            raise ValueError(f"latency_margin must be >= 1, got {latency_margin}")
         self.execution, self.rtc, self.dt = execution, rtc or RTCConfig(), dt
+        self.latency_margin = latency_margin
         self.queue = ActionQueue(prefetch=self.rtc.prefetch)
         self.latency = LatencyTracker()
         self._chunks: list[tuple[int, int, int]] = []  # (id, arrival step, index shift)
@@ -80,7 +88,17 @@ class ChunkExecutor:
     def wants_query(self) -> bool:
         if self.execution == "sync":
             return len(self.queue) == 0
-        return self.queue.needs_query()
+        return len(self.queue) < self.prefetch()
+
+    def prefetch(self) -> int:
+        """Query when fewer actions than this remain: the paper's 4, or d + 1 if the delay d of
+        the largest recent latency (times ``latency_margin``, for a measured, jittery latency)
+        needs more (``RTCConfig.adaptive_prefetch``)."""
+        p = self.rtc.prefetch
+        est = self.latency.estimate()
+        if self.rtc.adaptive_prefetch and est is not None:
+            p = max(p, self.latency.delay_steps(self.dt, est * self.latency_margin) + 1)
+        return min(p, self.rtc.horizon)
 
     def query_kwargs(self) -> dict:
         """Keyword arguments of ``Policy.query`` for a query from the current step's
@@ -270,16 +288,20 @@ class InferenceError(RuntimeError):
 
 
 class RealCore:
-    """The real-time runtime: a control loop on the wall clock, inference in its own thread.
+    """The real-time runtime: a control loop on the wall clock, inference beside it.
 
     Every tick (``hz``, 20 by default): collect a finished chunk, read the robot, push the head
     frame into the streaming ``MotionHistory``, request a chunk when the executor wants one, then
     send the queue's action through the safety layer. The watchdog holds position whenever no
     valid action is available (queue empty, inference stalled, action refused); an inference
-    running longer than ``timeout`` s is counted and, past ``abort_after`` s, stops the run. A
-    failure of the inference thread, an exception in the loop or Ctrl-C stops both threads and holds
-    the robot (closing it is the caller's: ``Robot.close``); the error is raised again, Ctrl-C
-    ends the run with ``interrupted`` in its summary.
+    running longer than ``timeout`` s is counted and, past ``abort_after`` s, stops the run.
+
+    Threads: the control loop runs in its own thread ("dwamlib-control") and inference in the
+    calling (main) thread, on the newest frame. PyTorch on the CPU ran the tiny model 2-3x slower
+    from a secondary thread than from the main one on the project's machines, and the control
+    loop needs no PyTorch. A failure of inference, an exception in the loop or Ctrl-C stops both
+    and holds the robot (closing it is the caller's: ``Robot.close``); errors are raised again,
+    Ctrl-C ends the run with ``interrupted`` in its summary.
     """
 
     def __init__(
@@ -302,152 +324,166 @@ class RealCore:
             raise ValueError(f"need hz > 0 and 0 < timeout <= abort_after, got {hz, timeout}")
         self.policy, self.robot, self.instruction = policy, robot, instruction
         self.dt = 1.0 / hz
-        self.ex = ChunkExecutor(execution, rtc, self.dt)
+        # the wall-clock latency jitters (and grows when the control loop runs beside it): ask
+        # for the next chunk with twice the largest recent latency to spare
+        self.ex = ChunkExecutor(execution, rtc, self.dt, latency_margin=2.0)
         self.timeout, self.abort_after = timeout, abort_after
         self.safety = safety or SafetyLayer(dt=self.dt)
         self.on_tick, self.generator, self.warmup = on_tick, generator, warmup
         self.history = policy.new_history()
         self._lock = threading.Lock()
-        self._requests: queue_mod.Queue = queue_mod.Queue(maxsize=1)
+        self._requests: queue_mod.Queue = queue_mod.Queue()
         self._results: queue_mod.Queue = queue_mod.Queue()
+        self._stop = threading.Event()
         self._latest = None
+        self._error: BaseException | None = None
+        self._interrupted = False
         self.trace = Trace(self.dt)
         self.last_chunk: np.ndarray | None = None
         self.last_flow: np.ndarray | None = None
 
-    # the inference thread ---------------------------------------------------------------------
-    def _worker(self) -> None:
-        while True:
-            req = self._requests.get()
-            if req is None:
-                return
-            try:
-                t0 = time.perf_counter()
-                with self._lock:  # the newest frame and its motion history
-                    images, state, step = self._latest
-                    motion = self.history.observation()
-                kw = dict(req)
-                if "prev_actions" in kw:  # align with the newest frame
-                    kw["prev_actions"] = kw["prev_actions"][step - kw.pop("_step") :]
-                else:
-                    kw.pop("_step")
-                chunk = self.policy.query(
-                    images, state, motion, self.instruction, generator=self.generator, **kw
-                )
-                self._results.put((chunk, step, time.perf_counter() - t0, motion.flow_rgb))
-            except BaseException as e:  # reported to the control loop
-                self._results.put(e)
-
-    # the control loop -------------------------------------------------------------------------
     def warm_up(self) -> float:
-        """One untimed query on the current observation (loads the text encoder, allocates
-        the kernels' buffers) so that the first timed query is a normal one; returns its s."""
+        """Untimed queries on the current observation (loads the text encoder, allocates the
+        kernels' buffers, runs the guided path's first backward pass) so that the first timed
+        query is a normal one; returns the seconds spent."""
         t0 = time.perf_counter()
         hist = self.policy.new_history()
         images = self.robot.read_images()
         hist.push(images[self.policy.camera], 0.0)
-        self.policy.query(images, self.robot.read_state(), hist.observation(), self.instruction)
+        state, motion = self.robot.read_state(), hist.observation()
+        chunk = self.policy.query(images, state, motion, self.instruction)
+        if self.ex.execution == "rtc":
+            kw = dict(prev_actions=chunk[:4], inference_delay=2, rtc=self.ex.rtc)
+            self.policy.query(images, state, motion, self.instruction, **kw)
+            t1 = time.perf_counter()  # a steady guided query: the tracker's first measurement
+            self.policy.query(images, state, motion, self.instruction, **kw)
+            self.ex.latency.record(time.perf_counter() - t1)
         return time.perf_counter() - t0
 
+    # inference (the calling thread) ----------------------------------------------------------
+    def _infer(self, req: dict) -> None:
+        try:
+            t0 = time.perf_counter()
+            with self._lock:  # the newest frame and its motion history
+                images, state, step = self._latest
+                motion = self.history.observation()
+            kw = dict(req)
+            first = kw.pop("_step")
+            if "prev_actions" in kw:  # align with the newest frame
+                kw["prev_actions"] = kw["prev_actions"][step - first :]
+            chunk = self.policy.query(
+                images, state, motion, self.instruction, generator=self.generator, **kw
+            )
+            self._results.put((chunk, step, time.perf_counter() - t0, motion.flow_rgb))
+        except Exception as e:  # reported to the control loop
+            self._results.put(e)
+
     def run(self, seconds: float) -> dict:
-        """Run the loop for ``seconds`` (or until the robot reports ``done``); returns the
-        summary (``execution_metrics`` + safety counts + the robot's outcome where it has one)."""
-        robot, ex, tr = self.robot, self.ex, self.trace
+        """Run for ``seconds`` (or until the robot reports ``done``); returns the summary
+        (``execution_metrics`` + safety counts + the robot's outcome where it has one)."""
         if self.warmup:
             self.warm_up()
-        worker = threading.Thread(target=self._worker, name="dwamlib-inference", daemon=True)
-        worker.start()
-        state = robot.read_state()
-        q_cmd = np.asarray(state[:7], np.float64)
-        in_flight_since, timed_out, obs_steps, k = None, False, {}, 0
-        interrupted, error = False, None
-        t_start = robot.now()
+        control = threading.Thread(
+            target=self._control, args=(seconds,), name="dwamlib-control", daemon=True
+        )
+        # the tiny model runs thousands of short PyTorch calls between which the inference
+        # thread holds the GIL; a short switch interval lets the control loop in on time
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(2e-4)
+        control.start()
         try:
-            while k * self.dt < seconds and not robot.done:
-                target = t_start + k * self.dt
-                wait = target - robot.now()
-                if wait > 0:
-                    time.sleep(wait)
-                elif -wait > self.dt:  # missed whole periods: the robot held through them
-                    missed = int(-wait // self.dt)
-                    for _ in range(missed):
-                        robot.hold()
-                        ex.queue.pop()
-                    tr.late_ticks += missed
-                    k += missed
+            while control.is_alive():
+                try:
+                    req = self._requests.get(timeout=0.02)
+                except queue_mod.Empty:
                     continue
-                now = robot.now()
-                while not self._results.empty():
-                    res = self._results.get()
-                    if isinstance(res, BaseException):
-                        raise InferenceError(f"inference failed: {res!r}") from res
-                    chunk, s, lat, flow = res
-                    cid = ex.deliver(chunk, s, lat)
-                    obs_steps[cid] = s
-                    tr.chunks.append(dict(id=cid, obs_step=s, arrival=k, latency=lat))
-                    self.last_chunk, self.last_flow = chunk, flow
-                    in_flight_since = None
-                images, state = robot.read_images(), robot.read_state()
-                with self._lock:
-                    self.history.push(images[self.policy.camera], k * self.dt)
-                    self._latest = (images, state, k)
-                if in_flight_since is None and ex.wants_query():
-                    self._requests.put({**ex.query_kwargs(), "_step": k})
-                    in_flight_since, timed_out = now, False
-                elif in_flight_since is not None:
-                    stalled = now - in_flight_since
-                    if stalled > self.timeout and not timed_out:
-                        tr.timeouts, timed_out = tr.timeouts + 1, True
-                    if stalled > self.abort_after:
-                        raise InferenceError(f"no chunk for {stalled:.1f} s: inference stalled")
-                a, cid, idx = ex.pop()
-                safe = None if a is None else self.safety.filter(a, q_cmd)
-                if safe is None:  # the watchdog: hold position
-                    robot.hold()
-                else:
-                    q_cmd = safe[0]
-                    robot.command(q_cmd, safe[1])
-                _record(
-                    tr,
-                    ex,
-                    k,
-                    now - t_start,
-                    a,
-                    q_cmd,
-                    cid,
-                    idx,
-                    obs_steps,
-                    in_flight_since is not None,
-                )
-                if self.on_tick is not None:
-                    self.on_tick(k, self)
-                k += 1
+                self._infer(req)
         except KeyboardInterrupt:
-            interrupted = True
-        except Exception as e:
-            error = e
+            self._interrupted = True
         finally:
-            self._shutdown(worker)
-        if error is not None:
-            raise error
-        out = execution_metrics(tr)
+            self._stop.set()
+            control.join()
+            sys.setswitchinterval(switch)
+        if self._error is not None:
+            raise self._error
+        out = execution_metrics(self.trace)
         out.update(
-            interrupted=interrupted,
+            interrupted=self._interrupted,
             clipped_position=self.safety.clipped_position,
             clipped_velocity=self.safety.clipped_velocity,
             refused=self.safety.refused,
         )
-        if hasattr(robot, "outcome"):
-            out.update(robot.outcome())
+        if hasattr(self.robot, "outcome"):
+            out.update(self.robot.outcome())
         return out
 
-    def _shutdown(self, worker: threading.Thread) -> None:
+    # the control loop (its own thread) -------------------------------------------------------
+    def _control(self, seconds: float) -> None:
         try:
-            self.robot.hold()
+            self._loop(seconds)
+        except KeyboardInterrupt:
+            self._interrupted = True
+        except BaseException as e:
+            self._error = e
         finally:
             try:
-                self._requests.get_nowait()  # a request not yet taken
-            except queue_mod.Empty:
-                pass
-            self._requests.put(None)
-            worker.join(timeout=self.abort_after)
+                self.robot.hold()
+                self.robot.end_thread()
+            except Exception as e:
+                self._error = self._error or e
+
+    def _loop(self, seconds: float) -> None:
+        robot, ex, tr = self.robot, self.ex, self.trace
+        q_cmd = np.asarray(robot.read_state()[:7], np.float64)
+        in_flight_since, timed_out, obs_steps, k = None, False, {}, 0
+        t_start = robot.now()
+        while k * self.dt < seconds and not robot.done and not self._stop.is_set():
+            target = t_start + k * self.dt
+            wait = target - robot.now()
+            if wait > 0:
+                time.sleep(wait)
+            elif -wait > self.dt:  # missed whole periods: the robot held through them
+                missed = int(-wait // self.dt)
+                for _ in range(missed):
+                    robot.hold()
+                    ex.queue.pop()
+                tr.late_ticks += missed
+                k += missed
+                continue
+            now = robot.now()
+            while not self._results.empty():
+                res = self._results.get()
+                if isinstance(res, BaseException):
+                    raise InferenceError(f"inference failed: {res!r}") from res
+                chunk, s, lat, flow = res
+                cid = ex.deliver(chunk, s, lat)
+                obs_steps[cid] = s
+                tr.chunks.append(dict(id=cid, obs_step=s, arrival=k, latency=lat))
+                self.last_chunk, self.last_flow = chunk, flow
+                in_flight_since = None
+            images, state = robot.read_images(), robot.read_state()
+            with self._lock:
+                self.history.push(images[self.policy.camera], k * self.dt)
+                self._latest = (images, state, k)
+            if in_flight_since is None and ex.wants_query():
+                self._requests.put({**ex.query_kwargs(), "_step": k})
+                in_flight_since, timed_out = now, False
+            elif in_flight_since is not None:
+                stalled = now - in_flight_since
+                if stalled > self.timeout and not timed_out:
+                    tr.timeouts, timed_out = tr.timeouts + 1, True
+                if stalled > self.abort_after:
+                    raise InferenceError(f"no chunk for {stalled:.1f} s: inference stalled")
+            a, cid, idx = ex.pop()
+            safe = None if a is None else self.safety.filter(a, q_cmd)
+            if safe is None:  # the watchdog: hold position
+                robot.hold()
+            else:
+                q_cmd = safe[0]
+                robot.command(q_cmd, safe[1])
+            _record(
+                tr, ex, k, now - t_start, a, q_cmd, cid, idx, obs_steps, in_flight_since is not None
+            )
+            if self.on_tick is not None:
+                self.on_tick(k, self)
+            k += 1

@@ -41,6 +41,10 @@ class Robot(ABC):
     def done(self) -> bool:
         return False
 
+    def end_thread(self) -> None:
+        """Called by the runtime's control thread before it ends (release what it opened)."""
+        return None
+
     def close(self) -> None:
         """Release the hardware (the caller's job once the runtime has returned)."""
         return None
@@ -94,6 +98,9 @@ class MujocoRobot(Robot):
             "failure_reason": info.failure_reason,
             "sim_time": float(self.env.time),
         }
+
+    def end_thread(self) -> None:
+        self.env.release_renderers()  # OpenGL contexts belong to the thread that made them
 
     def close(self) -> None:
         self.env.close()

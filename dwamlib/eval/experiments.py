@@ -235,8 +235,9 @@ def reproduce(
     quick: bool = False,
     workers: int | None = None,
 ) -> dict:
-    """Collect, train every stage and variant, run the experiments, write ``results``.
-    Every step resumes: rerun the command after an interruption."""
+    """Collect, train every stage and variant, run the experiments, write ``results`` and ship
+    the checkpoints (``data/``; with ``quick`` under ``work/data`` so that a quick run never
+    replaces them). Every step resumes: rerun the command after an interruption."""
     from dwamlib.dataset import CollectConfig, collect
     from dwamlib.train.pipeline import PipelineConfig, run_pipeline
 
@@ -315,6 +316,12 @@ def reproduce(
     atomic_write_text(results / "execution.md", exe_table(exe) + "\n")
     ablation_figure(abl, results / "ablation.png")
     latency_figure(lat, results / "latency.png")
+    from dwamlib.eval.artefacts import ship
+
+    cmd = "python -m dwamlib reproduce" + (" --quick" if quick else "")
+    ship_to = work / "data" if quick else Path("data")
+    summary["meta"]["artefacts"] = str(ship_to)
+    summary["meta"]["artefacts_bytes"] = ship(work / "runs", ship_to, cmd)["total_bytes"]
     timings["total_s"] = time.time() - t0
     summary["meta"]["timings_s"] = timings
     atomic_write_json(results / "summary.json", summary)

@@ -13,6 +13,7 @@ per task, and the failure taxonomy of the failed trials.
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -163,9 +164,8 @@ def evaluate(
             for j in jobs:
                 keep(run_trial(j))
         elif jobs:
-            from dwamlib.dataset.collect import _pool_context
-
-            with _pool_context().Pool(workers) as pool:
+            # spawn: the parent may have run OpenMP (training) and forking it is not safe
+            with mp.get_context("spawn").Pool(workers) as pool:
                 for r in pool.imap_unordered(run_trial, jobs):
                     keep(r)
     finally:

@@ -35,6 +35,17 @@ def save_checkpoint(
     return folder
 
 
+def convert_checkpoint(
+    src: str | os.PathLike, dst: str | os.PathLike, dtype: torch.dtype = torch.float16
+) -> Path:
+    """Copy a checkpoint folder with its floating-point tensors stored as ``dtype`` (modules
+    cast them back when loading: ``load_state_dict`` copies into float32 parameters)."""
+    tensors, meta = load_checkpoint(src)
+    meta.pop("weights_sha256", None)
+    conv = {k: v.to(dtype) if v.is_floating_point() else v for k, v in tensors.items()}
+    return save_checkpoint(dst, conv, {**meta, "stored_dtype": str(dtype).replace("torch.", "")})
+
+
 def load_checkpoint(folder: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict]:
     folder = Path(folder)
     wpath, mpath = folder / WEIGHTS, folder / META

@@ -214,14 +214,19 @@ class RTCConfig:
     """How consecutive chunks are joined (DESIGN section 6, the paper's settings by default).
 
     ``horizon`` H actions per chunk; a new chunk is requested when fewer than ``prefetch`` actions
-    remain; ``inference_delay`` d (control steps, the latency tracker's value at run time) and
-    ``execution_horizon`` s must satisfy d <= s <= H - d.
+    remain (the paper's 4), raised to d + 1 when the measured delay d needs more
+    (``adaptive_prefetch``: no idle tick while the latency allows it); ``inference_delay`` d
+    (control steps) is the default before the latency tracker has measured one, and
+    ``execution_horizon`` s (d <= s <= H - d) the default split of a chunk. At run time the
+    previous chunk overlaps the new one by the n actions left at the query, so RTC freezes
+    min(d, n) actions and lets the weights decay until n (s = H - n).
     """
 
     horizon: int = 16
     execution_horizon: int = 13  # s: actions of a chunk executed before the next one takes over
     inference_delay: int = 2  # d: the default before the latency tracker has measured anything
     prefetch: int = 4
+    adaptive_prefetch: bool = True
     method: str = "guided"
     schedule: str = "exp"
     max_guidance_weight: float = 5.0

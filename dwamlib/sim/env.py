@@ -19,6 +19,7 @@ otherwise, x0.5 if the target left the workspace, x0.8 per object hit.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
 
 import mujoco
@@ -471,9 +472,11 @@ class MovingTargetEnv:
         return Observation(images, self.state(), self.time, self.instruction)
 
     def _renderer(self, size: tuple[int, int]) -> mujoco.Renderer:
-        if size not in self._renderers:
-            self._renderers[size] = mujoco.Renderer(self.model, size[0], size[1])
-        return self._renderers[size]
+        # an OpenGL context belongs to the thread that made it: one renderer per thread
+        key = (size, threading.get_ident())
+        if key not in self._renderers:
+            self._renderers[key] = mujoco.Renderer(self.model, size[0], size[1])
+        return self._renderers[key]
 
     def render(
         self, camera: str = "head", size: tuple[int, int] | None = None, pretty: bool = False
@@ -492,9 +495,18 @@ class MovingTargetEnv:
     def done(self) -> bool:
         return self._done
 
+    def release_renderers(self) -> None:
+        """Close the renderers the calling thread made (before that thread ends)."""
+        me = threading.get_ident()
+        for key in [k for k in self._renderers if k[1] == me]:
+            self._renderers.pop(key).close()
+
     def close(self) -> None:
         for r in self._renderers.values():
-            r.close()
+            try:
+                r.close()
+            except Exception:  # a context made current in a thread that has ended
+                pass
         self._renderers = {}
 
     def __del__(self):

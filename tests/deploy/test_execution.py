@@ -65,9 +65,13 @@ def test_sync_idles_for_the_latency_and_async_does_not(policy):
     assert first["arrival"] - first["obs_step"] == 3
 
 
-def test_async_with_latency_beyond_the_budget_idles(policy):
-    out, _ = _run(policy, "realcore", 0.26)  # 6 ticks of delay > 3 actions left at the query
+def test_latency_beyond_the_fixed_budget_idles_unless_prefetch_adapts(policy):
+    fixed = RTCConfig(adaptive_prefetch=False)
+    out, _ = _run(policy, "realcore", 0.26, rtc=fixed)  # 6 ticks of delay, 3 actions left
     assert out["idle_ticks"] > 6
+    out, tr = _run(policy, "realcore", 0.26)  # asks for the next chunk with 6 actions left
+    first = tr.executed.index(True)
+    assert first == 6 and all(tr.executed[first:])
 
 
 def test_rtc_freezes_the_prefix_through_the_policy(policy):

@@ -15,7 +15,7 @@ def _robot(seed=0):
 
 
 def _threads():
-    return [t for t in threading.enumerate() if t.name == "dwamlib-inference"]
+    return [t for t in threading.enumerate() if t.name == "dwamlib-control"]
 
 
 def test_realtime_episode_has_no_idle_tick_after_the_first_chunk(policy):
@@ -30,8 +30,10 @@ def test_realtime_episode_has_no_idle_tick_after_the_first_chunk(policy):
     out = core.run(2.5)
     tr = core.trace
     first = tr.executed.index(True)
-    # the budget: 3 actions are left when the next chunk is requested (prefetch 4)
-    assert out["latency_p95_ms"] < 150, out
+    # the budget: the chunk is requested with prefetch - 1 actions left (4 - 1 = 3 ticks, more
+    # when the measured delay asks for it)
+    budget_ms = 1e3 * core.dt * (core.ex.prefetch() - 1)
+    assert out["latency_p95_ms"] < budget_ms, out
     assert out["queries"] >= 3
     assert not any(e is False for e in tr.executed[first:]), out
     assert first <= 4  # only the first chunk is waited for
@@ -64,8 +66,8 @@ def test_watchdog_holds_position_when_inference_stalls(policy):
     core = RealCore(
         stall, robot, robot.instruction, execution="realcore", timeout=0.3, abort_after=5.0
     )
-    threading.Timer(2.2, stall.release.set).start()
-    out = core.run(1.8)
+    core.on_tick = lambda k, c: k == 0 and threading.Timer(2.0, stall.release.set).start()
+    out = core.run(1.6)
     tr = core.trace
     last = max(i for i, e in enumerate(tr.executed) if e)
     assert last < len(tr.executed) - 5  # the queue ran dry
@@ -99,6 +101,6 @@ def test_ctrl_c_ends_with_a_summary(policy):
 
     core = RealCore(policy, robot, robot.instruction, on_tick=interrupt)
     out = core.run(5.0)
-    assert out["interrupted"] and out["ticks"] == 6
+    assert out["interrupted"] and out["ticks"] + out["late_ticks"] == 6
     assert not _threads()
     robot.close()

@@ -1,0 +1,67 @@
+"""The small shipped artefacts in ``data/``: tiny checkpoints stored in float16 with a manifest.
+
+``ship(runs, data)`` copies the VAE, the teacher and the four Stage-3 policies of a pipeline run
+(``<runs>/vae/final``, ``<runs>/teacher/final``, ``<runs>/<variant>_s3/policy``) to
+``data/vae``, ``data/teacher``, ``data/policies/<variant>`` with float16 weights, writes the
+descriptor statistics to ``data/descriptor_stats.json`` and a ``data/manifest.json`` with each
+file's SHA-256 and size, the producing command and the date. The budget is 60 MB in all.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+
+from dwamlib.model.checkpoint import convert_checkpoint, load_checkpoint
+from dwamlib.utils.io import atomic_write_json
+
+BUDGET_BYTES = 60 * 1024 * 1024
+VARIANTS = ("static", "flow_only", "kinematic_only", "full")
+
+
+def ship(runs: str | Path, data: str | Path = "data", command: str = "") -> dict:
+    runs, data = Path(runs), Path(data)
+    sources = {"vae": runs / "vae" / "final", "teacher": runs / "teacher" / "final"}
+    sources |= {f"policies/{v}": runs / f"{v}_s3" / "policy" for v in VARIANTS}
+    for name, src in sources.items():
+        if not (src / "weights.safetensors").exists():
+            raise FileNotFoundError(f"{name}: {src} has no weights.safetensors (run the pipeline)")
+    for name, src in sources.items():
+        convert_checkpoint(src, data / name)
+    _, meta = load_checkpoint(data / "policies" / "full")
+    atomic_write_json(data / "descriptor_stats.json", meta["descriptor_stats"])
+    files = {}
+    for f in sorted(data.rglob("*")):
+        if f.is_file() and f.name != "manifest.json":
+            b = f.read_bytes()
+            files[str(f.relative_to(data))] = {
+                "sha256": hashlib.sha256(b).hexdigest(),
+                "bytes": len(b),
+            }
+    total = sum(v["bytes"] for v in files.values())
+    if total > BUDGET_BYTES:
+        raise ValueError(f"the artefacts take {total / 2**20:.1f} MB, over the 60 MB budget")
+    manifest = {
+        "produced_by": command or "python -m dwamlib reproduce",
+        "source_runs": str(runs),
+        "date": time.strftime("%Y-%m-%d"),
+        "stored_dtype": "float16",
+        "total_bytes": total,
+        "files": files,
+    }
+    atomic_write_json(data / "manifest.json", manifest)
+    return manifest
+
+
+def verify(data: str | Path = "data") -> list[str]:
+    """Files whose SHA-256 does not match the manifest (empty when all is well)."""
+    data = Path(data)
+    manifest = json.loads((data / "manifest.json").read_text())
+    bad = []
+    for name, info in manifest["files"].items():
+        p = data / name
+        if not p.exists() or hashlib.sha256(p.read_bytes()).hexdigest() != info["sha256"]:
+            bad.append(name)
+    return bad

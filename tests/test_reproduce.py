@@ -1,0 +1,51 @@
+"""``python -m dwamlib reproduce --quick``: the README's main command, end to end."""
+
+import json
+import subprocess
+import sys
+
+from dwamlib.eval.artefacts import BUDGET_BYTES, verify
+
+VARIANTS = ["static", "flow_only", "kinematic_only", "full"]
+
+
+def test_reproduce_quick_writes_the_results_and_resumes(tmp_path):
+    work, results = tmp_path / "work", tmp_path / "results"
+    cmd = [
+        sys.executable,
+        "-m",
+        "dwamlib",
+        "reproduce",
+        "--quick",
+        "--work",
+        str(work),
+        "--results",
+        str(results),
+        "--workers",
+        "2",
+    ]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=1500)
+    assert res.returncode == 0, res.stderr[-3000:]
+    s = json.loads((results / "summary.json").read_text())
+    assert list(s["ablation"]) == VARIANTS
+    for v in VARIANTS:
+        b = s["ablation"][v]
+        assert set(b) == {"successes", "trials", "sr", "sr_ci95", "ms"}
+        assert b["trials"] == 12 and 0 <= b["successes"] <= 12
+        assert b["sr"] == 100 * b["successes"] / 12
+        lo, hi = b["sr_ci95"]
+        assert 0 <= lo <= b["sr"] <= hi <= 100
+    assert list(s["execution"]) == ["sync", "realcore", "rtc"]
+    assert s["execution"]["sync"]["timing_offset_ms"] > s["execution"]["rtc"]["timing_offset_ms"]
+    assert set(s["latency_study"]) == {"static", "full"}
+    assert s["reconstruction"]["steps"] == 10 and s["query_latency"]["total"]["mean_ms"] > 0
+    for f in ("ablation.md", "execution.md", "ablation.png", "latency.png"):
+        assert (results / f).stat().st_size > 0
+    manifest = json.loads((work / "data" / "manifest.json").read_text())
+    assert manifest["total_bytes"] < BUDGET_BYTES and not verify(work / "data")
+    assert "policies/full/weights.safetensors" in manifest["files"]
+    # a second run finds every step done and rewrites the same numbers
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=1500)
+    assert again.returncode == 0, again.stderr[-3000:]
+    s2 = json.loads((results / "summary.json").read_text())
+    assert s2["ablation"] == s["ablation"] and s2["execution"] == s["execution"]
