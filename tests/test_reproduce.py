@@ -27,7 +27,7 @@ def test_reproduce_quick_writes_the_results_and_resumes(tmp_path):
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=1500)
     assert res.returncode == 0, res.stderr[-3000:]
     s = json.loads((results / "summary.json").read_text())
-    assert list(s["ablation"]) == VARIANTS
+    assert sorted(s["ablation"]) == sorted(VARIANTS)  # (JSON keys are written sorted)
     for v in VARIANTS:
         b = s["ablation"][v]
         assert set(b) == {"successes", "trials", "sr", "sr_ci95", "ms"}
@@ -35,7 +35,7 @@ def test_reproduce_quick_writes_the_results_and_resumes(tmp_path):
         assert b["sr"] == 100 * b["successes"] / 12
         lo, hi = b["sr_ci95"]
         assert 0 <= lo <= b["sr"] <= hi <= 100
-    assert list(s["execution"]) == ["sync", "realcore", "rtc"]
+    assert sorted(s["execution"]) == ["realcore", "rtc", "sync"]
     assert s["execution"]["sync"]["timing_offset_ms"] > s["execution"]["rtc"]["timing_offset_ms"]
     assert set(s["latency_study"]) == {"static", "full"}
     assert s["reconstruction"]["steps"] == 10 and s["query_latency"]["total"]["mean_ms"] > 0
