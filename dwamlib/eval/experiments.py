@@ -61,20 +61,18 @@ def ablation(policies: dict[str, Path], tasks, trials, work: Path, workers=None,
 def execution(
     policy: Path, tasks, trials, work: Path, latency=PAPER_LATENCY, workers=None, max_seconds=None
 ):
-    from dwamlib.deploy.ablation import METRICS
+    from dwamlib.deploy.ablation import execution_ablation
 
-    rows = []
-    for e in ("sync", "realcore", "rtc"):
-        rows += evaluate(
-            {e: policy},
-            tasks,
-            trials,
-            EvalConfig(clock="realtime", execution=e, latency=latency, max_seconds=max_seconds),
-            out=work / "execution.jsonl",
-            workers=workers,
-            desc=f"execution {e}",
-        )
-    return rows, summarise(rows, extra=METRICS)
+    res = execution_ablation(
+        policy,
+        tasks,
+        trials,
+        latency=latency,
+        max_seconds=max_seconds,
+        workers=workers,
+        rows_file=work / "execution.jsonl",
+    )
+    return res["rows"], res["execution"]
 
 
 def latency_study(
