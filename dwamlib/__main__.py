@@ -6,7 +6,7 @@ view                 the viser 3D viewer (live expert or a replay)
 train                a training stage, or --pipeline for all of them
 deploy               a trained policy on the MuJoCo robot in real time (sync|realcore|rtc)
 reproduce [--quick]  collect, train every stage and variant, run the experiments -> results/
-experiment NAME      ablation | execution | latency on trained policies
+experiment NAME      ablation | execution | latency | visual on trained policies
 bench motion|sim|latency|train   benchmarks that print measured numbers
 """
 
@@ -109,7 +109,7 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
 
     exp = sub.add_parser("experiment", help="one experiment on trained policies")
-    exp.add_argument("name", choices=["ablation", "execution", "latency"])
+    exp.add_argument("name", choices=["ablation", "execution", "latency", "visual"])
     exp.add_argument("--runs", required=True, help="a pipeline run folder (<variant>_s3/policy)")
     exp.add_argument("--out", required=True, help="folder for <name>.json / .md and the trials")
     exp.add_argument("--trials", type=int, default=10, help="trials per task")

@@ -4,6 +4,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from dwamlib.eval.artefacts import BUDGET_BYTES, verify
 
 VARIANTS = ["static", "flow_only", "kinematic_only", "full"]
@@ -38,8 +40,13 @@ def test_reproduce_quick_writes_the_results_and_resumes(tmp_path):
     assert sorted(s["execution"]) == ["realcore", "rtc", "sync"]
     assert s["execution"]["sync"]["timing_offset_ms"] > s["execution"]["rtc"]["timing_offset_ms"]
     assert set(s["latency_study"]) == {"static", "full"}
+    vis = s["visual_shifts"]["full"]
+    assert {"id", "background", "object_color", "lighting"} <= set(vis)
+    assert vis["id"]["trials"] == 4  # the four level-1 tasks, one trial each
+    shifts = ("background", "object_color", "lighting")
+    assert vis["ood_ms"] == pytest.approx(sum(vis[k]["ms"] for k in shifts) / 3)
     assert s["reconstruction"]["steps"] == 10 and s["query_latency"]["total"]["mean_ms"] > 0
-    for f in ("ablation.md", "execution.md", "ablation.png", "latency.png"):
+    for f in ("ablation.md", "execution.md", "visual_shifts.md", "ablation.png", "latency.png"):
         assert (results / f).stat().st_size > 0
     manifest = json.loads((work / "data" / "manifest.json").read_text())
     assert manifest["total_bytes"] < BUDGET_BYTES and not verify(work / "data")

@@ -96,6 +96,60 @@ def latency_study(
     return out
 
 
+SHIFTS = ("background", "object_color", "lighting")
+LEVEL1 = tuple(t for t, spec in TASKS.items() if spec.level == 1)
+
+
+def visual_shifts(
+    policies: dict[str, Path], tasks, trials, work: Path, workers=None, max_seconds=None
+) -> dict:
+    """In-distribution and each visual shift (background, object colour, lighting) on the
+    given tasks (the level-1 tasks in ``reproduce``): per policy the blocks, the OOD average
+    and retention = OOD / ID, for the success rate and the manipulation score (None where the
+    in-distribution value is 0)."""
+    out = {}
+    for name, folder in policies.items():
+        res = {}
+        for shift in (None, *SHIFTS):
+            tag = f"{name}/{shift or 'id'}"
+            rows = evaluate(
+                {tag: folder},
+                tasks,
+                trials,
+                EvalConfig(
+                    clock="sync", execution="sync", visual_shift=shift, max_seconds=max_seconds
+                ),
+                out=work / "visual.jsonl",
+                workers=workers,
+                desc=f"visual {tag}",
+            )
+            res[shift or "id"] = _strip(summarise(rows)[tag])
+        for key in ("sr", "ms"):
+            ood = float(np.mean([res[s][key] for s in SHIFTS]))
+            res[f"ood_{key}"] = ood
+            res[f"retention_{key}"] = ood / res["id"][key] if res["id"][key] > 0 else None
+        out[name] = res
+    return out
+
+
+def visual_table(study: dict) -> str:
+    lines = [
+        "| policy | ID SR % | "
+        + " | ".join(f"{s} SR %" for s in SHIFTS)
+        + " | OOD SR % | retention SR | ID MS | OOD MS | retention MS |",
+        "|" + "---|" * (7 + len(SHIFTS)),
+    ]
+    for name, r in study.items():
+        ret = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+        lines.append(
+            f"| {name} | {r['id']['sr']:.1f} ({r['id']['successes']}/{r['id']['trials']}) | "
+            + " | ".join(f"{r[s]['sr']:.1f}" for s in SHIFTS)
+            + f" | {r['ood_sr']:.1f} | {ret(r['retention_sr'])} | {r['id']['ms']:.1f} | "
+            f"{r['ood_ms']:.1f} | {ret(r['retention_ms'])} |"
+        )
+    return "\n".join(lines)
+
+
 def query_latency(policy: Path, queries: int) -> dict:
     """ms per query by part over ``queries`` queries of the full policy driving the robot, a
     query every 4 control steps (2 threads, after 3 warm-up queries)."""
@@ -209,6 +263,7 @@ class ReproduceConfig:
     latency_trials: int = 3
     latencies: tuple[float, ...] = (0.0, 0.1, 0.2, 0.4)
     latency_tasks: tuple[str, ...] = ("line_cube", "line_car", "tt_cube", "complex_cube_a")
+    visual_trials: int = 10
     query_latency_queries: int = 1000
     max_seconds: float | None = None
     tasks: tuple[str, ...] = field(default_factory=lambda: tuple(TASKS))
@@ -269,6 +324,14 @@ def reproduce(
         workers,
         ms,
     )
+    vis = visual_shifts(
+        {"static": pol["static"], "full": pol["full"]},
+        list(LEVEL1),
+        cfg.visual_trials,
+        ev,
+        workers,
+        ms,
+    )
     ql = query_latency(pol["full"], cfg.query_latency_queries)
     timings["experiments_s"] = time.time() - t2
     rec_path = work / "runs" / "distill" / "reconstruction.json"
@@ -293,6 +356,7 @@ def reproduce(
             for e, b in exe.items()
         },
         "latency_study": lat,
+        "visual_shifts": vis,
         "failures": {v: b["failures"] for v, b in abl.items()},
         "reconstruction": recon,
         "query_latency": ql,
@@ -312,6 +376,7 @@ def reproduce(
     paper = {v: f"{PAPER_ABLATION[v][0]} / {PAPER_ABLATION[v][1]}" for v in VARIANTS}
     atomic_write_text(results / "ablation.md", markdown_table(abl, "variant", paper) + "\n")
     atomic_write_text(results / "execution.md", exe_table(exe) + "\n")
+    atomic_write_text(results / "visual_shifts.md", visual_table(vis) + "\n")
     ablation_figure(abl, results / "ablation.png")
     latency_figure(lat, results / "latency.png")
     from dwamlib.eval.artefacts import ship
@@ -330,7 +395,8 @@ def reproduce(
 
 
 def run_experiment(args) -> dict:
-    """``python -m dwamlib experiment ablation|execution|latency --runs R --out O``."""
+    """``python -m dwamlib experiment ablation|execution|latency|visual --runs R --out O``
+    (``visual`` defaults to the level-1 tasks)."""
     from dwamlib.deploy.ablation import markdown_table as exe_table
 
     runs, out = Path(args.runs), Path(args.out)
@@ -349,6 +415,16 @@ def run_experiment(args) -> dict:
         lat = PAPER_LATENCY if args.latency is None else args.latency
         _, res = execution(pol["full"], tasks, args.trials, out, lat, args.workers, ms)
         table = exe_table(res)
+    elif args.name == "visual":
+        res = visual_shifts(
+            {"static": pol["static"], "full": pol["full"]},
+            tasks if args.tasks != "all" else list(LEVEL1),
+            args.trials,
+            out,
+            args.workers,
+            ms,
+        )
+        table = visual_table(res)
     else:
         res = latency_study(
             {"static": pol["static"], "full": pol["full"]},
