@@ -278,6 +278,7 @@ class ReproduceConfig:
             latencies=(0.0, 0.2),
             latency_tasks=("line_cube",),
             query_latency_queries=20,
+            visual_trials=1,
             max_seconds=6.0,
         )
 
