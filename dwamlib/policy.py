@@ -74,8 +74,7 @@ class Policy:
         torch.manual_seed(seed)
         cfg = cfg or ModelConfig.tiny(variant="full")
         model = DynamicWAM(cfg)
-        nn_init = torch.nn.init
-        nn_init.normal_(model.action.head.weight, std=0.1)  # zero-initialised for training
+        torch.nn.init.normal_(model.action.head.weight, std=0.1)  # zero-initialised for training
         mean = np.concatenate([HOME_Q, [1.0]])
         return cls(
             model,
@@ -165,8 +164,7 @@ class Policy:
         actions = self.action_norm.denormalise(a[0].numpy())
         if not return_future:
             return actions
-        current = condition_video(images[self.camera][None], motion.flow_rgb[None], self.cfg)
-        first = self.vae.encode(current[:, -1:])  # the current frame alone (causal VAE)
+        first = self.vae.encode(video[:, -1:])  # the current frame alone (causal VAE)
         frames = self.vae.decode(torch.cat([first, z], dim=2))[0, 1:].clamp(0, 1)
         return actions, frames.permute(0, 2, 3, 1).numpy()
 
@@ -175,12 +173,8 @@ class Policy:
         # the previous chunk overlaps this one by the n actions it had left at the query:
         # freeze d of them, let the weights decay until n (s = H - n executed actions)
         h, n = cfg.chunk, min(len(prev), cfg.chunk)
-        prefix_end = n
-        d = max(0, min(int(delay), prefix_end))
-        shape_v = (1, cfg.latent_channels, cfg.future_latent_frames, *cfg.latent_grid)
-        field = self.model.action_field(
-            x, num_steps, cache, torch.randn(shape_v, generator=generator)
-        )
+        d = max(0, min(int(delay), n))
+        field = self.model.action_field(x, num_steps, cache, generator=generator)
         noise = torch.randn(1, h, cfg.action_size, generator=generator).to(field.dtype)
         y = np.zeros((h, cfg.action_size), dtype=np.float32)
         y[:n] = self.action_norm.normalise(prev[:n])
@@ -192,7 +186,7 @@ class Policy:
             noise,
             y,
             inference_delay=d,
-            prefix_end=prefix_end,
+            prefix_end=n,
             schedule=rtc.schedule,
             max_guidance_weight=rtc.max_guidance_weight,
             sigmas=field.sigmas,

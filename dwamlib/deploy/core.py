@@ -82,13 +82,13 @@ class ChunkExecutor:
         self.latency_margin = latency_margin
         self.queue = ActionQueue(prefetch=self.rtc.prefetch)
         self.latency = LatencyTracker()
-        self._chunks: list[tuple[int, int, int]] = []  # (id, arrival step, index shift)
+        self.obs_steps: list[int] = []  # per delivered chunk (its id): its observation's step
         self._where: dict[int, tuple[int, int]] = {}  # step -> (chunk id, index)
 
     def wants_query(self) -> bool:
         if self.execution == "sync":
             return len(self.queue) == 0
-        return len(self.queue) < self.prefetch()
+        return self.queue.needs_query(self.prefetch())
 
     def prefetch(self) -> int:
         """Query when fewer actions than this remain: the paper's 4, or d + 1 if the delay d of
@@ -121,7 +121,7 @@ class ChunkExecutor:
         """Enter a finished chunk; returns its id."""
         if latency is not None:
             self.latency.record(latency)
-        cid = len(self._chunks)
+        cid = len(self.obs_steps)
         now = self.queue.step
         if self.execution == "sync":
             self.queue.push(chunk, now)
@@ -132,7 +132,7 @@ class ChunkExecutor:
                 blend = (self.rtc.blend_overlap, self.rtc.blend_max_weight)
             self.queue.push(chunk, obs_step, blend=blend)
             shift = now - obs_step
-        self._chunks.append((cid, now, shift))
+        self.obs_steps.append(obs_step)
         for i in range(len(chunk) - shift):
             self._where[now + i] = (cid, i + shift)
         return cid
@@ -147,13 +147,13 @@ class ChunkExecutor:
         return a, cid, idx
 
 
-def _record(trace, ex, step, t, a, q, cid, idx, obs_steps, in_flight):
+def _record(trace, ex, step, t, a, q, cid, idx, in_flight):
     trace.steps.append(step)
     trace.times.append(t)
     trace.executed.append(a is not None)
     trace.q.append(np.array(q, dtype=np.float64))
     trace.chunk.append(cid)
-    trace.offset.append(step - obs_steps[cid] - idx if cid >= 0 else 0)
+    trace.offset.append(step - ex.obs_steps[cid] - idx if cid >= 0 else 0)
     trace.queue_len.append(len(ex.queue))
     trace.in_flight.append(in_flight)
 
@@ -233,7 +233,7 @@ def simulate_execution(
     obs = env.reset(seed)
     history = policy.new_history()
     q_cmd, info = np.asarray(obs.state[:7], np.float64), None
-    pending, obs_steps, k = None, {}, 0
+    pending, k = None, 0
     limit = max_seconds if max_seconds is not None else float("inf")
     while not env.done and k * CONTROL_DT < limit:
         image = env.render(policy.camera)
@@ -253,7 +253,6 @@ def simulate_execution(
         if pending is not None and pending[2] <= k:
             chunk, s, _, lat = pending
             cid = ex.deliver(chunk, s, lat)
-            obs_steps[cid] = s
             trace.chunks.append(dict(id=cid, obs_step=s, arrival=k, latency=lat, chunk=chunk))
             pending = None
         a, cid, idx = ex.pop()
@@ -263,7 +262,7 @@ def simulate_execution(
         else:
             q_cmd = safe[0]
             _, info = env.step(np.concatenate([q_cmd, [safe[1]]]))
-        _record(trace, ex, k, k * CONTROL_DT, a, q_cmd, cid, idx, obs_steps, pending is not None)
+        _record(trace, ex, k, k * CONTROL_DT, a, q_cmd, cid, idx, pending is not None)
         if on_tick is not None:
             on_tick(k, ex, trace)
         k += 1
@@ -435,7 +434,7 @@ class RealCore:
     def _loop(self, seconds: float) -> None:
         robot, ex, tr = self.robot, self.ex, self.trace
         q_cmd = np.asarray(robot.read_state()[:7], np.float64)
-        in_flight_since, timed_out, obs_steps, k = None, False, {}, 0
+        in_flight_since, timed_out, k = None, False, 0
         t_start = robot.now()
         while k * self.dt < seconds and not robot.done and not self._stop.is_set():
             target = t_start + k * self.dt
@@ -457,7 +456,6 @@ class RealCore:
                     raise InferenceError(f"inference failed: {res!r}") from res
                 chunk, s, lat, flow = res
                 cid = ex.deliver(chunk, s, lat)
-                obs_steps[cid] = s
                 tr.chunks.append(dict(id=cid, obs_step=s, arrival=k, latency=lat))
                 self.last_chunk, self.last_flow = chunk, flow
                 in_flight_since = None
@@ -481,9 +479,7 @@ class RealCore:
             else:
                 q_cmd = safe[0]
                 robot.command(q_cmd, safe[1])
-            _record(
-                tr, ex, k, now - t_start, a, q_cmd, cid, idx, obs_steps, in_flight_since is not None
-            )
+            _record(tr, ex, k, now - t_start, a, q_cmd, cid, idx, in_flight_since is not None)
             if self.on_tick is not None:
                 self.on_tick(k, self)
             k += 1

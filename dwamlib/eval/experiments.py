@@ -40,6 +40,10 @@ PAPER_ABLATION = {  # SR %: (DOMINO, real world)
 PAPER_LATENCY = 0.1737  # s per query on an RTX 5090 (paper)
 
 
+def _paper_column(variants) -> dict[str, str]:
+    return {v: f"{PAPER_ABLATION[v][0]} / {PAPER_ABLATION[v][1]}" for v in variants}
+
+
 def _strip(block: dict) -> dict:
     keep = ("successes", "trials", "sr", "sr_ci95", "ms")
     return {k: block[k] for k in keep}
@@ -374,7 +378,7 @@ def reproduce(
     atomic_write_json(results / "summary.json", summary)
     from dwamlib.deploy.ablation import markdown_table as exe_table
 
-    paper = {v: f"{PAPER_ABLATION[v][0]} / {PAPER_ABLATION[v][1]}" for v in VARIANTS}
+    paper = _paper_column(VARIANTS)
     atomic_write_text(results / "ablation.md", markdown_table(abl, "variant", paper) + "\n")
     atomic_write_text(results / "execution.md", exe_table(exe) + "\n")
     atomic_write_text(results / "visual_shifts.md", visual_table(vis) + "\n")
@@ -409,7 +413,7 @@ def run_experiment(args) -> dict:
         if not avail:
             raise FileNotFoundError(f"no trained policies under {runs} (<variant>_s3/policy)")
         _, res = ablation(avail, tasks, args.trials, out, args.workers, ms)
-        paper = {v: f"{PAPER_ABLATION[v][0]} / {PAPER_ABLATION[v][1]}" for v in avail}
+        paper = _paper_column(avail)
         table = markdown_table(res, "variant", paper)
         ablation_figure(res, out / "ablation.png")
     elif args.name == "execution":

@@ -83,9 +83,9 @@ class ActionQueue:
                 else (np.zeros((0,) + self._plan.shape[1:]))
             )
 
-    def needs_query(self) -> bool:
-        """Fewer than ``prefetch`` actions remain (the paper queries at 4)."""
-        return len(self) < self.prefetch
+    def needs_query(self, prefetch: int | None = None) -> bool:
+        """Fewer than ``prefetch`` actions remain (default: the queue's own, the paper's 4)."""
+        return len(self) < (self.prefetch if prefetch is None else prefetch)
 
     def push(
         self,
