@@ -59,6 +59,11 @@ class Policy:
         self.descriptor_stats = descriptor_stats
         self.state_norm, self.action_norm = state_norm, action_norm
         self.motion_cfg = motion_cfg
+        if motion_cfg.history_count != model.cfg.history_count:
+            raise ValueError(
+                f"the motion history has K = {motion_cfg.history_count} intervals, the model "
+                f"K = {model.cfg.history_count}"
+            )
         self.text = text_encoder or TextEncoder(max_tokens=model.cfg.text_tokens)
         self.camera = camera
         self.meta = meta or {}
@@ -86,7 +91,7 @@ class Policy:
         )
 
     def new_history(self) -> MotionHistory:
-        return MotionHistory(self.motion_cfg)
+        return MotionHistory(self.motion_cfg, keep_rgb=self.cfg.history_kind == "rgb")
 
     def __call__(
         self,
@@ -134,7 +139,8 @@ class Policy:
             motion.features, motion.interval_valid, motion.acceleration_valid
         )
         t1 = time.perf_counter()
-        video = condition_video(images[self.camera][None], motion.flow_rgb[None], self.cfg)
+        past = None if motion.past_rgb is None else motion.past_rgb[None]
+        video = condition_video(images[self.camera][None], motion.flow_rgb[None], self.cfg, past)
         cond = self.vae.encode(video)
         t2 = time.perf_counter()
         text, mask = self.text.encode([instruction])

@@ -4,10 +4,13 @@ Each episode is the scripted expert acting in the simulator; it is written atomi
 interrupted collection resumes by skipping the episodes already on disk. Episodes run in parallel
 worker processes. Afterwards the history flow of every episode is precomputed with
 ``dwamlib.motion`` and the descriptor statistics are fitted on the training split.
+``derive_motion`` gives the same episodes another motion configuration (the history-length,
+stride and rendering-scale experiment) without recording them again.
 """
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import os
 from dataclasses import asdict, dataclass
@@ -156,42 +159,117 @@ def collect(
                 skipped += 1
             else:
                 jobs.append((t, s, str(out), cfg_dict))
-    workers = workers or max(1, min(len(jobs), os.cpu_count() or 1))
+    n_workers = workers or max(1, min(len(jobs), os.cpu_count() or 1))
     results = []
     if jobs:
         bar = tqdm(total=len(jobs), desc="collect", unit="episode", disable=not progress)
-        if workers == 1:
+        if n_workers == 1:
             for j in jobs:
                 results.append(_work(j))
                 bar.update()
         else:
-            with _pool_context().Pool(workers) as pool:
+            with _pool_context().Pool(n_workers) as pool:
                 for r in pool.imap_unordered(_work, jobs):
                     results.append(r)
                     bar.update()
         bar.close()
-    # history flow beside every episode, then descriptor statistics on the training split
+    compute_motion(out, cfg.flow_camera, motion_cfg, workers=workers, progress=progress)
+    summary = write_manifest(out, cfg, motion_cfg)
+    summary.update(collected=len(results), skipped=skipped)
+    return summary
+
+
+def compute_motion(
+    out: Path,
+    flow_camera: str,
+    motion_cfg: MotionConfig,
+    *,
+    workers: int | None = None,
+    progress: bool = True,
+) -> int:
+    """History flow beside every episode of ``out`` (``out/motion``), skipping files already
+    computed with ``motion_cfg``. Returns the number of episodes computed."""
+    from tqdm.auto import tqdm
+
+    out = Path(out)
+    (out / "motion").mkdir(parents=True, exist_ok=True)
     names = sorted(p.stem for p in (out / "episodes").glob("*.npz"))
-    mjobs = []
-    mdict = {**motion_cfg.to_dict(), "_camera": cfg.flow_camera}
-    for n in names:
-        mp_path = out / "motion" / f"{n}.npz"
-        if not is_complete_motion(mp_path, motion_cfg):
-            mjobs.append((out / "episodes" / f"{n}.npz", mp_path, dict(mdict)))
-    if mjobs:
-        bar = tqdm(total=len(mjobs), desc="history flow", unit="episode", disable=not progress)
+    mdict = {**motion_cfg.to_dict(), "_camera": flow_camera}
+    jobs = [
+        (out / "episodes" / f"{n}.npz", out / "motion" / f"{n}.npz", dict(mdict))
+        for n in names
+        if not is_complete_motion(out / "motion" / f"{n}.npz", motion_cfg)
+    ]
+    if jobs:
+        workers = workers or max(1, min(len(jobs), os.cpu_count() or 1))
+        bar = tqdm(total=len(jobs), desc="history flow", unit="episode", disable=not progress)
         if workers == 1:
-            for j in mjobs:
+            for j in jobs:
                 _motion_work(j)
                 bar.update()
         else:
             with _pool_context().Pool(workers) as pool:
-                for _ in pool.imap_unordered(_motion_work, mjobs):
+                for _ in pool.imap_unordered(_motion_work, jobs):
                     bar.update()
         bar.close()
-    summary = write_manifest(out, cfg, motion_cfg)
-    summary.update(collected=len(results), skipped=skipped)
-    return summary
+    return len(jobs)
+
+
+def derive_motion(
+    src: str | os.PathLike,
+    dst: str | os.PathLike,
+    motion_cfg: MotionConfig,
+    *,
+    workers: int | None = None,
+    progress: bool = True,
+) -> dict:
+    """The dataset ``src`` with its history flow recomputed under ``motion_cfg`` (another K,
+    Delta or rendering scale) in ``dst``: the episodes are linked, not copied; motion files,
+    descriptor statistics and the manifest are new. Resumable. Returns a summary."""
+    src, dst = Path(src).resolve(), Path(dst)
+    mpath = src / "manifest.json"
+    if not mpath.exists():
+        raise FileNotFoundError(f"{mpath} not found: is {src} a dwamlib dataset?")
+    manifest = json.loads(mpath.read_text())
+    dst.mkdir(parents=True, exist_ok=True)
+    link = dst / "episodes"
+    if link.is_symlink() or link.exists():
+        if link.resolve() != (src / "episodes").resolve():
+            raise FileExistsError(f"{link} exists and is not a link to {src / 'episodes'}")
+    else:
+        link.symlink_to(src / "episodes", target_is_directory=True)
+    computed = compute_motion(
+        dst, manifest["flow_camera"], motion_cfg, workers=workers, progress=progress
+    )
+    manifest["motion"] = motion_cfg.to_dict()
+    manifest["derived_from"] = str(src)
+    stats = fit_descriptor_stats(dst, manifest["episodes"], motion_cfg)
+    atomic_write_json(dst / "manifest.json", manifest)
+    return dict(
+        episodes=len(manifest["episodes"]),
+        computed=computed,
+        descriptor_stats=stats is not None,
+        out=str(dst),
+    )
+
+
+def fit_descriptor_stats(
+    out: Path, entries: list[dict], motion_cfg: MotionConfig
+) -> DescriptorStats | None:
+    """Standardisation statistics over the successful training episodes, saved beside them."""
+    feats, ivs, avs = [], [], []
+    for e in entries:
+        if e["split"] == "train" and e["success"]:
+            em = EpisodeMotion.load(Path(out) / "motion" / f"{e['name']}.npz", motion_cfg)
+            f, iv, av = em.descriptors()
+            feats.append(f)
+            ivs.append(iv)
+            avs.append(av)
+    if not feats:
+        return None
+    stats = DescriptorStats.fit(np.concatenate(feats), np.concatenate(ivs), np.concatenate(avs))
+    stats.save(Path(out) / "descriptor_stats.json")
+    return stats
 
 
 def is_complete_motion(path: Path, motion_cfg: MotionConfig) -> bool:
@@ -204,10 +282,9 @@ def is_complete_motion(path: Path, motion_cfg: MotionConfig) -> bool:
 
 def write_manifest(out: Path, cfg: CollectConfig, motion_cfg: MotionConfig) -> dict:
     """Index every episode, fit descriptor statistics on the training split, write the manifest."""
-    entries, feats, ivs, avs = [], [], [], []
+    entries = []
     for p in sorted((out / "episodes").glob("*.npz")):
-        ep = load_episode(p)
-        m = ep.meta
+        m = load_episode(p).meta
         entries.append(
             dict(
                 name=p.stem,
@@ -221,16 +298,7 @@ def write_manifest(out: Path, cfg: CollectConfig, motion_cfg: MotionConfig) -> d
                 failure_reason=m["failure_reason"],
             )
         )
-        if m["split"] == "train" and m["success"]:
-            em = EpisodeMotion.load(out / "motion" / f"{p.stem}.npz", motion_cfg)
-            f, iv, av = em.descriptors()
-            feats.append(f)
-            ivs.append(iv)
-            avs.append(av)
-    stats = None
-    if feats:
-        stats = DescriptorStats.fit(np.concatenate(feats), np.concatenate(ivs), np.concatenate(avs))
-        stats.save(out / "descriptor_stats.json")
+    stats = fit_descriptor_stats(out, entries, motion_cfg)
     manifest = dict(
         format_version=1,
         cameras=list(cfg.cameras),

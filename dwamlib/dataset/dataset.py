@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from dwamlib.dataset.format import Episode, load_episode
-from dwamlib.motion import DescriptorStats, EpisodeMotion, MotionConfig
+from dwamlib.motion import DescriptorStats, EpisodeMotion, MotionConfig, past_frames
 
 
 @dataclass(frozen=True)
@@ -157,6 +157,8 @@ def make_batch(
     Keys (B = len(items), V = cameras, K = history intervals, F = future frames):
         images (B, V, H, W, 3) uint8       current frames
         flow_rgb (B, K, h, w, 3) uint8     history-flow renderings R_1..R_K
+        past_rgb (B, K, H, W, 3) uint8     flow-camera frames at the intervals' starts (black
+                                           before the episode's first frame)
         features (B, K, 12) float32        raw descriptors
         features_std (B, K, 12) float32    standardised with the dataset's statistics (if fitted)
         interval_valid, acceleration_valid (B, K) bool
@@ -171,6 +173,7 @@ def make_batch(
         for k in (
             "images",
             "flow_rgb",
+            "past_rgb",
             "features",
             "interval_valid",
             "acceleration_valid",
@@ -192,6 +195,8 @@ def make_batch(
         obs = em.observation(t)
         out["images"].append(np.stack([ep.images[c][t] for c in cfg.cameras]))
         out["flow_rgb"].append(obs.flow_rgb)
+        cam = ep.images[dataset.flow_camera]
+        out["past_rgb"].append(past_frames(cam.__getitem__, obs.intervals[:, 0], cam.shape[1:]))
         out["features"].append(obs.features)
         out["interval_valid"].append(obs.interval_valid)
         out["acceleration_valid"].append(obs.acceleration_valid)

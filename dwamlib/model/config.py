@@ -13,6 +13,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 
 VARIANTS = ("static", "flow_only", "kinematic_only", "full")
+# a control the paper does not run: the past RGB frames at the history endpoints in place of the
+# flow renderings, same geometry, no kinematic tokens (compare with flow_only)
+CONTROL_VARIANTS = ("rgb_history",)
 
 
 @dataclass(frozen=True)
@@ -127,7 +130,11 @@ class ModelConfig:
         )
         need(self.history_count >= 1, "history_count", "must be >= 1")
         need(self.registers >= 0, "registers", "must be >= 0")
-        need(self.variant in VARIANTS, "variant", f"must be one of {VARIANTS}")
+        need(
+            self.variant in VARIANTS + CONTROL_VARIANTS,
+            "variant",
+            f"must be one of {VARIANTS + CONTROL_VARIANTS}",
+        )
         need(self.shift > 0, "shift", "must be > 0")
         need(
             0 <= self.cached_video_steps <= self.sampling_steps,
@@ -143,6 +150,14 @@ class ModelConfig:
         h, w = self.latent_grid
         need(h % ph == 0 and w % pw == 0, "latent_grid", f"must be divisible by patch {self.patch}")
         need(pt == 1, "patch", "the temporal patch must be 1")
+        if self.uses_flow:
+            want = self.vae.latent_frames(self.condition_frames)
+            need(
+                self.condition_latent_frames == want,
+                "condition_latent_frames",
+                f"K = {self.history_count} history frames + the current image "
+                f"(+ {self.condition_pad} black padding frames) encode to {want} latent frames",
+            )
 
     # ----------------------------------------------------------------------------------------
     @property
@@ -151,8 +166,16 @@ class ModelConfig:
 
     @property
     def uses_flow(self) -> bool:
-        """History-flow frames in the condition (black frames for kinematic_only)."""
+        """History frames in the condition: flow renderings, black frames for kinematic_only,
+        past RGB frames for the rgb_history control."""
         return self.variant != "static"
+
+    @property
+    def history_kind(self) -> str:
+        """What fills the K history slots of the condition: none, flow, black or rgb."""
+        return {"static": "none", "kinematic_only": "black", "rgb_history": "rgb"}.get(
+            self.variant, "flow"
+        )
 
     @property
     def uses_kinematic_tokens(self) -> bool:
@@ -163,9 +186,15 @@ class ModelConfig:
         return (self.latent_grid[0] // self.patch[1]) * (self.latent_grid[1] // self.patch[2])
 
     @property
+    def condition_pad(self) -> int:
+        """Black frames put before R_1 so that the VAE sees 1 + 4k frames (K = 2 -> 2; 0 for the
+        paper's K = 4). Black is what an invalid interval renders to: no frame is invented."""
+        return (-self.history_count) % self.vae.temporal_factor if self.uses_flow else 0
+
+    @property
     def condition_frames(self) -> int:
-        """Frames given to the VAE for the condition: [R_1..R_K, O_t], or [O_t] for static."""
-        return self.history_count + 1 if self.uses_flow else 1
+        """Frames given to the VAE for the condition: [pad, R_1..R_K, O_t], or [O_t] for static."""
+        return self.condition_pad + self.history_count + 1 if self.uses_flow else 1
 
     @property
     def condition_tokens(self) -> int:
@@ -208,7 +237,7 @@ class ModelConfig:
     @classmethod
     def paper(cls, **overrides) -> ModelConfig:
         """The paper's configuration (849.2M video + 139.6M action parameters)."""
-        return cls(**overrides)
+        return cls(**_fit_condition({}, overrides))
 
     @classmethod
     def tiny(cls, **overrides) -> ModelConfig:
@@ -217,8 +246,7 @@ class ModelConfig:
         base = dict(
             _TINY_COMMON, video_layers=4, video_dim=192, video_ffn=576, heads=6, action_layers=4
         )
-        base.update(overrides)
-        return cls(**base)
+        return cls(**_fit_condition(base, overrides))
 
     @classmethod
     def teacher_tiny(cls, **overrides) -> ModelConfig:
@@ -226,8 +254,18 @@ class ModelConfig:
         base = dict(
             _TINY_COMMON, video_layers=8, video_dim=256, video_ffn=768, heads=8, action_layers=8
         )
-        base.update(overrides)
-        return cls(**base)
+        return cls(**_fit_condition(base, overrides))
+
+
+def _fit_condition(base: dict, overrides: dict) -> dict:
+    """The preset with ``overrides``; a changed ``history_count`` brings its condition latent
+    frame count along unless that is given too."""
+    out = dict(base, **overrides)
+    if "history_count" in overrides and "condition_latent_frames" not in overrides:
+        vae = out.get("vae", ModelConfig.__dataclass_fields__["vae"].default)
+        k = out["history_count"]
+        out["condition_latent_frames"] = vae.latent_frames(k + 1 + (-k) % vae.temporal_factor)
+    return out
 
 
 # what the tiny student and its teacher share: the latent space, the text, the action expert

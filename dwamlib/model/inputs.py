@@ -3,7 +3,8 @@
 The condition video is ``[R_1, ..., R_K, O_t]`` along time (paper "History-Flow Conditioning"):
 the K history-flow renderings and the current head image, encoded by the frozen VAE. Variants:
 ``static`` encodes ``[O_t]`` alone; ``kinematic_only`` replaces the renderings by black frames
-with the same geometry (paper "w/o flow").
+with the same geometry (paper "w/o flow"); the ``rgb_history`` control puts the past head frames
+there instead. Where K + 1 is not 1 + 4k, black frames lead (``ModelConfig.condition_pad``).
 """
 
 from __future__ import annotations
@@ -60,19 +61,42 @@ def _resize(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return out.reshape(*frames.shape[:-3], size[0], size[1], 3)
 
 
-def condition_video(current: np.ndarray, flow_rgb: np.ndarray, cfg: ModelConfig) -> torch.Tensor:
-    """current (B, H, W, 3) uint8 and flow_rgb (B, K, h, w, 3) uint8 -> (B, T, 3, H', W') in
-    [0, 1] at the VAE's image size, T = K + 1 (or 1 for ``static``)."""
+def condition_video(
+    current: np.ndarray,
+    flow_rgb: np.ndarray | None,
+    cfg: ModelConfig,
+    past_rgb: np.ndarray | None = None,
+) -> torch.Tensor:
+    """The condition video (B, T, 3, H', W') in [0, 1] at the VAE's image size.
+
+    current (B, H, W, 3) uint8; flow_rgb (B, K, h, w, 3) uint8, the history-flow renderings;
+    past_rgb (B, K, H, W, 3) uint8, the head frames at the intervals' start points (only the
+    ``rgb_history`` control reads them). T = pad + K + 1, where ``cfg.condition_pad`` black frames
+    lead so that the VAE sees 1 + 4k frames; T = 1 for ``static``.
+    """
     size = cfg.vae.image_size
     cur = _resize(np.asarray(current), size)[:, None]
-    if not cfg.uses_flow:
-        frames = cur
-    else:
-        flow = _resize(np.asarray(flow_rgb), size)
-        if cfg.variant == "kinematic_only":
-            flow = np.zeros_like(flow)
-        frames = np.concatenate([flow, cur], axis=1)
-    return torch.from_numpy(frames).permute(0, 1, 4, 2, 3).float() / 255.0
+    kind = cfg.history_kind
+    if kind == "none":
+        return _to_tensor(cur)
+    src = past_rgb if kind == "rgb" else flow_rgb
+    if src is None:
+        what = "past_rgb (the past head frames)" if kind == "rgb" else "flow_rgb"
+        raise ValueError(f"the {cfg.variant} variant needs {what}")
+    src = np.asarray(src)
+    if src.ndim != 5 or src.shape[1] != cfg.history_count:
+        raise ValueError(
+            f"history frames must be (B, K={cfg.history_count}, H, W, 3), got {src.shape}"
+        )
+    hist = _resize(src, size)
+    if kind == "black":
+        hist = np.zeros_like(hist)
+    pad = np.zeros((len(hist), cfg.condition_pad, *hist.shape[2:]), np.uint8)
+    return _to_tensor(np.concatenate([pad, hist, cur], axis=1))
+
+
+def _to_tensor(frames: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 1, 4, 2, 3).float() / 255.0
 
 
 def future_video(current: np.ndarray, future: np.ndarray, cfg: ModelConfig) -> torch.Tensor:
@@ -82,7 +106,7 @@ def future_video(current: np.ndarray, future: np.ndarray, cfg: ModelConfig) -> t
     frames = np.concatenate(
         [_resize(np.asarray(current), size)[:, None], _resize(np.asarray(future), size)], axis=1
     )
-    return torch.from_numpy(frames).permute(0, 1, 4, 2, 3).float() / 255.0
+    return _to_tensor(frames)
 
 
 def make_inputs(

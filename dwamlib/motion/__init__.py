@@ -37,6 +37,7 @@ from dwamlib.motion.history import (
     history_ends,
     history_intervals,
     motion_observation,
+    past_frames,
     precompute_episode,
 )
 
@@ -58,6 +59,7 @@ __all__ = [
     "masked_flow",
     "masked_flow_from_fields",
     "motion_observation",
+    "past_frames",
     "precompute_episode",
     "render_flow",
     "render_scale",

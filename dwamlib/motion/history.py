@@ -14,6 +14,7 @@ computes each of them once, and ``MotionHistory`` keeps the ones it has computed
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import math
@@ -51,6 +52,9 @@ class MotionObservation:
         acceleration_valid: (K,) bool.
         pixel_valid: (K, h, w) bool reliability masks.
         intervals: (K, 2) int64 frame indices [start, end] (start may be negative = before onset).
+        past_rgb: (K, H, W, 3) uint8 frames at the intervals' start points (black before the
+            episode's first frame), or None; only a history built with ``keep_rgb`` fills it
+            (the ``rgb_history`` control variant reads it).
     """
 
     flow_rgb: np.ndarray
@@ -59,6 +63,17 @@ class MotionObservation:
     acceleration_valid: np.ndarray
     pixel_valid: np.ndarray
     intervals: np.ndarray
+    past_rgb: np.ndarray | None = None
+
+
+def past_frames(
+    frame_of: Callable[[int], np.ndarray], starts: np.ndarray, shape: tuple[int, ...]
+) -> np.ndarray:
+    """The RGB frames (K, H, W, 3) uint8 at the intervals' start indices; black where an index
+    is < 0 (before the episode's first frame: no frame is invented). ``frame_of(i)`` is only
+    asked for indices >= 0; ``shape`` is one frame's (H, W, 3)."""
+    black = np.zeros(shape, np.uint8)
+    return np.stack([frame_of(int(s)) if s >= 0 else black for s in starts])
 
 
 @dataclass(frozen=True)
@@ -316,8 +331,9 @@ class MotionHistory:
     equals ``motion_observation`` on the same frames and timestamps.
     """
 
-    def __init__(self, cfg: MotionConfig = _DEFAULT):
+    def __init__(self, cfg: MotionConfig = _DEFAULT, *, keep_rgb: bool = False):
         self.cfg = cfg
+        self.keep_rgb = keep_rgb  # also keep the RGB frames: observations carry ``past_rgb``
         self.reset()
 
     def reset(self) -> None:
@@ -325,6 +341,7 @@ class MotionHistory:
         window = self.cfg.history_span + 1
         self._gray: deque[np.ndarray] = deque(maxlen=window)
         self._times: deque[float] = deque(maxlen=window)
+        self._rgb: deque[np.ndarray] = deque(maxlen=window if self.keep_rgb else 0)
         self._cache: dict[int, IntervalResult] = {}
         self._count = 0
         self._shape: tuple[int, ...] | None = None
@@ -350,6 +367,8 @@ class MotionHistory:
         self._shape = frame_rgb.shape
         self._gray.append(to_flow_gray(frame_rgb, self.cfg))
         self._times.append(ts)
+        if self.keep_rgb:
+            self._rgb.append(frame_rgb.copy())
         self._count += 1
         oldest_needed = self._count - 1 - self.cfg.history_count * self.cfg.policy_stride
         for e in [e for e in self._cache if e < oldest_needed]:
@@ -376,4 +395,8 @@ class MotionHistory:
                 self.intervals_computed += 1
             results.append(self._cache[e])
         base = self._count - len(self._times)
-        return _assemble(results, intervals, lambda i: self._times[i - base], self.cfg)
+        obs = _assemble(results, intervals, lambda i: self._times[i - base], self.cfg)
+        if not self.keep_rgb:
+            return obs
+        rgb = past_frames(lambda i: self._rgb[i - base], obs.intervals[:, 0], self._shape)
+        return dataclasses.replace(obs, past_rgb=rgb)

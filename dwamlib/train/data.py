@@ -115,6 +115,12 @@ class LatentBatcher:
         )
         if dataset.descriptor_stats is None:
             raise ValueError(f"{dataset.root} has no descriptor statistics")
+        if dataset.motion_cfg.history_count != model_cfg.history_count:
+            raise ValueError(
+                f"{dataset.root} has K = {dataset.motion_cfg.history_count} history intervals, "
+                f"the model K = {model_cfg.history_count}: build the model with "
+                f"ModelConfig.tiny(history_count={dataset.motion_cfg.history_count})"
+            )
         self.stream = ItemStream(WindowSampler(dataset.lengths(), windows_per_episode, seed=seed))
         states, actions = [], []
         for i in range(len(dataset)):
@@ -135,17 +141,16 @@ class LatentBatcher:
         """(WAMInputs, future latents (B, C, Ff, h, w), actions (B, H, A), action mask (B, H))."""
         cfg = self.cfg if variant is None else self.cfg.with_variant(variant)
         b = make_batch(self.ds, items, self.batch_cfg)
-        kind = (
-            "static"
-            if not cfg.uses_flow
-            else ("black" if cfg.variant == "kinematic_only" else "flow")
-        )
+        kind = cfg.history_kind
         cond = torch.stack(
             [
                 self._encode(
                     ("cond", kind, e, t),
                     lambda j=j: condition_video(
-                        b["images"][j : j + 1, 0], b["flow_rgb"][j : j + 1], cfg
+                        b["images"][j : j + 1, 0],
+                        b["flow_rgb"][j : j + 1],
+                        cfg,
+                        b["past_rgb"][j : j + 1],
                     ),
                 )
                 for j, (e, t) in enumerate(items)

@@ -7,28 +7,37 @@
     runs/<name>/<variant>_s3     Stage 3, joint; <variant>_s3/policy is the trained policy
 
 Order of the variants: ``flow_only`` first (its action expert initialises ``kinematic_only`` and
-``full``, as in the paper), then ``static``, ``kinematic_only``, ``full``. Every variant gets the
-same Stage-2 and Stage-3 budget. A stage whose ``final`` (or ``policy``) folder exists is skipped;
-an interrupted stage resumes from its last checkpoint.
+``full``, as in the paper), then ``static``, ``kinematic_only``, ``full``, and the
+``rgb_history`` control (past RGB frames in place of the flow renderings; trained like
+``flow_only``). Every variant gets the same Stage-2 and Stage-3 budget. A stage whose ``final``
+(or ``policy``) folder exists is skipped; an interrupted stage resumes from its last checkpoint.
+
+``run_motion_sweep`` trains the ``full`` variant once per motion setting (history length K,
+stride Delta, rendering scale: the paper's sensitivity study) on the same episodes, with the
+history flow recomputed for each setting (``dwamlib.dataset.derive_motion``):
+
+    runs/<name>/sweep/<setting>/demos      the episodes linked, the motion recomputed
+    runs/<name>/sweep/<setting>/full_s2, full_s3
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
 
-from dwamlib.dataset import DemoDataset
+from dwamlib.dataset import DemoDataset, derive_motion
 from dwamlib.model.checkpoint import load_checkpoint
 from dwamlib.model.config import ModelConfig
 from dwamlib.model.dynamicwam import DynamicWAM
+from dwamlib.motion import DescriptorStats, MotionConfig
 from dwamlib.train import stages
 from dwamlib.train.data import LatentBatcher
 from dwamlib.train.trainer import TrainConfig
 from dwamlib.utils.io import atomic_write_json
 
-VARIANT_ORDER = ("flow_only", "static", "kinematic_only", "full")
+VARIANT_ORDER = ("flow_only", "static", "kinematic_only", "full", "rgb_history")
 
 
 @dataclass
@@ -123,39 +132,125 @@ def run_pipeline(
     policies = {}
     donor_action = None
     for variant in cfg.variants:
-        s3 = out / f"{variant}_s3"
-        if (s3 / "policy" / "meta.json").exists():
-            policies[variant] = str(s3 / "policy")
-            if variant == "flow_only":
-                donor_action = _action_state(s3 / "policy")
-            continue
         init_action = donor_action if variant in ("kinematic_only", "full") else None
-        model = stages.build_policy_model(
-            ModelConfig.tiny(variant=variant), student_video.state_dict(), init_action
-        )
-        s2 = out / f"{variant}_s2"
-        if (s2 / "policy" / "meta.json").exists():
-            model = _load_model(s2 / "policy")
-        else:
-            model = stages.train_policy(
-                batcher, s2, cfg.stage2, variant=variant, stage=2, model=model
-            )
-        model = stages.train_policy(
-            batcher,
-            s3,
-            cfg.stage3,
-            variant=variant,
-            stage=3,
-            model=model,
-            lambda_anneal_steps=cfg.lambda_anneal_steps,
-            video_lr_ratio=cfg.video_lr_ratio,
-        )
-        policies[variant] = str(s3 / "policy")
+        model = train_variant(batcher, student_video, out, variant, cfg, init_action)
+        policies[variant] = str(out / f"{variant}_s3" / "policy")
         if variant == "flow_only":
             donor_action = {k: v.clone() for k, v in model.action.state_dict().items()}
     summary = {"policies": policies, "reconstruction": _read_json(recon_path)}
     atomic_write_json(out / "pipeline_summary.json", summary)
     return summary
+
+
+def train_variant(
+    batcher: LatentBatcher,
+    student_video,
+    out: Path,
+    variant: str,
+    cfg: PipelineConfig,
+    init_action: dict | None = None,
+) -> DynamicWAM:
+    """Stage 2 then Stage 3 of one variant into ``out/<variant>_s2`` and ``_s3`` (skipped where
+    the policy exists); the model's K follows the batcher's dataset."""
+    s2, s3 = out / f"{variant}_s2", out / f"{variant}_s3"
+    if (s3 / "policy" / "meta.json").exists():
+        return _load_model(s3 / "policy")
+    k = batcher.ds.motion_cfg.history_count
+    model = stages.build_policy_model(
+        ModelConfig.tiny(variant=variant, history_count=k),
+        student_video.state_dict(),
+        init_action,
+    )
+    if (s2 / "policy" / "meta.json").exists():
+        model = _load_model(s2 / "policy")
+    else:
+        model = stages.train_policy(batcher, s2, cfg.stage2, variant=variant, stage=2, model=model)
+    return stages.train_policy(
+        batcher,
+        s3,
+        cfg.stage3,
+        variant=variant,
+        stage=3,
+        model=model,
+        lambda_anneal_steps=cfg.lambda_anneal_steps,
+        video_lr_ratio=cfg.video_lr_ratio,
+    )
+
+
+def sweep_settings(base: MotionConfig, fixed_scale: float) -> dict[str, MotionConfig]:
+    """The sensitivity study's motion settings around ``base`` (DESIGN section 8): history
+    length K in {2, 4, 8}, stride Delta in {2, 4, 8}, rendering scale p95 / p99 / fixed
+    (``fixed_scale`` flow-grid pixels). The base setting appears once, as ``base``."""
+    return {
+        "base": base,
+        "K2": replace(base, history_count=2),
+        "K8": replace(base, history_count=8),
+        "D2": replace(base, policy_stride=2),
+        "D8": replace(base, policy_stride=8),
+        "p95": replace(base, percentile=95.0),
+        "fixed": replace(base, render_scale=float(fixed_scale)),
+    }
+
+
+def default_fixed_scale(stats: DescriptorStats) -> float:
+    """A fixed rendering scale for the sweep: the training set's mean p99 displacement
+    (descriptor 4, flow-grid pixels), so that a typical interval renders as bright as with
+    its own p99 and only the per-interval normalisation is taken away."""
+    return round(float(stats.mean[3]), 3)
+
+
+def run_motion_sweep(
+    data: str | Path,
+    out: str | Path,
+    cfg: PipelineConfig | None = None,
+    settings: dict[str, MotionConfig] | None = None,
+    variant: str = "full",
+    workers: int | None = None,
+    progress: bool = True,
+) -> dict[str, str]:
+    """Train ``variant`` once per motion setting on the episodes of ``data``, reusing the VAE
+    and the distilled video expert of ``out`` (run ``run_pipeline`` first). Every setting,
+    the base one included, gets the same recipe: Stage 2 and Stage 3 from the distilled video
+    expert with a fresh action expert. Resumable. Returns {setting: policy folder}."""
+    cfg = cfg or PipelineConfig()
+    for tcfg in (cfg.stage2, cfg.stage3):
+        tcfg.progress = progress
+    data, out = Path(data), Path(out)
+    if not (out / "distill" / "final").exists():
+        raise FileNotFoundError(f"{out / 'distill'} has no final video expert: run the pipeline")
+    base_ds = DemoDataset(data, "train")
+    if settings is None:
+        settings = sweep_settings(base_ds.motion_cfg, default_fixed_scale(base_ds.descriptor_stats))
+    vae = stages.load_vae(out / "vae")
+    student_video = stages.load_video_expert(out / "distill", "video.")
+    text = None
+    policies = {}
+    for name, mcfg in settings.items():
+        root = out / "sweep" / name
+        policy = root / f"{variant}_s3" / "policy"
+        if not (policy / "meta.json").exists():
+            demos = data if mcfg == base_ds.motion_cfg else root / "demos"
+            if demos != data:
+                derive_motion(data, demos, mcfg, workers=workers, progress=progress)
+            ds = DemoDataset(demos, "train")
+            k = mcfg.history_count
+            batcher = LatentBatcher(
+                ds, vae, ModelConfig.tiny(history_count=k), text=text, seed=cfg.stage2.seed
+            )
+            text = batcher.text
+            if progress:
+                print(f"-- motion sweep {name}: {_describe(mcfg)}")
+            train_variant(batcher, student_video, root, variant, cfg)
+        policies[name] = str(policy)
+    atomic_write_json(
+        out / "sweep" / "settings.json", {n: m.to_dict() for n, m in settings.items()}
+    )
+    return policies
+
+
+def _describe(m: MotionConfig) -> str:
+    scale = f"fixed q {m.render_scale}" if m.render_scale is not None else f"p{m.percentile:g}"
+    return f"K {m.history_count}, Delta {m.policy_stride}, {scale}"
 
 
 def _read_json(path: Path) -> dict:

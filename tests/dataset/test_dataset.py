@@ -12,13 +12,14 @@ from dwamlib.dataset import (
     DemoDataset,
     WindowSampler,
     collect,
+    derive_motion,
     load_episode,
     make_batch,
     record_episode,
     save_episode,
     split_of,
 )
-from dwamlib.motion import MotionConfig, motion_observation
+from dwamlib.motion import EpisodeMotion, MotionConfig, MotionHistory, motion_observation
 
 CFG = CollectConfig(image_size=(32, 32), cameras=("head", "side"))
 
@@ -128,3 +129,52 @@ def test_missing_dataset_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="dwamlib collect"):
         DemoDataset(tmp_path)
     assert os.path.isdir(tmp_path)
+
+
+def test_past_frames_at_training_equal_the_streaming_history(dataset_dir):
+    """The rgb_history control sees the same past frames in training and on the robot."""
+    ds = DemoDataset(dataset_dir)
+    ep, _ = ds[1]
+    steps = [0, 3, 9, 21, len(ep) - 1]
+    b = make_batch(ds, [(1, t) for t in steps])
+    hist = MotionHistory(ds.motion_cfg, keep_rgb=True)
+    frames = ep.images[ds.flow_camera]
+    for t in range(len(ep)):
+        hist.push(frames[t], ep.time[t])
+        if t in steps:
+            obs = hist.observation()
+            np.testing.assert_array_equal(obs.past_rgb, b["past_rgb"][steps.index(t)])
+    # at step 9 (K = 4, Delta = 4) the interval starts are -7, -3, 1, 5: two black, two frames
+    j = steps.index(9)
+    assert not b["past_rgb"][j, :2].any()
+    np.testing.assert_array_equal(b["past_rgb"][j, 2:], frames[[1, 5]])
+    plain = MotionHistory(ds.motion_cfg)
+    plain.push(frames[0], ep.time[0])
+    assert plain.observation().past_rgb is None
+
+
+def test_derived_motion_recomputes_the_history_on_the_same_episodes(dataset_dir, tmp_path):
+    mcfg = MotionConfig(history_count=2, policy_stride=2)
+    out = tmp_path / "k2d2"
+    summary = derive_motion(dataset_dir, out, mcfg, workers=1, progress=False)
+    assert summary["computed"] == summary["episodes"] == 6
+    assert (out / "episodes").is_symlink()  # linked, not copied
+    ds = DemoDataset(out)
+    assert ds.motion_cfg == mcfg and ds.descriptor_stats is not None
+    ep, em = ds[0]
+    t = len(ep) - 1
+    offline = motion_observation(ep.images["head"], ep.time, t, mcfg)
+    obs = em.observation(t)
+    assert obs.flow_rgb.shape[0] == 2
+    np.testing.assert_array_equal(obs.flow_rgb, offline.flow_rgb)
+    np.testing.assert_allclose(obs.features, offline.features)
+    np.testing.assert_array_equal(obs.intervals, [[t - 4, t - 2], [t - 2, t]])
+    # the statistics differ from the source's (another stride), and the source is untouched
+    src = DemoDataset(dataset_dir)
+    assert src.motion_cfg == MotionConfig()
+    assert not np.allclose(ds.descriptor_stats.mean, src.descriptor_stats.mean)
+    EpisodeMotion.load(dataset_dir / "motion" / f"{ds.entries[0]['name']}.npz", MotionConfig())
+    # resumable: a second call computes nothing
+    assert derive_motion(dataset_dir, out, mcfg, workers=1, progress=False)["computed"] == 0
+    with pytest.raises(FileNotFoundError, match="dwamlib dataset"):
+        derive_motion(tmp_path / "nothing", tmp_path / "x", mcfg)

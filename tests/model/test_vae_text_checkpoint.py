@@ -166,3 +166,55 @@ def test_condition_video_per_variant():
     assert black.shape == full.shape and not black[0, :4].any()
     static = condition_video(cur, flow, ModelConfig.tiny(variant="static"))
     assert static.shape == (1, 1, 3, 64, 64)
+
+
+def test_condition_video_pads_to_the_vae_length_and_takes_past_frames():
+    cur = np.full((1, 64, 64, 3), 200, np.uint8)
+    past = np.stack([np.full((64, 64, 3), 10 * (k + 1), np.uint8) for k in range(4)])[None]
+    rgb = condition_video(cur, None, ModelConfig.tiny(variant="rgb_history"), past)
+    assert rgb.shape == (1, 5, 3, 64, 64)
+    for k in range(4):
+        np.testing.assert_allclose(rgb[0, k].numpy(), 10 * (k + 1) / 255, rtol=1e-6)
+    with pytest.raises(ValueError, match="past_rgb"):
+        condition_video(cur, None, ModelConfig.tiny(variant="rgb_history"))
+    # K = 2: 3 frames are not 1 + 4k, two black frames lead; K = 8 encodes to 3 latents
+    cfg2 = ModelConfig.tiny(history_count=2)
+    assert (cfg2.condition_pad, cfg2.condition_frames, cfg2.condition_latent_frames) == (2, 5, 2)
+    v = condition_video(cur, np.full((1, 2, 64, 64, 3), 100, np.uint8), cfg2)
+    assert v.shape == (1, 5, 3, 64, 64) and not v[0, :2].any() and v[0, 2].min() > 0
+    cfg8 = ModelConfig.tiny(history_count=8)
+    assert (cfg8.condition_pad, cfg8.condition_frames, cfg8.condition_latent_frames) == (0, 9, 3)
+    assert cfg8.condition_tokens == 3 * cfg8.tokens_per_latent_frame
+    with pytest.raises(ValueError, match="3 latent frames"):
+        ModelConfig.tiny(history_count=8, condition_latent_frames=2)
+    with pytest.raises(ValueError, match="K=4"):
+        condition_video(cur, np.zeros((1, 2, 64, 64, 3), np.uint8), ModelConfig.tiny())
+
+
+@pytest.mark.parametrize("k", [2, 8])
+def test_other_history_lengths_build_and_predict(k):
+    from dwamlib.model import DynamicWAM
+    from dwamlib.model.inputs import make_inputs
+
+    torch.manual_seed(0)
+    cfg = ModelConfig.tiny(history_count=k)
+    model = DynamicWAM(cfg).eval()
+    vae = CausalVideoVAE(cfg.vae)
+    video = condition_video(
+        np.zeros((1, 64, 64, 3), np.uint8), np.zeros((1, k, 64, 64, 3), np.uint8), cfg
+    )
+    with torch.no_grad():
+        cond = vae.encode(video)
+    assert cond.shape[2] == cfg.condition_latent_frames
+    x = make_inputs(
+        cond,
+        torch.zeros(1, cfg.text_tokens, cfg.text_dim),
+        torch.ones(1, cfg.text_tokens, dtype=torch.bool),
+        np.zeros((1, 8)),
+        np.zeros((1, k, 12)),
+        np.ones((1, k), bool),
+        np.ones((1, k), bool),
+    )
+    with torch.no_grad():
+        a = model.predict(x, num_steps=2)
+    assert a.shape == (1, cfg.chunk, 8) and torch.isfinite(a).all()
