@@ -3,10 +3,10 @@
 demo                 the motion demo (two speeds, one picture) -> results/demo
 collect              scripted-expert demonstrations -> a dataset folder
 view                 the viser 3D viewer (live expert or a replay)
-train                a training stage, or --pipeline for all of them
+train                a training stage, --pipeline for all of them, --sweep per motion setting
 deploy               a trained policy on the MuJoCo robot in real time (sync|realcore|rtc)
 reproduce [--quick]  collect, train every stage and variant, run the experiments -> results/
-experiment NAME      ablation | execution | latency | visual on trained policies
+experiment NAME      ablation | execution | latency | visual | sweep | rgb on trained policies
 bench motion|sim|latency|train   benchmarks that print measured numbers
 """
 
@@ -57,9 +57,16 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument("--data", required=True, help="a dataset folder from `collect`")
     tr.add_argument("--out", required=True, help="run folder (resumed if it exists)")
     tr.add_argument("--pipeline", action="store_true", help="every stage and variant in order")
+    tr.add_argument(
+        "--sweep",
+        action="store_true",
+        help="after --pipeline: the full variant per motion setting (K, Delta, scale)",
+    )
     tr.add_argument("--stage", choices=["vae", "teacher", "1", "2", "3"], default=None)
     tr.add_argument("--preset", choices=["tiny"], default="tiny")
-    tr.add_argument("--variant", default="full", help="static|flow_only|kinematic_only|full")
+    tr.add_argument(
+        "--variant", default="full", help="static|flow_only|kinematic_only|full|rgb_history"
+    )
     tr.add_argument("--steps", type=int, default=None, help="override the stage's steps")
     tr.add_argument("--batch-size", type=int, default=None)
     tr.add_argument("--vae", default=None, help="the Stage-0a run folder (stages after it)")
@@ -109,7 +116,7 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
 
     exp = sub.add_parser("experiment", help="one experiment on trained policies")
-    exp.add_argument("name", choices=["ablation", "execution", "latency", "visual"])
+    exp.add_argument("name", choices=["ablation", "execution", "latency", "visual", "sweep", "rgb"])
     exp.add_argument("--runs", required=True, help="a pipeline run folder (<variant>_s3/policy)")
     exp.add_argument("--out", required=True, help="folder for <name>.json / .md and the trials")
     exp.add_argument("--trials", type=int, default=10, help="trials per task")

@@ -130,8 +130,15 @@ class Policy:
         actions for the steps from this observation on, robot units) the chunk is sampled with
         real-time chunking, freezing ``inference_delay`` actions (``dwamlib.rtc``).
         ``return_future=True`` also returns the future frames the video expert imagined
-        (F, H, W, 3) in [0, 1], decoded with the frozen VAE: (actions, frames).
+        (F, H, W, 3) in [0, 1], decoded with the frozen VAE: (actions, frames); it samples
+        without real-time chunking, so it refuses a guided or hard ``rtc`` with ``prev_actions``.
         """
+        guided = rtc is not None and rtc.method in ("guided", "hard")
+        if return_future and guided and prev_actions is not None and len(prev_actions):
+            raise ValueError(
+                "return_future=True samples without real-time chunking: drop rtc (or "
+                "prev_actions) to look at the imagined frames"
+            )
         if self.camera not in images:
             raise KeyError(f"the policy needs the {self.camera!r} camera, got {list(images)}")
         t0 = time.perf_counter() if _motion_start is None else _motion_start

@@ -46,7 +46,26 @@ def test_reproduce_quick_writes_the_results_and_resumes(tmp_path):
     shifts = ("background", "object_color", "lighting")
     assert vis["ood_ms"] == pytest.approx(sum(vis[k]["ms"] for k in shifts) / 3)
     assert s["reconstruction"]["steps"] == 10 and s["query_latency"]["total"]["mean_ms"] > 0
-    for f in ("ablation.md", "execution.md", "visual_shifts.md", "ablation.png", "latency.png"):
+    # the rgb control reuses the ablation's flow_only trials (same seeds and protocol)
+    assert s["rgb_control"]["flow_only"] == s["ablation"]["flow_only"]
+    assert s["rgb_control"]["rgb_history"]["trials"] == 12
+    sweep = s["history_sweep"]
+    assert sorted(sweep) == sorted(["base", "K2", "K8", "D2", "D8", "p95", "fixed"])
+    assert (sweep["K8"]["K"], sweep["D2"]["Delta"], sweep["p95"]["scale"]) == (8, 2, "p95")
+    assert sweep["fixed"]["scale"].startswith("fixed") and sweep["base"]["trials"] == 1
+    # a longer stride or history leaves more of the early intervals before the episode's start
+    assert sweep["D8"]["valid_intervals"] < sweep["base"]["valid_intervals"]
+    assert sweep["K8"]["valid_intervals"] < sweep["base"]["valid_intervals"]
+    for f in (
+        "ablation.md",
+        "execution.md",
+        "visual_shifts.md",
+        "rgb_control.md",
+        "sweep.md",
+        "ablation.png",
+        "latency.png",
+        "sweep.png",
+    ):
         assert (results / f).stat().st_size > 0
     manifest = json.loads((work / "data" / "manifest.json").read_text())
     assert manifest["total_bytes"] < BUDGET_BYTES and not verify(work / "data")
@@ -56,3 +75,4 @@ def test_reproduce_quick_writes_the_results_and_resumes(tmp_path):
     assert again.returncode == 0, again.stderr[-3000:]
     s2 = json.loads((results / "summary.json").read_text())
     assert s2["ablation"] == s["ablation"] and s2["execution"] == s["execution"]
+    assert s2["history_sweep"] == s["history_sweep"]

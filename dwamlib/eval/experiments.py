@@ -154,6 +154,122 @@ def visual_table(study: dict) -> str:
     return "\n".join(lines)
 
 
+def rgb_control(
+    policies: dict[str, Path], tasks, trials, work: Path, workers=None, max_seconds=None
+) -> dict:
+    """A control the paper does not run: ``rgb_history`` (the past head frames at the history
+    endpoints in place of the flow renderings, same geometry, no kinematic tokens) against
+    ``flow_only`` on the same seeds and protocol as the ablation (whose trials it reuses)."""
+    rows = evaluate(
+        policies,
+        tasks,
+        trials,
+        EvalConfig(clock="sync", execution="sync", max_seconds=max_seconds),
+        out=work / "ablation.jsonl",
+        workers=workers,
+        desc="rgb control",
+    )
+    return {name: _strip(b) for name, b in summarise(rows).items()}
+
+
+SWEEP_GROUPS = {  # rows of the sensitivity table, each through the base setting
+    "history length K": ("K2", "base", "K8"),
+    "stride Delta": ("D2", "base", "D8"),
+    "rendering scale": ("p95", "base", "fixed"),
+}
+
+
+def valid_interval_fraction(data: Path) -> float:
+    """The fraction of history intervals that are valid over the training split's windows
+    (short episodes and long histories leave the first ones before the episode's start)."""
+    from dwamlib.dataset import DemoDataset
+
+    ds = DemoDataset(data, "train")
+    valid = [ds[i][1].descriptors()[1] for i in range(len(ds))]
+    return float(np.concatenate(valid).mean())
+
+
+def history_sweep(
+    policies: dict[str, Path],
+    data: dict[str, Path],
+    tasks,
+    trials,
+    work: Path,
+    workers=None,
+    max_seconds=None,
+) -> dict:
+    """Experiment 5: the full variant trained per motion setting (``run_motion_sweep``), on the
+    ablation's protocol. Per setting: the success block, K, Delta, the rendering scale and the
+    fraction of valid history intervals in its training data (``data`` maps a setting to its
+    dataset)."""
+    from dwamlib.policy import Policy
+
+    rows = evaluate(
+        {f"sweep/{n}": p for n, p in policies.items()},
+        tasks,
+        trials,
+        EvalConfig(clock="sync", execution="sync", max_seconds=max_seconds),
+        out=work / "sweep.jsonl",
+        workers=workers,
+        desc="motion sweep",
+    )
+    blocks = summarise(rows)
+    out = {}
+    for name, folder in policies.items():
+        m = Policy.load(folder).motion_cfg
+        out[name] = {
+            **_strip(blocks[f"sweep/{name}"]),
+            "K": m.history_count,
+            "Delta": m.policy_stride,
+            "scale": f"fixed {m.render_scale:g} px" if m.render_scale else f"p{m.percentile:g}",
+            "valid_intervals": valid_interval_fraction(data[name]),
+        }
+    return out
+
+
+def sweep_table(sweep: dict) -> str:
+    lines = [
+        "| varied | setting | K | Delta | scale | SR % [95% CI] | successes / trials | MS | "
+        "valid intervals |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for group, names in SWEEP_GROUPS.items():
+        for n in names:
+            if n not in sweep:
+                continue
+            b = sweep[n]
+            lo, hi = b["sr_ci95"]
+            lines.append(
+                f"| {group} | {n} | {b['K']} | {b['Delta']} | {b['scale']} | "
+                f"{b['sr']:.1f} [{lo:.1f}, {hi:.1f}] | {b['successes']} / {b['trials']} | "
+                f"{b['ms']:.1f} | {100 * b['valid_intervals']:.0f} % |"
+            )
+    return "\n".join(lines)
+
+
+def sweep_figure(sweep: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(SWEEP_GROUPS), figsize=(10, 3.2), sharey=True)
+    for ax, (group, names) in zip(axes, SWEEP_GROUPS.items(), strict=True):
+        names = [n for n in names if n in sweep]
+        x = np.arange(len(names))
+        ms = [sweep[n]["ms"] for n in names]
+        sr = [sweep[n]["sr"] for n in names]
+        ax.bar(x - 0.2, ms, 0.4, label="manipulation score")
+        ax.bar(x + 0.2, sr, 0.4, label="success rate %")
+        ax.set_xticks(x, names)
+        ax.set_title(group, fontsize=10)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("full variant per motion setting (synchronous clock)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def query_latency(policy: Path, queries: int) -> dict:
     """ms per query by part over ``queries`` queries of the full policy driving the robot, a
     query every 4 control steps (2 threads, after 3 warm-up queries)."""
@@ -268,6 +384,8 @@ class ReproduceConfig:
     latencies: tuple[float, ...] = (0.0, 0.1, 0.2, 0.4)
     latency_tasks: tuple[str, ...] = ("line_cube", "line_car", "tt_cube", "complex_cube_a")
     visual_trials: int = 10
+    sweep_trials: int = 5  # per task and motion setting
+    sweep_tasks: tuple[str, ...] = field(default_factory=lambda: tuple(TASKS))
     query_latency_queries: int = 1000
     max_seconds: float | None = None
     tasks: tuple[str, ...] = field(default_factory=lambda: tuple(TASKS))
@@ -283,6 +401,8 @@ class ReproduceConfig:
             latency_tasks=("line_cube",),
             query_latency_queries=20,
             visual_trials=1,
+            sweep_trials=1,
+            sweep_tasks=("line_cube",),
             max_seconds=6.0,
         )
 
@@ -297,7 +417,7 @@ def reproduce(
     the checkpoints (``data/``; with ``quick`` under ``work/data`` so that a quick run never
     replaces them). Every step resumes: rerun the command after an interruption."""
     from dwamlib.dataset import CollectConfig, collect
-    from dwamlib.train.pipeline import PipelineConfig, run_pipeline
+    from dwamlib.train.pipeline import PipelineConfig, load_sweep, run_motion_sweep, run_pipeline
 
     cfg = ReproduceConfig.quick() if quick else ReproduceConfig()
     work, results = Path(work), Path(results)
@@ -309,14 +429,28 @@ def reproduce(
     timings["collect_s"] = time.time() - t0
     print("== 2/4 train every stage and variant")
     t1 = time.time()
-    run_pipeline(work / "demos", work / "runs", PipelineConfig.quick() if quick else None)
+    pcfg = PipelineConfig.quick() if quick else PipelineConfig()
+    run_pipeline(work / "demos", work / "runs", pcfg)
     timings["train_s"] = time.time() - t1
+    print("== 2/4 train the full variant per motion setting (K, Delta, rendering scale)")
+    t1 = time.time()
+    run_motion_sweep(work / "demos", work / "runs", pcfg, workers=workers)
+    sweep_pol, sweep_data = load_sweep(work / "runs")
+    timings["train_sweep_s"] = time.time() - t1
     pol = {v: work / "runs" / f"{v}_s3" / "policy" for v in VARIANTS}
     print("== 3/4 experiments")
     t2 = time.time()
     ev = work / "eval"
     ms = cfg.max_seconds
     abl_rows, abl = ablation(pol, list(cfg.tasks), cfg.ablation_trials, ev, workers, ms)
+    rgb = rgb_control(
+        {"flow_only": pol["flow_only"], "rgb_history": work / "runs" / "rgb_history_s3" / "policy"},
+        list(cfg.tasks),
+        cfg.ablation_trials,
+        ev,
+        workers,
+        ms,
+    )
     _, exe = execution(
         pol["full"], list(cfg.tasks), cfg.execution_trials, ev, workers=workers, max_seconds=ms
     )
@@ -333,6 +467,15 @@ def reproduce(
         {"static": pol["static"], "full": pol["full"]},
         list(LEVEL1),
         cfg.visual_trials,
+        ev,
+        workers,
+        ms,
+    )
+    sweep = history_sweep(
+        sweep_pol,
+        sweep_data,
+        list(cfg.sweep_tasks),
+        cfg.sweep_trials,
         ev,
         workers,
         ms,
@@ -362,6 +505,8 @@ def reproduce(
         },
         "latency_study": lat,
         "visual_shifts": vis,
+        "rgb_control": rgb,
+        "history_sweep": sweep,
         "failures": {v: b["failures"] for v, b in abl.items()},
         "reconstruction": recon,
         "query_latency": ql,
@@ -382,6 +527,9 @@ def reproduce(
     atomic_write_text(results / "ablation.md", markdown_table(abl, "variant", paper) + "\n")
     atomic_write_text(results / "execution.md", exe_table(exe) + "\n")
     atomic_write_text(results / "visual_shifts.md", visual_table(vis) + "\n")
+    atomic_write_text(results / "rgb_control.md", markdown_table(rgb, "policy") + "\n")
+    atomic_write_text(results / "sweep.md", sweep_table(sweep) + "\n")
+    sweep_figure(sweep, results / "sweep.png")
     ablation_figure(abl, results / "ablation.png")
     latency_figure(lat, results / "latency.png")
     from dwamlib.eval.artefacts import ship
@@ -420,6 +568,23 @@ def run_experiment(args) -> dict:
         lat = PAPER_LATENCY if args.latency is None else args.latency
         _, res = execution(pol["full"], tasks, args.trials, out, lat, args.workers, ms)
         table = exe_table(res)
+    elif args.name == "rgb":
+        res = rgb_control(
+            {"flow_only": pol["flow_only"], "rgb_history": runs / "rgb_history_s3" / "policy"},
+            tasks,
+            args.trials,
+            out,
+            args.workers,
+            ms,
+        )
+        table = markdown_table(res, "policy")
+    elif args.name == "sweep":
+        from dwamlib.train.pipeline import load_sweep
+
+        pols, roots = load_sweep(runs)
+        res = history_sweep(pols, roots, tasks, args.trials, out, args.workers, ms)
+        table = sweep_table(res)
+        sweep_figure(res, out / "sweep.png")
     elif args.name == "visual":
         res = visual_shifts(
             {"static": pol["static"], "full": pol["full"]},

@@ -1,4 +1,7 @@
-"""``python -m dwamlib train ...`` (also under ``torchrun --nproc-per-node N -m dwamlib train``)."""
+"""``python -m dwamlib train ...`` (also under ``torchrun --nproc-per-node N -m dwamlib train``).
+
+``--pipeline`` trains every stage and variant; ``--sweep`` (after the pipeline, same ``--out``)
+trains the full variant once per motion setting (K, Delta, rendering scale)."""
 
 from __future__ import annotations
 
@@ -33,6 +36,12 @@ def train_command(args) -> None:
             print(f"{v:>15}: {p}")
         print("Stage-1 reconstruction:", summary["reconstruction"])
         return
+    if args.sweep:
+        from dwamlib.train.pipeline import run_motion_sweep
+
+        for name, p in run_motion_sweep(args.data, args.out, pcfg).items():
+            print(f"{name:>6}: {p}")
+        return
     if args.stage is None:
         raise SystemExit("train: give --stage vae|teacher|1|2|3 or --pipeline")
     out = Path(args.out)
@@ -49,7 +58,8 @@ def train_command(args) -> None:
         return getattr(args, flag)
 
     vae = stages.load_vae(need("vae", "the Stage-0a run folder"))
-    batcher = LatentBatcher(ds, vae, ModelConfig.tiny())
+    k = ds.motion_cfg.history_count
+    batcher = LatentBatcher(ds, vae, ModelConfig.tiny(history_count=k))
     if args.stage == "teacher":
         stages.train_teacher(batcher, out, _with(pcfg.teacher, args))
     elif args.stage == "1":
@@ -60,7 +70,7 @@ def train_command(args) -> None:
     elif args.stage == "2":
         video = stages.load_video_expert(need("init", "the Stage-1 run folder"), "video.")
         model = stages.build_policy_model(
-            ModelConfig.tiny(variant=args.variant), video.state_dict(), None
+            ModelConfig.tiny(variant=args.variant, history_count=k), video.state_dict(), None
         )
         stages.train_policy(
             batcher, out, _with(pcfg.stage2, args), variant=args.variant, stage=2, model=model

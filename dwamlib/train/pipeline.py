@@ -224,12 +224,17 @@ def run_motion_sweep(
     vae = stages.load_vae(out / "vae")
     student_video = stages.load_video_expert(out / "distill", "video.")
     text = None
-    policies = {}
+    policies, index = {}, {}
     for name, mcfg in settings.items():
         root = out / "sweep" / name
         policy = root / f"{variant}_s3" / "policy"
+        demos = data if mcfg == base_ds.motion_cfg else root / "demos"
+        index[name] = {
+            "motion": mcfg.to_dict(),
+            "data": str(demos.resolve()),
+            "policy": str(policy.resolve()),
+        }
         if not (policy / "meta.json").exists():
-            demos = data if mcfg == base_ds.motion_cfg else root / "demos"
             if demos != data:
                 derive_motion(data, demos, mcfg, workers=workers, progress=progress)
             ds = DemoDataset(demos, "train")
@@ -242,10 +247,23 @@ def run_motion_sweep(
                 print(f"-- motion sweep {name}: {_describe(mcfg)}")
             train_variant(batcher, student_video, root, variant, cfg)
         policies[name] = str(policy)
-    atomic_write_json(
-        out / "sweep" / "settings.json", {n: m.to_dict() for n, m in settings.items()}
-    )
+    atomic_write_json(out / "sweep" / "settings.json", index)
     return policies
+
+
+def load_sweep(out: str | Path) -> tuple[dict[str, Path], dict[str, Path]]:
+    """The sweep of a run folder: ({setting: policy folder}, {setting: its dataset})."""
+    path = Path(out) / "sweep" / "settings.json"
+    if not path.exists():
+        raise FileNotFoundError(
+            f"{path} not found: train the sweep first (`python -m dwamlib train --sweep "
+            f"--data D --out {out}`)"
+        )
+    index = _read_json(path)
+    return (
+        {n: Path(e["policy"]) for n, e in index.items()},
+        {n: Path(e["data"]) for n, e in index.items()},
+    )
 
 
 def _describe(m: MotionConfig) -> str:

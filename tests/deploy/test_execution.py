@@ -103,4 +103,6 @@ def test_rtc_freezes_the_prefix_through_the_policy(policy):
     err = lambda a: np.abs(a[:2] - prev[:2]).mean()  # noqa: E731
     assert err(guided) < 0.25 * err(free)
     np.testing.assert_allclose(hard[:2], prev[:2], atol=1e-4)
+    with pytest.raises(ValueError, match="return_future"):
+        policy(*args, prev_actions=prev[:3], rtc=rtc, return_future=True)
     env.close()
