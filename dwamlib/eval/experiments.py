@@ -49,15 +49,27 @@ def _strip(block: dict) -> dict:
     return {k: block[k] for k in keep}
 
 
-def ablation(policies: dict[str, Path], tasks, trials, work: Path, workers=None, max_seconds=None):
+def ablation(
+    policies: dict[str, Path],
+    tasks,
+    trials,
+    work: Path,
+    workers=None,
+    max_seconds=None,
+    *,
+    file: str = "ablation.jsonl",
+    desc: str = "ablation",
+):
+    """The ablation's protocol (synchronous clock and execution) on ``policies``; trials kept in
+    ``work/file``. Returns (rows, summary)."""
     rows = evaluate(
         policies,
         tasks,
         trials,
         EvalConfig(clock="sync", execution="sync", max_seconds=max_seconds),
-        out=work / "ablation.jsonl",
+        out=work / file,
         workers=workers,
-        desc="ablation",
+        desc=desc,
     )
     return rows, summarise(rows)
 
@@ -160,16 +172,8 @@ def rgb_control(
     """A control the paper does not run: ``rgb_history`` (the past head frames at the history
     endpoints in place of the flow renderings, same geometry, no kinematic tokens) against
     ``flow_only`` on the same seeds and protocol as the ablation (whose trials it reuses)."""
-    rows = evaluate(
-        policies,
-        tasks,
-        trials,
-        EvalConfig(clock="sync", execution="sync", max_seconds=max_seconds),
-        out=work / "ablation.jsonl",
-        workers=workers,
-        desc="rgb control",
-    )
-    return {name: _strip(b) for name, b in summarise(rows).items()}
+    _, blocks = ablation(policies, tasks, trials, work, workers, max_seconds, desc="rgb control")
+    return {name: _strip(b) for name, b in blocks.items()}
 
 
 SWEEP_GROUPS = {  # rows of the sensitivity table, each through the base setting
@@ -204,16 +208,16 @@ def history_sweep(
     dataset)."""
     from dwamlib.policy import Policy
 
-    rows = evaluate(
+    _, blocks = ablation(
         {f"sweep/{n}": p for n, p in policies.items()},
         tasks,
         trials,
-        EvalConfig(clock="sync", execution="sync", max_seconds=max_seconds),
-        out=work / "sweep.jsonl",
-        workers=workers,
+        work,
+        workers,
+        max_seconds,
+        file="sweep.jsonl",
         desc="motion sweep",
     )
-    blocks = summarise(rows)
     out = {}
     for name, folder in policies.items():
         m = Policy.load(folder).motion_cfg

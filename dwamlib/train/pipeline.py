@@ -25,8 +25,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-import torch
-
 from dwamlib.dataset import DemoDataset, derive_motion
 from dwamlib.model.checkpoint import load_checkpoint
 from dwamlib.model.config import ModelConfig
@@ -284,7 +282,3 @@ def _load_model(policy_dir: Path) -> DynamicWAM:
     model = DynamicWAM(ModelConfig.from_dict(meta["model"]))
     load_state_strict(model, tensors, "model.", str(policy_dir))
     return model
-
-
-def _action_state(policy_dir: Path) -> dict[str, torch.Tensor]:
-    return _load_model(policy_dir).action.state_dict()
