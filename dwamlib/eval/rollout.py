@@ -218,23 +218,20 @@ def summarise(rows: list[dict], by: str = "name", extra: tuple[str, ...] = ()) -
 
 
 def markdown_table(summary: dict, label: str = "variant", paper: dict | None = None) -> str:
-    """Rows: SR % [95% CI] (successes / trials), MS, per-level SR; a paper column if given."""
+    """Rows: SR % [95% CI] (successes / trials), MS, per-level SR (where the blocks have levels);
+    a paper column if given."""
     levels = sorted({lv for b in summary.values() for lv in b.get("levels", {})})
-    head = f"| {label} | SR % [95% CI] | successes / trials | MS | " + " | ".join(
-        f"L{lv} SR %" for lv in levels
-    )
-    head += " | paper SR % |" if paper else " |"
-    sep = "|" + "---|" * (4 + len(levels) + (1 if paper else 0))
-    lines = [head, sep]
+    head = [label, "SR % [95% CI]", "successes / trials", "MS"] + [f"L{lv} SR %" for lv in levels]
+    if paper:
+        head.append("paper SR %")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for g, b in summary.items():
         lo, hi = b["sr_ci95"]
-        row = (
-            f"| {g} | {b['sr']:.1f} [{lo:.1f}, {hi:.1f}] | {b['successes']} / {b['trials']} | "
-            f"{b['ms']:.1f} | "
-            + " | ".join(
-                f"{b['levels'][lv]['sr']:.0f}" if lv in b["levels"] else "-" for lv in levels
-            )
-        )
-        row += f" | {paper.get(g, '-')} |" if paper else " |"
-        lines.append(row)
+        row = [g, f"{b['sr']:.1f} [{lo:.1f}, {hi:.1f}]", f"{b['successes']} / {b['trials']}"]
+        row.append(f"{b['ms']:.1f}")
+        lv_of = b.get("levels", {})
+        row += [f"{lv_of[lv]['sr']:.0f}" if lv in lv_of else "-" for lv in levels]
+        if paper:
+            row.append(str(paper.get(g, "-")))
+        lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
