@@ -15,16 +15,16 @@ import time
 from pathlib import Path
 
 from dwamlib.model.checkpoint import convert_checkpoint, load_checkpoint
+from dwamlib.train.pipeline import policy_dirs
 from dwamlib.utils.io import atomic_write_json
 
 BUDGET_BYTES = 60 * 1024 * 1024
-VARIANTS = ("static", "flow_only", "kinematic_only", "full")
 
 
 def ship(runs: str | Path, data: str | Path = "data", command: str = "") -> dict:
     runs, data = Path(runs), Path(data)
     sources = {"vae": runs / "vae" / "final", "teacher": runs / "teacher" / "final"}
-    sources |= {f"policies/{v}": runs / f"{v}_s3" / "policy" for v in VARIANTS}
+    sources |= {f"policies/{v}": p for v, p in policy_dirs(runs).items()}
     for name, src in sources.items():
         if not (src / "weights.safetensors").exists():
             raise FileNotFoundError(f"{name}: {src} has no weights.safetensors (run the pipeline)")

@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 
 from dwamlib.eval.rollout import EvalConfig, evaluate, markdown_table, summarise
+from dwamlib.model.config import VARIANTS
 from dwamlib.sim.tasks import TASKS
 from dwamlib.utils.io import atomic_write_json, atomic_write_text
 
-VARIANTS = ("static", "flow_only", "kinematic_only", "full")
 PAPER_ABLATION = {  # SR %: (DOMINO, real world)
     "static": (22.7, 25.0),
     "flow_only": (27.2, 36.25),
@@ -38,6 +38,9 @@ PAPER_ABLATION = {  # SR %: (DOMINO, real world)
     "full": (38.2, 46.67),
 }
 PAPER_LATENCY = 0.1737  # s per query on an RTX 5090 (paper)
+
+
+RGB_PAIR = ("flow_only", "rgb_history")  # experiment 8: the control and what it replaces
 
 
 def _paper_column(variants) -> dict[str, str]:
@@ -183,14 +186,21 @@ SWEEP_GROUPS = {  # rows of the sensitivity table, each through the base setting
 }
 
 
-def valid_interval_fraction(data: Path) -> float:
-    """The fraction of history intervals that are valid over the training split's windows
-    (short episodes and long histories leave the first ones before the episode's start)."""
+def sweep_data_facts(data: Path) -> dict:
+    """What a sweep setting's training data is: K, Delta, the rendering scale, and the share of
+    history intervals that are valid over the training windows (short episodes and long
+    histories leave the first ones before the episode's start), from the descriptor statistics'
+    count of valid intervals (fitted on exactly those windows)."""
     from dwamlib.dataset import DemoDataset
 
     ds = DemoDataset(data, "train")
-    valid = [ds[i][1].descriptors()[1] for i in range(len(ds))]
-    return float(np.concatenate(valid).mean())
+    m = ds.motion_cfg
+    return {
+        "K": m.history_count,
+        "Delta": m.policy_stride,
+        "scale": m.scale_label,
+        "valid_intervals": ds.descriptor_stats.count / (m.history_count * ds.lengths().sum()),
+    }
 
 
 def history_sweep(
@@ -203,11 +213,8 @@ def history_sweep(
     max_seconds=None,
 ) -> dict:
     """Experiment 5: the full variant trained per motion setting (``run_motion_sweep``), on the
-    ablation's protocol. Per setting: the success block, K, Delta, the rendering scale and the
-    fraction of valid history intervals in its training data (``data`` maps a setting to its
-    dataset)."""
-    from dwamlib.policy import Policy
-
+    ablation's protocol. Per setting: the success block and ``sweep_data_facts`` of its training
+    data (``data`` maps a setting to its dataset)."""
     _, blocks = ablation(
         {f"sweep/{n}": p for n, p in policies.items()},
         tasks,
@@ -218,17 +225,7 @@ def history_sweep(
         file="sweep.jsonl",
         desc="motion sweep",
     )
-    out = {}
-    for name, folder in policies.items():
-        m = Policy.load(folder).motion_cfg
-        out[name] = {
-            **_strip(blocks[f"sweep/{name}"]),
-            "K": m.history_count,
-            "Delta": m.policy_stride,
-            "scale": f"fixed {m.render_scale:g} px" if m.render_scale else f"p{m.percentile:g}",
-            "valid_intervals": valid_interval_fraction(data[name]),
-        }
-    return out
+    return {n: {**_strip(blocks[f"sweep/{n}"]), **sweep_data_facts(data[n])} for n in policies}
 
 
 def sweep_table(sweep: dict) -> str:
@@ -421,7 +418,13 @@ def reproduce(
     the checkpoints (``data/``; with ``quick`` under ``work/data`` so that a quick run never
     replaces them). Every step resumes: rerun the command after an interruption."""
     from dwamlib.dataset import CollectConfig, collect
-    from dwamlib.train.pipeline import PipelineConfig, load_sweep, run_motion_sweep, run_pipeline
+    from dwamlib.train.pipeline import (
+        PipelineConfig,
+        load_sweep,
+        policy_dirs,
+        run_motion_sweep,
+        run_pipeline,
+    )
 
     cfg = ReproduceConfig.quick() if quick else ReproduceConfig()
     work, results = Path(work), Path(results)
@@ -441,14 +444,14 @@ def reproduce(
     run_motion_sweep(work / "demos", work / "runs", pcfg, workers=workers)
     sweep_pol, sweep_data = load_sweep(work / "runs")
     timings["train_sweep_s"] = time.time() - t1
-    pol = {v: work / "runs" / f"{v}_s3" / "policy" for v in VARIANTS}
+    pol = policy_dirs(work / "runs")
     print("== 3/4 experiments")
     t2 = time.time()
     ev = work / "eval"
     ms = cfg.max_seconds
     abl_rows, abl = ablation(pol, list(cfg.tasks), cfg.ablation_trials, ev, workers, ms)
     rgb = rgb_control(
-        {"flow_only": pol["flow_only"], "rgb_history": work / "runs" / "rgb_history_s3" / "policy"},
+        policy_dirs(work / "runs", RGB_PAIR),
         list(cfg.tasks),
         cfg.ablation_trials,
         ev,
@@ -555,10 +558,11 @@ def run_experiment(args) -> dict:
     """``python -m dwamlib experiment ablation|execution|latency|visual --runs R --out O``
     (``visual`` defaults to the level-1 tasks)."""
     from dwamlib.deploy.ablation import markdown_table as exe_table
+    from dwamlib.train.pipeline import policy_dirs
 
     runs, out = Path(args.runs), Path(args.out)
     tasks = list(TASKS) if args.tasks == "all" else args.tasks.split(",")
-    pol = {v: runs / f"{v}_s3" / "policy" for v in VARIANTS}
+    pol = policy_dirs(runs)
     ms = args.max_seconds
     if args.name == "ablation":
         avail = {v: p for v, p in pol.items() if (p / "weights.safetensors").exists()}
@@ -574,7 +578,7 @@ def run_experiment(args) -> dict:
         table = exe_table(res)
     elif args.name == "rgb":
         res = rgb_control(
-            {"flow_only": pol["flow_only"], "rgb_history": runs / "rgb_history_s3" / "policy"},
+            policy_dirs(runs, RGB_PAIR),
             tasks,
             args.trials,
             out,

@@ -189,12 +189,12 @@ class ModelConfig:
     def condition_pad(self) -> int:
         """Black frames put before R_1 so that the VAE sees 1 + 4k frames (K = 2 -> 2; 0 for the
         paper's K = 4). Black is what an invalid interval renders to: no frame is invented."""
-        return (-self.history_count) % self.vae.temporal_factor if self.uses_flow else 0
+        return self.condition_frames - self.history_count - 1 if self.uses_flow else 0
 
     @property
     def condition_frames(self) -> int:
         """Frames given to the VAE for the condition: [pad, R_1..R_K, O_t], or [O_t] for static."""
-        return self.condition_pad + self.history_count + 1 if self.uses_flow else 1
+        return _condition_frames(self.history_count, self.vae) if self.uses_flow else 1
 
     @property
     def condition_tokens(self) -> int:
@@ -263,9 +263,15 @@ def _fit_condition(base: dict, overrides: dict) -> dict:
     out = dict(base, **overrides)
     if "history_count" in overrides and "condition_latent_frames" not in overrides:
         vae = out.get("vae", ModelConfig.__dataclass_fields__["vae"].default)
-        k = out["history_count"]
-        out["condition_latent_frames"] = vae.latent_frames(k + 1 + (-k) % vae.temporal_factor)
+        out["condition_latent_frames"] = vae.latent_frames(
+            _condition_frames(out["history_count"], vae)
+        )
     return out
+
+
+def _condition_frames(history_count: int, vae: VAEConfig) -> int:
+    """K history frames + the current image, padded up to the VAE's 1 + 4k frames."""
+    return history_count + 1 + (-history_count) % vae.temporal_factor
 
 
 # what the tiny student and its teacher share: the latent space, the text, the action expert

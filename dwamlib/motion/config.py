@@ -103,6 +103,13 @@ class MotionConfig:
         """Policy steps from the first endpoint (with the predecessor interval) to t."""
         return (self.history_count + 1) * self.policy_stride
 
+    @property
+    def scale_label(self) -> str:
+        """The rendering scale in words: ``p99`` or ``fixed 3.6 px``."""
+        if self.render_scale is not None:
+            return f"fixed {self.render_scale:g} px"
+        return f"p{self.percentile:g}"
+
     def farneback_kwargs(self) -> dict:
         """Keyword arguments for ``cv2.calcOpticalFlowFarneback``."""
         return dict(

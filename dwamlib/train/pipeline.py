@@ -27,7 +27,7 @@ from pathlib import Path
 
 from dwamlib.dataset import DemoDataset, derive_motion
 from dwamlib.model.checkpoint import load_checkpoint
-from dwamlib.model.config import ModelConfig
+from dwamlib.model.config import VARIANTS, ModelConfig
 from dwamlib.model.dynamicwam import DynamicWAM
 from dwamlib.motion import DescriptorStats, MotionConfig
 from dwamlib.train import stages
@@ -36,6 +36,16 @@ from dwamlib.train.trainer import TrainConfig
 from dwamlib.utils.io import atomic_write_json
 
 VARIANT_ORDER = ("flow_only", "static", "kinematic_only", "full", "rgb_history")
+
+
+def policy_dir(runs: str | Path, variant: str) -> Path:
+    """Where a run folder keeps a variant's trained policy: runs/<variant>_s3/policy."""
+    return Path(runs) / f"{variant}_s3" / "policy"
+
+
+def policy_dirs(runs: str | Path, names=VARIANTS) -> dict[str, Path]:
+    """{variant: policy_dir(runs, variant)} for the given variants (the paper's four)."""
+    return {v: policy_dir(runs, v) for v in names}
 
 
 @dataclass
@@ -132,7 +142,7 @@ def run_pipeline(
     for variant in cfg.variants:
         init_action = donor_action if variant in ("kinematic_only", "full") else None
         model = train_variant(batcher, student_video, out, variant, cfg, init_action)
-        policies[variant] = str(out / f"{variant}_s3" / "policy")
+        policies[variant] = str(policy_dir(out, variant))
         if variant == "flow_only":
             donor_action = {k: v.clone() for k, v in model.action.state_dict().items()}
     summary = {"policies": policies, "reconstruction": _read_json(recon_path)}
@@ -225,7 +235,7 @@ def run_motion_sweep(
     policies, index = {}, {}
     for name, mcfg in settings.items():
         root = out / "sweep" / name
-        policy = root / f"{variant}_s3" / "policy"
+        policy = policy_dir(root, variant)
         demos = data if mcfg == base_ds.motion_cfg else root / "demos"
         index[name] = {
             "motion": mcfg.to_dict(),
@@ -242,7 +252,10 @@ def run_motion_sweep(
             )
             text = batcher.text
             if progress:
-                print(f"-- motion sweep {name}: {_describe(mcfg)}")
+                print(
+                    f"-- motion sweep {name}: K {mcfg.history_count}, "
+                    f"Delta {mcfg.policy_stride}, {mcfg.scale_label}"
+                )
             train_variant(batcher, student_video, root, variant, cfg)
         policies[name] = str(policy)
     atomic_write_json(out / "sweep" / "settings.json", index)
@@ -262,11 +275,6 @@ def load_sweep(out: str | Path) -> tuple[dict[str, Path], dict[str, Path]]:
         {n: Path(e["policy"]) for n, e in index.items()},
         {n: Path(e["data"]) for n, e in index.items()},
     )
-
-
-def _describe(m: MotionConfig) -> str:
-    scale = f"fixed q {m.render_scale}" if m.render_scale is not None else f"p{m.percentile:g}"
-    return f"K {m.history_count}, Delta {m.policy_stride}, {scale}"
 
 
 def _read_json(path: Path) -> dict:
