@@ -7,7 +7,7 @@ train                a training stage, --pipeline for all of them, --sweep per m
 deploy               a trained policy on the MuJoCo robot in real time (sync|realcore|rtc)
 reproduce [--quick]  collect, train every stage and variant, run the experiments -> results/
 experiment NAME      ablation | execution | latency | visual | sweep | rgb on trained policies
-bench motion|sim|latency|train   benchmarks that print measured numbers
+bench motion|sim|latency|train|deploy   benchmarks that print measured numbers
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ import argparse
 import sys
 
 from dwamlib import quick_mode
+from dwamlib.rtc.contract import EXECUTIONS
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -88,7 +89,18 @@ def _parser() -> argparse.ArgumentParser:
         "--checkpoint", required=True, help="a policy folder (<run>/<variant>_s3/policy)"
     )
     dep.add_argument("--task", default="tt_cube")
-    dep.add_argument("--execution", choices=["sync", "realcore", "rtc"], default="rtc")
+    dep.add_argument(
+        "--execution",
+        choices=list(EXECUTIONS),
+        default="rtc",
+        help="how chunks are run: " + "; ".join(f"{k}: {v}" for k, v in EXECUTIONS.items()),
+    )
+    dep.add_argument(
+        "--execution-horizon",
+        type=int,
+        default=None,
+        help="s: request the next chunk with H - s actions left (default 6)",
+    )
     dep.add_argument("--seconds", type=float, default=15.0, help="episode length limit")
     dep.add_argument("--seed", type=int, default=0)
     dep.add_argument(
@@ -132,7 +144,7 @@ def _parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="benchmarks that print measured numbers")
     bench.add_argument(
-        "name", choices=["motion", "sim", "latency", "train"], help="what to measure"
+        "name", choices=["motion", "sim", "latency", "train", "deploy"], help="what to measure"
     )
     bench.add_argument("--queries", type=int, default=200, help="policy queries (latency)")
     bench.add_argument(
@@ -191,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
             args.checkpoint,
             args.task,
             execution=args.execution,
+            execution_horizon=args.execution_horizon,
             seconds=args.seconds,
             seed=args.seed,
             clock=args.clock,
@@ -231,6 +244,10 @@ def main(argv: list[str] | None = None) -> int:
             from dwamlib.bench import train
 
             train.run(quick=args.quick)
+        elif args.name == "deploy":
+            from dwamlib.bench import deploy as bench_deploy
+
+            bench_deploy.run(quick=args.quick)
     return 0
 
 

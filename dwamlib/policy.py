@@ -24,7 +24,8 @@ from dwamlib.model.inputs import Normalizer, condition_video, make_inputs
 from dwamlib.model.text import TextEncoder
 from dwamlib.model.vae import CausalVideoVAE
 from dwamlib.motion import DescriptorStats, MotionConfig, MotionHistory, MotionObservation
-from dwamlib.rtc.guidance import RTCConfig, guided_denoise, hard_masked_denoise
+from dwamlib.rtc.contract import RTCPrefix
+from dwamlib.rtc.guidance import guided_denoise, hard_masked_denoise
 
 
 @dataclass
@@ -114,9 +115,7 @@ class Policy:
         motion: MotionObservation,
         instruction: str,
         *,
-        prev_actions: np.ndarray | None = None,
-        inference_delay: int = 0,
-        rtc: RTCConfig | None = None,
+        prefix: RTCPrefix | None = None,
         num_steps: int | None = None,
         cache: bool = True,
         generator: torch.Generator | None = None,
@@ -126,18 +125,21 @@ class Policy:
         """Actions (H, 8) in robot units from an observation whose motion history is already
         computed (a real-time loop computes it while holding its history lock).
 
-        With ``rtc`` (method ``guided`` or ``hard``) and ``prev_actions`` (the previous chunk's
-        actions for the steps from this observation on, robot units) the chunk is sampled with
-        real-time chunking, freezing ``inference_delay`` actions (``dwamlib.rtc``).
-        ``return_future=True`` also returns the future frames the video expert imagined
-        (F, H, W, 3) in [0, 1], decoded with the frozen VAE: (actions, frames); it samples
-        without real-time chunking, so it refuses a guided or hard ``rtc`` with ``prev_actions``.
+        With a ``prefix`` (``dwamlib.rtc.make_prefix``: the previous plan aligned with this
+        chunk, its delay and weights) the chunk is sampled with real-time chunking, guided or
+        hard-masked as the prefix says. ``return_future=True`` also returns the future frames the
+        video expert imagined (F, H, W, 3) in [0, 1], decoded with the frozen VAE: (actions,
+        frames); it samples without real-time chunking, so it refuses a prefix.
         """
-        guided = rtc is not None and rtc.method in ("guided", "hard")
-        if return_future and guided and prev_actions is not None and len(prev_actions):
+        if return_future and prefix is not None:
             raise ValueError(
-                "return_future=True samples without real-time chunking: drop rtc (or "
-                "prev_actions) to look at the imagined frames"
+                "return_future=True samples without real-time chunking: drop the prefix to look "
+                "at the imagined frames"
+            )
+        if prefix is not None and prefix.horizon != self.cfg.chunk:
+            raise ValueError(
+                f"the prefix spans {prefix.horizon} actions, the policy's chunk {self.cfg.chunk}: "
+                "build it with RTCConfig(horizon=policy.cfg.chunk)"
             )
         if self.camera not in images:
             raise KeyError(f"the policy needs the {self.camera!r} camera, got {list(images)}")
@@ -161,15 +163,14 @@ class Policy:
             motion.interval_valid[None],
             motion.acceleration_valid[None],
         )
-        prev = None if prev_actions is None else np.asarray(prev_actions, dtype=np.float64)
         if return_future:
             a, z = self.model.predict(
                 x, num_steps=num_steps, cache=cache, generator=generator, return_video=True
             )
-        elif rtc is None or rtc.method in ("naive", "blend") or prev is None or len(prev) == 0:
+        elif prefix is None:
             a = self.model.predict(x, num_steps=num_steps, cache=cache, generator=generator)
         else:
-            a = self._rtc_sample(x, prev, inference_delay, rtc, num_steps, cache, generator)
+            a = self._rtc_sample(x, prefix, num_steps, cache, generator)
         t4 = time.perf_counter()
         self.timing = QueryTiming(
             1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2), 1e3 * (t4 - t3), 1e3 * (t4 - t0)
@@ -181,27 +182,26 @@ class Policy:
         frames = self.vae.decode(torch.cat([first, z], dim=2))[0, 1:].clamp(0, 1)
         return actions, frames.permute(0, 2, 3, 1).numpy()
 
-    def _rtc_sample(self, x, prev, delay, rtc, num_steps, cache, generator) -> torch.Tensor:
+    def _rtc_sample(self, x, prefix: RTCPrefix, num_steps, cache, generator) -> torch.Tensor:
         cfg = self.cfg
-        # the previous chunk overlaps this one by the n actions it had left at the query:
-        # freeze d of them, let the weights decay until n (s = H - n executed actions)
-        h, n = cfg.chunk, min(len(prev), cfg.chunk)
-        d = max(0, min(int(delay), n))
         field = self.model.action_field(x, num_steps, cache, generator=generator)
-        noise = torch.randn(1, h, cfg.action_size, generator=generator).to(field.dtype)
-        y = np.zeros((h, cfg.action_size), dtype=np.float32)
-        y[:n] = self.action_norm.normalise(prev[:n])
+        noise = torch.randn(1, cfg.chunk, cfg.action_size, generator=generator).to(field.dtype)
+        y = np.zeros((cfg.chunk, cfg.action_size), dtype=np.float32)
+        n = prefix.planned
+        y[:n] = self.action_norm.normalise(prefix.actions[:n])
         y = torch.from_numpy(y)[None]
-        if rtc.method == "hard":
-            return hard_masked_denoise(field, noise, y, inference_delay=d, sigmas=field.sigmas)
+        if prefix.join == "hard":
+            return hard_masked_denoise(
+                field, noise, y, inference_delay=prefix.delay, sigmas=field.sigmas
+            )
         return guided_denoise(
             field,
             noise,
             y,
-            inference_delay=d,
-            prefix_end=n,
-            schedule=rtc.schedule,
-            max_guidance_weight=rtc.max_guidance_weight,
+            inference_delay=prefix.delay,
+            prefix_end=prefix.end,
+            schedule=prefix.schedule,
+            max_guidance_weight=prefix.max_guidance_weight,
             sigmas=field.sigmas,
         )
 

@@ -73,8 +73,28 @@ def test_view_command_serves_and_stops():
 
 def test_bench_latency_quick_prints_the_breakdown():
     res = run("bench", "latency", "--quick")
-    for part in ("motion", "VAE encoding", "text", "denoising, cached", "uncached / cached"):
+    for part in (
+        "motion",
+        "VAE encoding",
+        "text",
+        "denoising, cached",
+        "uncached / cached",
+        "guided",
+    ):
         assert part in res.stdout
+
+
+def test_bench_deploy_quick_prints_ratios_against_realcore():
+    res = run("bench", "deploy", "--quick")
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = res.stdout
+    assert "guided / unguided query cost" in out and "switch gap" in out
+    rows = {
+        ln.split()[0]: ln.split() for ln in out.splitlines() if ln.strip()[:3] in ("rea", "rtc")
+    }
+    assert set(rows) >= {"realcore", "rtc", "rtc_paper"}
+    assert float(rows["realcore"][2]) == 1.0  # the ratios are against RealCore
+    assert "inside the runtime" in out and "alone" in out
 
 
 def test_train_pipeline_quick_runs_every_stage_and_resumes(tmp_path):

@@ -37,7 +37,8 @@ def test_reproduce_quick_writes_the_results_and_resumes(tmp_path):
         assert b["sr"] == 100 * b["successes"] / 12
         lo, hi = b["sr_ci95"]
         assert 0 <= lo <= b["sr"] <= hi <= 100
-    assert sorted(s["execution"]) == ["realcore", "rtc", "sync"]
+    assert sorted(s["execution"]) == ["realcore", "rtc", "rtc_paper", "sync"]
+    assert s["execution"]["rtc"]["guided_cost"] > 1  # the guided rows paid for their VJP
     assert s["execution"]["sync"]["timing_offset_ms"] > s["execution"]["rtc"]["timing_offset_ms"]
     assert set(s["latency_study"]) == {"static", "full"}
     vis = s["visual_shifts"]["full"]

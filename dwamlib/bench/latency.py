@@ -133,6 +133,13 @@ def run(
     print(f"  total per query                    {_summary(parts['total'])}")
     print(f"  denoising, uncached (full forward every step) {_summary(parts['uncached'])}")
     print(f"  uncached / cached = {ratio:.2f}x   (paper: 550 -> 173.7 ms, 3.2x)")
+    from dwamlib.deploy.core import measure_guided_cost
+
+    res["guided_cost"] = measure_guided_cost(pol, repeats=3 if quick else 10)
+    print(
+        f"  a guided (RTC) query / an unguided one = {res['guided_cost']:.2f}x   (the "
+        "vector-Jacobian product; RealCore's in-runtime latency: bench deploy)"
+    )
     if paper_cpu:
         res["paper_cpu"] = paper_cpu_forwards()
     if torch.cuda.is_available():

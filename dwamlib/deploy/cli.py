@@ -1,9 +1,11 @@
 """``python -m dwamlib deploy``: a trained policy on the MuJoCo robot, in real time.
 
     python -m dwamlib deploy --checkpoint runs/tiny/full_s3/policy --task tt_cube \\
-        --execution rtc --viewer
+        --execution rtc_paper --viewer
 
-``--clock wall`` (default) runs ``RealCore`` on the wall clock with inference in its own thread;
+``--execution`` is one of ``dwamlib.rtc.EXECUTIONS`` (sync, realcore, blend, rtc_hard, rtc,
+rtc_paper) and ``--execution-horizon`` its s (request the next chunk with H - s actions left).
+``--clock wall`` (default) runs ``RealCore`` on the wall clock with the policy in its own process;
 ``--clock sim`` runs the same execution logic on the simulator's clock (``simulate_execution``),
 with ``--latency`` injecting an inference latency (s). A live line shows the latency, the queue
 depth and the idle ticks; a summary is printed (and written with ``--out``) at the end.
@@ -32,6 +34,7 @@ def deploy(
     task: str,
     *,
     execution: str = "rtc",
+    execution_horizon: int | None = None,
     seconds: float = 15.0,
     seed: int = 0,
     clock: str = "wall",
@@ -43,9 +46,10 @@ def deploy(
 ) -> dict:
     from dwamlib.deploy import MujocoRobot, RealCore, simulate_execution
     from dwamlib.policy import Policy
-    from dwamlib.rtc import RTCConfig
+    from dwamlib.rtc import RTCConfig, check_execution
     from dwamlib.sim import make_env
 
+    check_execution(execution)
     if clock not in ("wall", "sim"):
         raise ValueError(f"clock must be 'wall' or 'sim', got {clock!r}")
     if latency is not None and clock == "wall":
@@ -58,7 +62,8 @@ def deploy(
         )
     policy = Policy.load(ckpt)
     env = make_env(task, seed=seed, clock="realtime", cameras=(policy.camera,))
-    rtc = RTCConfig()
+    kw = {} if execution_horizon is None else {"execution_horizon": execution_horizon}
+    rtc = RTCConfig.for_execution(execution, horizon=policy.cfg.chunk, **kw)
     view = None
     if viewer:
         from dwamlib.viz.viewer import SimViewer
@@ -135,6 +140,7 @@ def deploy(
         seed=seed,
         checkpoint=str(ckpt),
         injected_latency=latency,
+        rtc=rtc.to_dict(),
     )
     if out is not None:
         atomic_write_json(Path(out), summary)
@@ -154,9 +160,13 @@ def print_summary(summary: dict) -> None:
         "gap_ms",
         "timing_offset_ms",
         "boundary_jerk",
+        "switch_gap",
         "jerk",
         "late_ticks",
         "timeouts",
+        "refused_chunks",
+        "stale_chunks",
+        "compute_ms",
         "clipped_position",
         "clipped_velocity",
     )

@@ -1,37 +1,42 @@
-"""Execution of action chunks at the control rate: synchronous, RealCore, RealCore + RTC.
+"""Execution of action chunks at the control rate, on the simulator's clock or the wall clock.
 
 ``ChunkExecutor`` holds the policy-facing logic shared by both runners: when to query, what the
-query gets for real-time chunking, how a result enters the ``ActionQueue``.
+query gets for real-time chunking (``dwamlib.rtc.make_prefix``), how a result enters the
+``ActionQueue`` (non-finite and stale chunks are refused there, so a bad chunk never becomes a
+guidance target). The execution modes are ``dwamlib.rtc.EXECUTIONS``: ``sync`` (query when the
+queue is empty, execute the whole chunk; the robot holds meanwhile), ``realcore`` (request at
+H - s left, splice), ``blend`` / ``rtc_hard`` (baselines), ``rtc`` and ``rtc_paper`` (guided
+inpainting with the reference and the paper's settings).
 
-- ``sync``: query when the queue is empty and execute the whole chunk from its first action; the
-  robot holds while the policy thinks (the paper's "standard synchronous" row: the
-  perception-execution gap equals the latency).
-- ``realcore``: query when fewer than ``prefetch`` (4) actions remain, keep executing meanwhile,
-  splice the result by dropping the actions executed during inference (no guidance).
-- ``rtc``: RealCore + real-time chunking (``RTCConfig.method``: guided inpainting by default).
-
-``RealCore`` runs the loop on the wall clock with inference in its own thread, a watchdog and a
-safety layer; ``simulate_execution`` runs the same logic on a simulator's clock with a measured or
-injected latency (deterministic, for evaluation).
+``simulate_execution`` runs the logic on a simulator's clock with a measured or injected latency
+(deterministic, for evaluation); a guided query's injected latency is scaled by its measured cost
+relative to an unguided one. ``RealCore`` runs it on the wall clock with the policy in its own
+process, a watchdog and a safety layer.
 """
 
 from __future__ import annotations
 
 import math
-import queue as queue_mod
-import sys
-import threading
 import time
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from dwamlib.deploy.inference import InferenceError, InferenceProcess
 from dwamlib.deploy.robot import Robot, SafetyLayer
-from dwamlib.rtc import ActionQueue, LatencyTracker, RTCConfig
+from dwamlib.rtc import (
+    JOINS,
+    ActionQueue,
+    LatencyTracker,
+    RTCConfig,
+    check_execution,
+    make_prefix,
+)
 from dwamlib.sim.env import CONTROL_DT
 
-EXECUTIONS = ("sync", "realcore", "rtc")
+KINDS = ("plain", "guided")  # an unguided query and a guided (vector-Jacobian product) one
 
 
 @dataclass
@@ -50,6 +55,8 @@ class Trace:
     chunks: list[dict] = field(default_factory=list)  # id, obs_step, arrival, latency, chunk
     late_ticks: int = 0
     timeouts: int = 0
+    refused_chunks: int = 0  # non-finite chunks, never entered into the queue
+    stale_chunks: int = 0  # chunks that arrived later than the executor's max_age
 
     def to_dict(self) -> dict:
         return {
@@ -67,71 +74,114 @@ class Trace:
 
 
 class ChunkExecutor:
+    """When to query, what the query gets, how its chunk joins the plan (module docstring).
+
+    ``expected`` seeds the latency trackers per query kind (``plain`` / ``guided``, seconds):
+    the injected latencies under the simulated clock, the warm-up's measurements in RealCore.
+    Until a kind has a latency the delay is ``rtc.inference_delay``. ``latency_margin`` scales the
+    latency when deciding how early to request (a jittery wall clock); ``max_age`` (s) discards
+    chunks that arrive later than that after their observation.
+    """
+
     def __init__(
         self,
         execution: str = "rtc",
         rtc: RTCConfig | None = None,
         dt: float = CONTROL_DT,
         latency_margin: float = 1.0,
+        expected: dict[str, float] | None = None,
+        max_age: float | None = None,
     ):
-        if execution not in EXECUTIONS:
-            raise ValueError(f"execution must be one of {EXECUTIONS}, got {execution!r}")
+        check_execution(execution)
         if latency_margin < 1.0:
             raise ValueError(f"latency_margin must be >= 1, got {latency_margin}")
-        self.execution, self.rtc, self.dt = execution, rtc or RTCConfig(), dt
-        self.latency_margin = latency_margin
-        self.queue = ActionQueue(prefetch=self.rtc.prefetch)
-        self.latency = LatencyTracker()
+        self.execution, self.join = execution, JOINS[execution]
+        self.rtc = rtc or RTCConfig.for_execution(execution)
+        self.dt, self.latency_margin, self.max_age = dt, latency_margin, max_age
+        expected = expected or {}
+        unknown = set(expected) - set(KINDS)
+        if unknown:
+            raise ValueError(f"expected latencies are per kind {KINDS}, got {sorted(unknown)}")
+        self.latency = {k: LatencyTracker(initial=expected.get(k)) for k in KINDS}
+        self.queue = ActionQueue()
         self.obs_steps: list[int] = []  # per delivered chunk (its id): its observation's step
+        self.switch_gaps: dict[int, float] = {}  # chunk id -> |first executed - old plan| (rad)
+        self.refused = self.stale = 0
         self._where: dict[int, tuple[int, int]] = {}  # step -> (chunk id, index)
+
+    # what the next query is ------------------------------------------------------------------
+    def next_kind(self) -> str:
+        """``guided`` when the next query will be guided (an old plan exists), else ``plain``."""
+        return "guided" if self.join == "guided" and len(self.queue) else "plain"
+
+    def expected_latency(self, kind: str | None = None) -> float | None:
+        """The latency (s) a query of ``kind`` (default: the next one) is expected to take."""
+        kind = kind or self.next_kind()
+        lat = self.latency[kind].estimate()
+        if lat is None and kind == "guided":  # no guided query measured yet: at least this
+            lat = self.latency["plain"].estimate()
+        return lat
+
+    def delay(self, kind: str | None = None, margin: float = 1.0) -> int:
+        """Control steps the next query is expected to take (floor(L / dt) + 1)."""
+        lat = self.expected_latency(kind)
+        if lat is None:
+            return self.rtc.inference_delay
+        return delay_steps(lat * margin, self.dt)
+
+    def request_at(self) -> int:
+        """Request the next chunk when at most this many actions are left (``RTCConfig``)."""
+        return self.rtc.request_at(self.delay(margin=self.latency_margin))
 
     def wants_query(self) -> bool:
         if self.execution == "sync":
             return len(self.queue) == 0
-        return self.queue.needs_query(self.prefetch())
-
-    def prefetch(self) -> int:
-        """Query when fewer actions than this remain: the paper's 4, or d + 1 if the delay d of
-        the largest recent latency (times ``latency_margin``, for a measured, jittery latency)
-        needs more (``RTCConfig.adaptive_prefetch``)."""
-        p = self.rtc.prefetch
-        est = self.latency.estimate()
-        if self.rtc.adaptive_prefetch and est is not None:
-            p = max(p, self.latency.delay_steps(self.dt, est * self.latency_margin) + 1)
-        return min(p, self.rtc.horizon)
+        return self.queue.needs_query(self.request_at())
 
     def query_kwargs(self) -> dict:
         """Keyword arguments of ``Policy.query`` for a query from the current step's
-        observation (before this step's action is popped)."""
-        if self.execution != "rtc" or self.rtc.method in ("naive", "blend"):
+        observation (before this step's action is popped): the RTC prefix where there is one."""
+        if self.join not in ("guided", "hard"):
             return {}
-        return dict(
-            prev_actions=self.queue.remaining(),
-            inference_delay=self.latency.delay_steps(self.dt),
-            rtc=self.rtc,
-        )
+        prefix = make_prefix(self.queue.remaining(), self.delay(), self.rtc, self.join)
+        return {} if prefix is None else {"prefix": prefix}
 
     def ready_step(self, obs_step: int, latency: float) -> int:
         """The first step at which a chunk computed in ``latency`` seconds can be used."""
         if self.execution == "sync":  # the loop waits: usable as soon as it is there
             return obs_step + math.ceil(latency / self.dt - 1e-9)
-        return obs_step + self.latency.delay_steps(self.dt, latency)
+        return obs_step + delay_steps(latency, self.dt)
 
-    def deliver(self, chunk: np.ndarray, obs_step: int, latency: float | None = None) -> int:
-        """Enter a finished chunk; returns its id."""
+    # results -----------------------------------------------------------------------------------
+    def deliver(
+        self, chunk: np.ndarray, obs_step: int, latency: float | None = None, kind: str = "plain"
+    ) -> int | None:
+        """Enter a finished chunk; returns its id, or None when it is refused (non-finite: it
+        must never become the next query's guidance target) or stale (older than ``max_age``)."""
         if latency is not None:
-            self.latency.record(latency)
-        cid = len(self.obs_steps)
+            self.latency[kind].record(latency)
+        chunk = np.asarray(chunk, dtype=np.float64)
+        if not np.isfinite(chunk).all():
+            self.refused += 1
+            return None
         now = self.queue.step
+        if self.max_age is not None and (now - obs_step) * self.dt > self.max_age:
+            self.stale += 1
+            return None
+        old = self.queue.remaining()
+        cid = len(self.obs_steps)
         if self.execution == "sync":
             self.queue.push(chunk, now)
             shift = 0
         else:
             blend = None
-            if self.execution == "rtc" and self.rtc.method == "blend":
+            if self.join == "blend":
                 blend = (self.rtc.blend_overlap, self.rtc.blend_max_weight)
             self.queue.push(chunk, obs_step, blend=blend)
             shift = now - obs_step
+        new = self.queue.remaining()
+        if len(old) and len(new):  # the switch: what runs now against what the old plan had
+            self.switch_gaps[cid] = float(np.linalg.norm(new[0, :7] - old[0, :7]))
         self.obs_steps.append(obs_step)
         for i in range(len(chunk) - shift):
             self._where[now + i] = (cid, i + shift)
@@ -145,6 +195,11 @@ class ChunkExecutor:
             return None, -1, -1
         cid, idx = self._where.pop(step)
         return a, cid, idx
+
+
+def delay_steps(latency: float, dt: float) -> int:
+    """Control steps executed while a query of ``latency`` seconds runs: floor(L / dt) + 1."""
+    return LatencyTracker().delay_steps(dt, latency)
 
 
 def _record(trace, ex, step, t, a, q, cid, idx, in_flight):
@@ -166,6 +221,8 @@ def execution_metrics(trace: Trace) -> dict:
       for (obs time + index dt): the latency for synchronous execution, 0 after splicing.
     - ``boundary_jerk``: the norm of the third difference of the joint command (rad/s^3) at the
       steps where the executed chunk changes; ``jerk`` the same over all steps.
+    - ``switch_gap``: per chunk that replaced a plan, the distance (rad, 7 joints) between its
+      first executed action and the old plan's action for the same step: what RTC reduces.
     """
     dt, n = trace.dt, len(trace.steps)
     executed = np.asarray(trace.executed, bool)
@@ -187,6 +244,7 @@ def execution_metrics(trace: Trace) -> dict:
     ]
     bj = [jerk[i] for i in switch if np.isfinite(jerk[i])]
     lat = [c["latency"] for c in trace.chunks if c.get("latency") is not None]
+    sg = [c["switch_gap"] for c in trace.chunks if c.get("switch_gap") is not None]
     return {
         "ticks": n,
         "idle_ticks": int(n - executed.sum()),
@@ -198,14 +256,62 @@ def execution_metrics(trace: Trace) -> dict:
         "boundary_jerk": float(np.mean(bj)) if bj else float("nan"),
         "jerk": float(np.nanmean(jerk)) if n >= 4 else float("nan"),
         "boundaries": len(switch),
+        "switch_gap": float(np.mean(sg)) if sg else float("nan"),
         "late_ticks": trace.late_ticks,
         "timeouts": trace.timeouts,
+        "refused_chunks": trace.refused_chunks,
+        "stale_chunks": trace.stale_chunks,
     }
 
 
 # --------------------------------------------------------------------------------------------
 # simulated clock
 # --------------------------------------------------------------------------------------------
+
+_GUIDED_COST: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _probe_observation(policy):
+    """A black frame, the home state and a two-frame history: enough to time a query (latency
+    does not depend on the values)."""
+    h, w = policy.cfg.vae.image_size
+    image = np.zeros((h, w, 3), np.uint8)
+    hist = policy.new_history()
+    for t in range(2):
+        hist.push(image, t * CONTROL_DT)
+    return (
+        {policy.camera: image},
+        np.asarray(policy.state_norm.mean, np.float64),
+        hist.observation(),
+    )
+
+
+def measure_guided_cost(policy, rtc: RTCConfig | None = None, repeats: int = 5) -> float:
+    """How much longer a guided query takes than an unguided one on this machine: the median
+    over ``repeats`` interleaved pairs (plain, guided) of their latency ratio, after one untimed
+    query of each (interleaving cancels the machine's slow drifts in speed). Cached per policy
+    object."""
+    if policy in _GUIDED_COST:
+        return _GUIDED_COST[policy]
+    rtc = rtc or RTCConfig(horizon=policy.cfg.chunk)
+    images, state, motion = _probe_observation(policy)
+    instruction = "pick up the object"
+
+    def timed(**kw):
+        t0 = time.perf_counter()
+        chunk = policy.query(images, state, motion, instruction, **kw)
+        return time.perf_counter() - t0, chunk
+
+    _, chunk = timed()
+    prefix = make_prefix(chunk[: rtc.request_at()], rtc.inference_delay, rtc, "guided")
+    timed(prefix=prefix)
+    ratios = []
+    for _ in range(max(1, repeats)):
+        plain, _ = timed()
+        guided, _ = timed(prefix=prefix)
+        ratios.append(guided / plain)
+    _GUIDED_COST[policy] = ratio = float(np.median(ratios))
+    return ratio
 
 
 def simulate_execution(
@@ -215,6 +321,7 @@ def simulate_execution(
     execution: str = "rtc",
     rtc: RTCConfig | None = None,
     latency: float | None = None,
+    guided_cost: float | None = None,
     seed: int | None = None,
     max_seconds: float | None = None,
     generator=None,
@@ -222,12 +329,24 @@ def simulate_execution(
 ) -> tuple[dict, Trace]:
     """One episode with the world advancing on the simulator's clock while the policy thinks.
 
-    ``latency`` (s) is injected for every query; None uses each query's measured wall time.
-    Under ``env.clock == "sync"`` the world does not move while the robot holds, so with
-    ``execution="sync"`` and ``latency=0`` this is DOMINO's synchronous protocol.
-    Returns (outcome and metrics, trace).
+    ``latency`` (s) is injected for every unguided query; a guided query is injected
+    ``latency * guided_cost`` (default: ``measure_guided_cost(policy)`` on this machine), so RTC
+    pays for its vector-Jacobian product. None uses each query's measured wall time. The delay d
+    of every query is known exactly from the start. Under ``env.clock == "sync"`` the world does
+    not move while the robot holds, so with ``execution="sync"`` and ``latency=0`` this is
+    DOMINO's synchronous protocol. Returns (outcome and metrics, trace).
     """
-    ex = ChunkExecutor(execution, rtc, CONTROL_DT)
+    check_execution(execution)
+    if latency is not None and not (math.isfinite(latency) and latency >= 0):
+        raise ValueError(f"latency must be a finite number of seconds >= 0, got {latency!r}")
+    if guided_cost is not None and not (math.isfinite(guided_cost) and guided_cost > 0):
+        raise ValueError(f"guided_cost must be a finite ratio > 0, got {guided_cost!r}")
+    rtc = rtc or RTCConfig.for_execution(execution, horizon=policy.cfg.chunk)
+    cost = {"plain": 1.0, "guided": 1.0}
+    if JOINS[execution] == "guided" and latency:
+        cost["guided"] = guided_cost if guided_cost is not None else measure_guided_cost(policy)
+    expected = None if latency is None else {k: latency * c for k, c in cost.items()}
+    ex = ChunkExecutor(execution, rtc, CONTROL_DT, expected=expected)
     trace = Trace(CONTROL_DT)
     safety = SafetyLayer()
     obs = env.reset(seed)
@@ -239,6 +358,7 @@ def simulate_execution(
         image = env.render(policy.camera)
         history.push(image, k * CONTROL_DT)
         if pending is None and ex.wants_query():
+            kind = ex.next_kind()
             t0 = time.perf_counter()
             chunk = policy(
                 {policy.camera: image},
@@ -248,12 +368,11 @@ def simulate_execution(
                 generator=generator,
                 **ex.query_kwargs(),
             )
-            lat = time.perf_counter() - t0 if latency is None else float(latency)
-            pending = (chunk, k, ex.ready_step(k, lat), lat)
+            lat = time.perf_counter() - t0 if latency is None else latency * cost[kind]
+            pending = (chunk, k, ex.ready_step(k, lat), lat, kind)
         if pending is not None and pending[2] <= k:
-            chunk, s, _, lat = pending
-            cid = ex.deliver(chunk, s, lat)
-            trace.chunks.append(dict(id=cid, obs_step=s, arrival=k, latency=lat, chunk=chunk))
+            chunk, s, _, lat, kind = pending
+            _deliver(ex, trace, chunk, s, k, lat, kind)
             pending = None
         a, cid, idx = ex.pop()
         safe = None if a is None else safety.filter(a, q_cmd)
@@ -273,8 +392,31 @@ def simulate_execution(
         failure_reason=info.failure_reason if info else None,
         clipped_position=safety.clipped_position,
         clipped_velocity=safety.clipped_velocity,
+        guided_cost=cost["guided"],
     )
     return out, trace
+
+
+def _deliver(ex, trace, chunk, obs_step, arrival, latency, kind, **extra) -> int | None:
+    """Deliver a chunk to the executor and record it (or its refusal) in the trace."""
+    refused, stale = ex.refused, ex.stale
+    cid = ex.deliver(chunk, obs_step, latency, kind)
+    trace.refused_chunks += ex.refused - refused
+    trace.stale_chunks += ex.stale - stale
+    if cid is not None:
+        trace.chunks.append(
+            dict(
+                id=cid,
+                obs_step=obs_step,
+                arrival=arrival,
+                latency=latency,
+                kind=kind,
+                switch_gap=ex.switch_gaps.get(cid),
+                chunk=np.asarray(chunk),
+                **extra,
+            )
+        )
+    return cid
 
 
 # --------------------------------------------------------------------------------------------
@@ -282,25 +424,26 @@ def simulate_execution(
 # --------------------------------------------------------------------------------------------
 
 
-class InferenceError(RuntimeError):
-    pass
-
-
 class RealCore:
-    """The real-time runtime: a control loop on the wall clock, inference beside it.
+    """The real-time runtime: a control loop on the wall clock, the policy in its own process.
 
-    Every tick (``hz``, 20 by default): collect a finished chunk, read the robot, push the head
-    frame into the streaming ``MotionHistory``, request a chunk when the executor wants one, then
-    send the queue's action through the safety layer. The watchdog holds position whenever no
-    valid action is available (queue empty, inference stalled, action refused); an inference
-    running longer than ``timeout`` s is counted and, past ``abort_after`` s, stops the run.
+    Every tick (``hz``, 20 by default): collect the chunks that have arrived (refusing non-finite
+    ones and those older than ``stale_after`` s), read the robot, push the head frame into the
+    streaming ``MotionHistory``, request a chunk when the executor wants one (the RTC contract:
+    at H - s actions left, with the prefix of ``dwamlib.rtc.make_prefix``), then send the queue's
+    action through the safety layer. The watchdog commands ``hold()`` every tick on which no
+    valid action exists (queue empty, inference stalled, action refused). A query running longer
+    than ``timeout`` s is counted; past ``abort_after`` s the run stops with ``InferenceError``
+    within one control period, and the inference process is terminated.
 
-    Threads: the control loop runs in its own thread ("dwamlib-control") and inference in the
-    calling (main) thread, on the newest frame. PyTorch on the CPU ran the tiny model 2-3x slower
-    from a secondary thread than from the main one on the project's machines, and the control
-    loop needs no PyTorch. A failure of inference, an exception in the loop or Ctrl-C stops both
-    and holds the robot (closing it is the caller's: ``Robot.close``); errors are raised again,
-    Ctrl-C ends the run with ``interrupted`` in its summary.
+    Processes: the loop runs in the calling thread; the policy runs in a spawned process
+    (``InferenceProcess``, ``threads`` PyTorch threads, default all cores but one), so the loop
+    never shares the GIL or waits on PyTorch. Before the loop, warm-up queries on the first
+    observation load the text encoder, allocate the kernels' buffers and measure an unguided and
+    (for guided executions) a guided query: the delay of the first real query is estimated from
+    the kind of query it will be. A failure of inference, an exception in the loop or Ctrl-C
+    holds the robot and stops the process (closing the robot is the caller's: ``Robot.close``);
+    errors are raised again, Ctrl-C ends the run with ``interrupted`` in its summary.
     """
 
     def __init__(
@@ -314,100 +457,94 @@ class RealCore:
         hz: float = 20.0,
         timeout: float = 1.0,
         abort_after: float = 10.0,
+        stale_after: float | None = None,
         safety: SafetyLayer | None = None,
         on_tick: Callable | None = None,
-        generator=None,
+        seed: int | None = None,
+        threads: int | None = None,
         warmup: bool = True,
     ):
         if hz <= 0 or timeout <= 0 or abort_after < timeout:
             raise ValueError(f"need hz > 0 and 0 < timeout <= abort_after, got {hz, timeout}")
+        check_execution(execution)
         self.policy, self.robot, self.instruction = policy, robot, instruction
         self.dt = 1.0 / hz
-        # the wall-clock latency jitters (and grows when the control loop runs beside it): ask
-        # for the next chunk with twice the largest recent latency to spare
-        self.ex = ChunkExecutor(execution, rtc, self.dt, latency_margin=2.0)
+        self.execution = execution
+        self.rtc = rtc or RTCConfig.for_execution(execution, horizon=policy.cfg.chunk)
         self.timeout, self.abort_after = timeout, abort_after
+        self.stale_after = timeout if stale_after is None else stale_after
+        # the wall-clock latency jitters: decide how early to request with 1.5x the largest
+        # recent latency
+        self.ex = ChunkExecutor(
+            execution, self.rtc, self.dt, latency_margin=1.5, max_age=self.stale_after
+        )
         self.safety = safety or SafetyLayer(dt=self.dt)
-        self.on_tick, self.generator, self.warmup = on_tick, generator, warmup
+        self.on_tick, self.seed, self.threads, self.warmup = on_tick, seed, threads, warmup
         self.history = policy.new_history()
-        self._lock = threading.Lock()
-        self._requests: queue_mod.Queue = queue_mod.Queue()
-        self._results: queue_mod.Queue = queue_mod.Queue()
-        self._stop = threading.Event()
-        self._latest = None
-        self._error: BaseException | None = None
         self._interrupted = False
         self.trace = Trace(self.dt)
+        self.warmup_latency: dict[str, float] = {}
         self.last_chunk: np.ndarray | None = None
         self.last_flow: np.ndarray | None = None
+        self.inference: InferenceProcess | None = None
 
-    def warm_up(self) -> float:
-        """Untimed queries on the current observation (loads the text encoder, allocates the
-        kernels' buffers, runs the guided path's first backward pass) so that the first timed
-        query is a normal one; returns the seconds spent."""
-        t0 = time.perf_counter()
+    def _observe(self, images, state, motion) -> tuple:
+        return {self.policy.camera: images[self.policy.camera]}, np.asarray(state), motion
+
+    def warm_up(self, proc: InferenceProcess, timeout: float = 120.0) -> dict[str, float]:
+        """Untimed then timed queries of each kind the loop will make, on the first observation;
+        seeds the executor's latency trackers with the timed round trips (s)."""
         hist = self.policy.new_history()
         images = self.robot.read_images()
         hist.push(images[self.policy.camera], 0.0)
-        state, motion = self.robot.read_state(), hist.observation()
-        chunk = self.policy.query(images, state, motion, self.instruction)
-        if self.ex.execution == "rtc":
-            kw = dict(prev_actions=chunk[:4], inference_delay=2, rtc=self.ex.rtc)
-            self.policy.query(images, state, motion, self.instruction, **kw)
-            t1 = time.perf_counter()  # a steady guided query: the tracker's first measurement
-            self.policy.query(images, state, motion, self.instruction, **kw)
-            self.ex.latency.record(time.perf_counter() - t1)
-        return time.perf_counter() - t0
-
-    # inference (the calling thread) ----------------------------------------------------------
-    def _infer(self, req: dict) -> None:
-        try:
-            t0 = time.perf_counter()
-            with self._lock:  # the newest frame and its motion history
-                images, state, step = self._latest
-                motion = self.history.observation()
-            kw = dict(req)
-            first = kw.pop("_step")
-            if "prev_actions" in kw:  # align with the newest frame
-                kw["prev_actions"] = kw["prev_actions"][step - first :]
-            chunk = self.policy.query(
-                images, state, motion, self.instruction, generator=self.generator, **kw
-            )
-            self._results.put((chunk, step, time.perf_counter() - t0, motion.flow_rgb))
-        except Exception as e:  # reported to the control loop
-            self._results.put(e)
+        obs = self._observe(images, self.robot.read_state(), hist.observation())
+        chunk = None
+        kinds = ["plain"] + (["guided"] if self.ex.join in ("guided", "hard") else [])
+        for kind in kinds:
+            kw = {}
+            if kind == "guided":
+                prefix = make_prefix(
+                    chunk[: self.rtc.request_at()], self.rtc.inference_delay, self.rtc, self.ex.join
+                )
+                kw = {"prefix": prefix}
+            for timed in (False, True):
+                chunk, _, rtt = proc.wait(proc.submit(*obs, self.instruction, kw), timeout)
+                if timed:
+                    self.warmup_latency[kind] = rtt
+        for kind, lat in self.warmup_latency.items():
+            self.ex.latency[kind if self.ex.join == "guided" else "plain"].record(lat)
+        return dict(self.warmup_latency)
 
     def run(self, seconds: float) -> dict:
         """Run for ``seconds`` (or until the robot reports ``done``); returns the summary
         (``execution_metrics`` + safety counts + the robot's outcome where it has one)."""
-        if self.warmup:
-            self.warm_up()
-        control = threading.Thread(
-            target=self._control, args=(seconds,), name="dwamlib-control", daemon=True
-        )
-        # the tiny model runs thousands of short PyTorch calls between which the inference
-        # thread holds the GIL; a short switch interval lets the control loop in on time
-        switch = sys.getswitchinterval()
-        sys.setswitchinterval(2e-4)
-        control.start()
+        proc = self.inference = InferenceProcess(self.policy, threads=self.threads, seed=self.seed)
+        error: BaseException | None = None
         try:
-            while control.is_alive():
-                try:
-                    req = self._requests.get(timeout=0.02)
-                except queue_mod.Empty:
-                    continue
-                self._infer(req)
+            proc.start()
+            if self.warmup:
+                self.warm_up(proc)
+            self._loop(seconds, proc)
         except KeyboardInterrupt:
             self._interrupted = True
+        except BaseException as e:
+            error = e
         finally:
-            self._stop.set()
-            control.join()
-            sys.setswitchinterval(switch)
-        if self._error is not None:
-            raise self._error
+            try:
+                self.robot.hold()
+                self.robot.end_thread()
+            except Exception as e:
+                error = error or e
+            proc.close()
+        if error is not None:
+            raise error
         out = execution_metrics(self.trace)
+        compute = [c["compute"] for c in self.trace.chunks if c.get("compute") is not None]
         out.update(
             interrupted=self._interrupted,
+            compute_ms=float(1e3 * np.mean(compute)) if compute else float("nan"),
+            warmup_latency_ms={k: 1e3 * v for k, v in self.warmup_latency.items()},
+            inference_threads=proc.threads,
             clipped_position=self.safety.clipped_position,
             clipped_velocity=self.safety.clipped_velocity,
             refused=self.safety.refused,
@@ -416,27 +553,13 @@ class RealCore:
             out.update(self.robot.outcome())
         return out
 
-    # the control loop (its own thread) -------------------------------------------------------
-    def _control(self, seconds: float) -> None:
-        try:
-            self._loop(seconds)
-        except KeyboardInterrupt:
-            self._interrupted = True
-        except BaseException as e:
-            self._error = e
-        finally:
-            try:
-                self.robot.hold()
-                self.robot.end_thread()
-            except Exception as e:
-                self._error = self._error or e
-
-    def _loop(self, seconds: float) -> None:
+    def _loop(self, seconds: float, proc: InferenceProcess) -> None:
         robot, ex, tr = self.robot, self.ex, self.trace
         q_cmd = np.asarray(robot.read_state()[:7], np.float64)
-        in_flight_since, timed_out, k = None, False, 0
+        in_flight: tuple | None = None  # (request id, step, kind, start time)
+        timed_out, k = False, 0
         t_start = robot.now()
-        while k * self.dt < seconds and not robot.done and not self._stop.is_set():
+        while k * self.dt < seconds and not robot.done:
             target = t_start + k * self.dt
             wait = target - robot.now()
             if wait > 0:
@@ -450,28 +573,34 @@ class RealCore:
                 k += missed
                 continue
             now = robot.now()
-            while not self._results.empty():
-                res = self._results.get()
-                if isinstance(res, BaseException):
-                    raise InferenceError(f"inference failed: {res!r}") from res
-                chunk, s, lat, flow = res
-                cid = ex.deliver(chunk, s, lat)
-                tr.chunks.append(dict(id=cid, obs_step=s, arrival=k, latency=lat))
-                self.last_chunk, self.last_flow = chunk, flow
-                in_flight_since = None
+            for rid, chunk, compute, rtt in proc.poll():
+                if in_flight is None or rid != in_flight[0]:
+                    continue  # an answer nobody waits for any more
+                _, s, kind, _ = in_flight
+                cid = _deliver(ex, tr, chunk, s, k, rtt, kind, compute=compute)
+                if cid is not None:
+                    self.last_chunk = chunk
+                in_flight = None
             images, state = robot.read_images(), robot.read_state()
-            with self._lock:
-                self.history.push(images[self.policy.camera], k * self.dt)
-                self._latest = (images, state, k)
-            if in_flight_since is None and ex.wants_query():
-                self._requests.put({**ex.query_kwargs(), "_step": k})
-                in_flight_since, timed_out = now, False
-            elif in_flight_since is not None:
-                stalled = now - in_flight_since
+            self.history.push(images[self.policy.camera], k * self.dt)
+            if in_flight is None and ex.wants_query():
+                kind = ex.next_kind()
+                motion = self.history.observation()
+                self.last_flow = motion.flow_rgb
+                rid = proc.submit(
+                    *self._observe(images, state, motion), self.instruction, ex.query_kwargs()
+                )
+                in_flight, timed_out = (rid, k, kind, now), False
+            elif in_flight is not None:
+                stalled = now - in_flight[3]
                 if stalled > self.timeout and not timed_out:
                     tr.timeouts, timed_out = tr.timeouts + 1, True
                 if stalled > self.abort_after:
+                    robot.hold()
                     raise InferenceError(f"no chunk for {stalled:.1f} s: inference stalled")
+                if not proc.alive:
+                    robot.hold()
+                    raise InferenceError(f"the inference process ended (exit code {proc.exitcode})")
             a, cid, idx = ex.pop()
             safe = None if a is None else self.safety.filter(a, q_cmd)
             if safe is None:  # the watchdog: hold position
@@ -479,7 +608,7 @@ class RealCore:
             else:
                 q_cmd = safe[0]
                 robot.command(q_cmd, safe[1])
-            _record(tr, ex, k, now - t_start, a, q_cmd, cid, idx, in_flight_since is not None)
+            _record(tr, ex, k, now - t_start, a, q_cmd, cid, idx, in_flight is not None)
             if self.on_tick is not None:
                 self.on_tick(k, self)
             k += 1

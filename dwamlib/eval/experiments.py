@@ -91,21 +91,35 @@ def execution(
         workers=workers,
         rows_file=work / "execution.jsonl",
     )
+    from dwamlib.rtc import JOINS
+
+    for e, b in res["execution"].items():  # the cost the guided rows paid in latency
+        b["guided_cost"] = res["guided_cost"] if JOINS[e] == "guided" else None
     return res["rows"], res["execution"]
 
 
 def latency_study(
     policies: dict[str, Path], tasks, trials, latencies, work: Path, workers=None, max_seconds=None
 ):
+    from dwamlib.deploy.ablation import guided_cost_of
+
     out = {}
     for name, folder in policies.items():
+        cost = guided_cost_of(folder, work / f"latency_{name}.guided_cost.json")
         for e in ("sync", "rtc"):
             for lat in latencies:
+                cfg = EvalConfig(
+                    clock="realtime",
+                    execution=e,
+                    latency=lat,
+                    max_seconds=max_seconds,
+                    guided_cost=cost if e == "rtc" else None,
+                )
                 rows = evaluate(
                     {f"{name}/{e}/{lat}": folder},
                     tasks,
                     trials,
-                    EvalConfig(clock="realtime", execution=e, latency=lat, max_seconds=max_seconds),
+                    cfg,
                     out=work / "latency.jsonl",
                     workers=workers,
                     desc=f"latency {name} {e} {lat}",
@@ -505,7 +519,8 @@ def reproduce(
                 **{
                     k: b[k]
                     for k in b
-                    if k.endswith("_ms") or k in ("idle_ticks", "boundary_jerk", "jerk")
+                    if k.endswith("_ms")
+                    or k in ("idle_ticks", "boundary_jerk", "jerk", "switch_gap", "guided_cost")
                 },
             }
             for e, b in exe.items()

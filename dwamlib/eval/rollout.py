@@ -3,7 +3,7 @@
 A trial is one episode of a saved policy on one task and seed under an ``EvalConfig``: the clock
 (``sync``: the world frozen while the policy infers, 16 actions executed per query, DOMINO's
 protocol; ``realtime``: the world moves on by the measured or injected latency), the execution
-mode (``sync`` | ``realcore`` | ``rtc``), a visual shift and the instruction split (held out by
+mode (``dwamlib.rtc.EXECUTIONS``), a visual shift and the instruction split (held out by
 default). Trials run in parallel processes and are appended to a JSON-lines file as they finish,
 so an interrupted evaluation resumes where it stopped. ``summarise`` reports successes / trials,
 the success rate with its Wilson 95 % interval and the manipulation score, overall, per level and
@@ -38,16 +38,22 @@ class EvalConfig:
     instructions: str = "held_out"
     max_seconds: float | None = None  # None: the task's 30 s
     num_steps: int | None = None  # denoising steps (None: the model's 10)
+    # a guided query's latency / an unguided one's (None: measured in each worker process)
+    guided_cost: float | None = None
 
     def __post_init__(self):
-        from dwamlib.deploy.core import EXECUTIONS
+        from dwamlib.rtc import EXECUTIONS
 
         if self.clock not in ("sync", "realtime"):
             raise ValueError(f"EvalConfig.clock must be 'sync' or 'realtime', got {self.clock!r}")
         if self.execution not in EXECUTIONS:
-            raise ValueError(f"EvalConfig.execution must be one of {EXECUTIONS}")
+            raise ValueError(f"EvalConfig.execution must be one of {list(EXECUTIONS)}")
         if self.latency is not None and not (np.isfinite(self.latency) and self.latency >= 0):
             raise ValueError(f"EvalConfig.latency must be >= 0 s, got {self.latency!r}")
+        if self.guided_cost is not None and not (
+            np.isfinite(self.guided_cost) and self.guided_cost > 0
+        ):
+            raise ValueError(f"EvalConfig.guided_cost must be > 0, got {self.guided_cost!r}")
 
     def key(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)
@@ -84,6 +90,7 @@ def run_trial(job: tuple) -> dict:
         env,
         execution=cfg.execution,
         latency=lat,
+        guided_cost=cfg.guided_cost,
         seed=seed,
         max_seconds=cfg.max_seconds,
         generator=torch.Generator().manual_seed(seed),

@@ -36,6 +36,11 @@ class TextEncoder:
         self._model = None
         self._memory: dict[str, np.ndarray] = {}
 
+    def __getstate__(self) -> dict:
+        # sent to another process (RealCore's inference process): the sentence encoder is
+        # loaded again there on first use, the embeddings already computed travel along
+        return {**self.__dict__, "_model": None}
+
     def _load(self):
         if self._model is None:
             os.environ.setdefault("HF_HUB_OFFLINE", "1")

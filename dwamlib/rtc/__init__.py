@@ -2,14 +2,22 @@
 
 ``prefix_weights``, ``guidance_weight`` and ``guided_denoise`` implement guided inpainting in
 dwamlib's sigma convention; ``hard_masked_denoise``, ``naive_denoise`` and ``blend_chunks`` are the
-baselines; ``RTCConfig`` holds the settings; ``ActionQueue`` and ``LatencyTracker`` run chunks at
-the control rate.
+baselines. The contract (``dwamlib.rtc.contract``): ``EXECUTIONS`` names how chunks are run,
+``RTCConfig`` holds the numbers (H, s, d, beta, overlap; ``reference()`` and ``paper()``),
+``make_prefix`` aligns the previous plan with a new chunk and weights it. ``ActionQueue`` and
+``LatencyTracker`` run chunks at the control rate.
 """
 
-from dwamlib.rtc.guidance import (
-    METHODS,
-    SCHEDULES,
+from dwamlib.rtc.contract import (
+    EXECUTIONS,
+    JOINS,
     RTCConfig,
+    RTCPrefix,
+    check_execution,
+    make_prefix,
+)
+from dwamlib.rtc.guidance import (
+    SCHEDULES,
     blend_chunks,
     blend_weights,
     guidance_weight,
@@ -22,17 +30,21 @@ from dwamlib.rtc.guidance import (
 from dwamlib.rtc.queue import ActionQueue, LatencyTracker
 
 __all__ = [
-    "METHODS",
+    "EXECUTIONS",
+    "JOINS",
     "SCHEDULES",
     "ActionQueue",
     "LatencyTracker",
     "RTCConfig",
+    "RTCPrefix",
     "blend_chunks",
     "blend_weights",
+    "check_execution",
     "guidance_weight",
     "guided_denoise",
     "guided_step_velocity",
     "hard_masked_denoise",
+    "make_prefix",
     "naive_denoise",
     "prefix_weights",
 ]

@@ -19,18 +19,18 @@ non-finite values (t = 0) mapped to beta. ``c`` is the true vector-Jacobian prod
 velocity field (``torch.autograd.grad`` with the field evaluated under autograd), not the identity
 approximation.
 
-Baselines (``method`` in ``RTCConfig``): ``naive`` (asynchronous switching without guidance: the
-new chunk replaces the old one after dropping the executed actions), ``hard`` (hard prefix
-masking: the frozen prefix is overwritten with ``y`` noised to the current sigma after every step)
-and ``blend`` (the paper's merge: the new chunk is blended with the old one over a 4-step overlap
-with a weight decaying from ``gamma_max`` = 0.5).
+Baselines: ``naive_denoise`` (asynchronous switching without guidance: the new chunk replaces
+the old one after dropping the executed actions), ``hard_masked_denoise`` (hard prefix masking:
+the frozen prefix is overwritten with ``y`` noised to the current sigma after every step) and
+``blend_chunks`` (a post-hoc blend of the old chunk into the new one over a 4-step overlap with a
+weight decaying from 0.5). When a chunk is requested and which weights its prefix gets is the RTC
+contract of ``dwamlib.rtc.contract``.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -38,7 +38,6 @@ import torch
 from dwamlib.model.flow_matching import sigma_schedule
 
 SCHEDULES = ("ones", "zeros", "linear", "exp")
-METHODS = ("guided", "naive", "hard", "blend")
 
 
 def prefix_weights(start: int, end: int, total: int, schedule: str = "exp") -> torch.Tensor:
@@ -207,48 +206,3 @@ def blend_chunks(
     n = min(len(g), len(old), len(out))
     out[:n] = g[:n, None] * old[:n] + (1 - g[:n, None]) * out[:n]
     return out
-
-
-@dataclass(frozen=True)
-class RTCConfig:
-    """How consecutive chunks are joined (DESIGN section 6, the paper's settings by default).
-
-    ``horizon`` H actions per chunk; a new chunk is requested when fewer than ``prefetch`` actions
-    remain (the paper's 4), raised to d + 1 when the measured delay d needs more
-    (``adaptive_prefetch``: no idle tick while the latency allows it); ``inference_delay`` d
-    (control steps) is the default before the latency tracker has measured one, and
-    ``execution_horizon`` s (d <= s <= H - d) the default split of a chunk. At run time the
-    previous chunk overlaps the new one by the n actions left at the query, so RTC freezes
-    min(d, n) actions and lets the weights decay until n (s = H - n).
-    """
-
-    horizon: int = 16
-    execution_horizon: int = 13  # s: actions of a chunk executed before the next one takes over
-    inference_delay: int = 2  # d: the default before the latency tracker has measured anything
-    prefetch: int = 4
-    adaptive_prefetch: bool = True
-    method: str = "guided"
-    schedule: str = "exp"
-    max_guidance_weight: float = 5.0
-    blend_overlap: int = 4
-    blend_max_weight: float = 0.5
-
-    def __post_init__(self):
-        h, s, d = self.horizon, self.execution_horizon, self.inference_delay
-        checks = [
-            (h >= 1, "horizon", "must be >= 1"),
-            (d >= 0, "inference_delay", "must be >= 0"),
-            (d <= s <= h - d, "execution_horizon", f"needs d <= s <= H - d (d={d}, s={s}, H={h})"),
-            (1 <= self.prefetch <= h, "prefetch", f"must lie in [1, horizon={h}]"),
-            (self.method in METHODS, "method", f"must be one of {METHODS}"),
-            (self.schedule in SCHEDULES, "schedule", f"must be one of {SCHEDULES}"),
-            (self.max_guidance_weight > 0, "max_guidance_weight", "must be > 0"),
-            (0 <= self.blend_overlap <= h, "blend_overlap", f"must lie in [0, horizon={h}]"),
-            (0 <= self.blend_max_weight <= 1, "blend_max_weight", "must lie in [0, 1]"),
-        ]
-        for ok, name, why in checks:
-            if not ok:
-                raise ValueError(f"RTCConfig.{name}={getattr(self, name)!r} {why}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)

@@ -55,10 +55,7 @@ class LatencyTracker:
 class ActionQueue:
     """The plan of future actions, indexed by absolute control step. Thread-safe."""
 
-    def __init__(self, prefetch: int = 4):
-        if prefetch < 1:
-            raise ValueError(f"prefetch must be >= 1, got {prefetch}")
-        self.prefetch = prefetch
+    def __init__(self):
         self.step = 0  # the control step of the next pop
         self._start = 0  # the control step of self._plan[0]
         self._plan = np.zeros((0, 0))
@@ -83,9 +80,9 @@ class ActionQueue:
                 else (np.zeros((0,) + self._plan.shape[1:]))
             )
 
-    def needs_query(self, prefetch: int | None = None) -> bool:
-        """Fewer than ``prefetch`` actions remain (default: the queue's own, the paper's 4)."""
-        return len(self) < (self.prefetch if prefetch is None else prefetch)
+    def needs_query(self, request_at: int) -> bool:
+        """At most ``request_at`` actions remain (``RTCConfig.request_at``: H - s)."""
+        return len(self) <= request_at
 
     def push(
         self,

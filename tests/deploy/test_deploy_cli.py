@@ -62,9 +62,11 @@ def test_execution_ablation_rows_and_summary(checkpoint):
         progress=False,
     )
     summ = res["execution"]
-    assert list(summ) == ["sync", "realcore", "rtc"]
+    assert list(summ) == ["sync", "realcore", "rtc", "rtc_paper"]
     assert all(summ[m]["trials"] == 1 for m in summ)
     assert summ["sync"]["idle_ticks"] > summ["realcore"]["idle_ticks"] == 3
     assert summ["sync"]["timing_offset_ms"] == pytest.approx(150.0)
     assert summ["rtc"]["timing_offset_ms"] == 0.0
-    assert "RealCore + RTC" in markdown_table(summ)
+    assert res["guided_cost"] > 1  # measured once, paid by both guided rows
+    table = markdown_table(summ)
+    assert "RealCore + RTC (reference)" in table and "RealCore + RTC (paper)" in table

@@ -6,7 +6,7 @@ import torch
 
 from dwamlib.deploy import SafetyLayer, simulate_execution
 from dwamlib.motion import MotionHistory
-from dwamlib.rtc import RTCConfig
+from dwamlib.rtc import RTCConfig, make_prefix
 from dwamlib.sim import make_env
 from dwamlib.sim.robot import DQ_MAX, HOME_Q, Q_MAX, Q_MIN
 
@@ -28,6 +28,9 @@ def test_safety_layer_enforces_limits_and_refuses_nan():
     assert s.filter(np.full(8, np.nan), last) is None and s.refused == 1
     with pytest.raises(ValueError, match=r"\(8,\)"):
         s.filter(np.zeros(7), last)
+
+
+PAPER = 0.1737  # s, the paper's query latency
 
 
 def _run(policy, execution, latency, seconds=2.0, **kw):
@@ -65,11 +68,12 @@ def test_sync_idles_for_the_latency_and_async_does_not(policy):
     assert first["arrival"] - first["obs_step"] == 3
 
 
-def test_latency_beyond_the_fixed_budget_idles_unless_prefetch_adapts(policy):
-    fixed = RTCConfig(adaptive_prefetch=False)
-    out, _ = _run(policy, "realcore", 0.26, rtc=fixed)  # 6 ticks of delay, 3 actions left
+def test_latency_beyond_the_horizon_idles_unless_the_request_adapts(policy):
+    late = dict(execution_horizon=12)  # request with 4 actions left
+    fixed = RTCConfig(adaptive=False, **late)
+    out, _ = _run(policy, "realcore", 0.26, rtc=fixed)  # 6 ticks of delay, 4 actions left
     assert out["idle_ticks"] > 6
-    out, tr = _run(policy, "realcore", 0.26)  # asks for the next chunk with 6 actions left
+    out, tr = _run(policy, "realcore", 0.26, rtc=RTCConfig(**late))  # asks with 7 left
     first = tr.executed.index(True)
     assert first == 6 and all(tr.executed[first:])
 
@@ -85,24 +89,76 @@ def test_rtc_freezes_the_prefix_through_the_policy(policy):
     )
     args = (obs.images, obs.state, hist, obs.instruction)
     free = policy(*args, generator=torch.Generator().manual_seed(2))
-    rtc = RTCConfig(execution_horizon=13, inference_delay=2)
+    rtc = RTCConfig()
     guided = policy(
-        *args,
-        generator=torch.Generator().manual_seed(2),
-        prev_actions=prev[:3],
-        inference_delay=2,
-        rtc=rtc,
+        *args, generator=torch.Generator().manual_seed(2), prefix=make_prefix(prev[:10], 4, rtc)
     )
     hard = policy(
         *args,
         generator=torch.Generator().manual_seed(2),
-        prev_actions=prev[:3],
-        inference_delay=2,
-        rtc=RTCConfig(method="hard"),
+        prefix=make_prefix(prev[:10], 4, rtc, join="hard"),
     )
-    err = lambda a: np.abs(a[:2] - prev[:2]).mean()  # noqa: E731
-    assert err(guided) < 0.25 * err(free)
-    np.testing.assert_allclose(hard[:2], prev[:2], atol=1e-4)
+    err = lambda a, i: np.abs(a[i] - prev[i]).mean()  # noqa: E731
+    assert err(guided, slice(0, 4)) < 0.25 * err(free, slice(0, 4))
+    assert err(guided, 4) < 0.5 * err(free, 4)  # the first executed action is pulled too
+    np.testing.assert_allclose(hard[:4], prev[:4], atol=1e-4)
     with pytest.raises(ValueError, match="return_future"):
-        policy(*args, prev_actions=prev[:3], rtc=rtc, return_future=True)
+        policy(*args, prefix=make_prefix(prev[:10], 4, rtc), return_future=True)
+    with pytest.raises(ValueError, match="horizon"):
+        policy(*args, prefix=make_prefix(prev[:10], 4, RTCConfig(horizon=20)))
     env.close()
+
+
+class _Recording:
+    """Wraps a policy: records each query's prefix, answers the ``nan_on``-th query with NaN."""
+
+    def __init__(self, policy, nan_on=None):
+        self.policy, self.nan_on, self.calls, self.prefixes = policy, nan_on, 0, []
+        self.camera, self.cfg = policy.camera, policy.cfg
+
+    def new_history(self):
+        return self.policy.new_history()
+
+    def __call__(self, *a, **kw):
+        self.calls += 1
+        self.prefixes.append(kw.get("prefix"))
+        chunk = self.policy(*a, **kw)
+        return np.full_like(chunk, np.nan) if self.calls == self.nan_on else chunk
+
+
+def test_a_nan_chunk_is_refused_and_never_guides_the_next(policy):
+    rec = _Recording(policy, nan_on=2)
+    out, tr = _run(rec, "rtc", PAPER, seconds=3.0, guided_cost=1.9)
+    assert out["refused_chunks"] == tr.refused_chunks == 1
+    assert len(tr.chunks) >= rec.calls - 2  # every other chunk entered (the last may be in flight)
+    assert all(np.isfinite(c["chunk"]).all() for c in tr.chunks)
+    later = [p for p in rec.prefixes[2:] if p is not None]
+    assert later and all(np.isfinite(p.actions).all() for p in later)
+    # the robot moves again after the refused chunk: actions from chunks 1, 2, ... run
+    assert len({c for c in tr.chunk if c >= 1}) >= 2
+    assert np.isfinite(np.asarray(tr.q)).all()
+
+
+def test_guided_queries_pay_their_cost_and_know_their_delay(policy):
+    rec = _Recording(policy)
+    out, tr = _run(rec, "rtc", PAPER, seconds=3.0, guided_cost=1.9)
+    kinds = [c["kind"] for c in tr.chunks]
+    assert kinds[0] == "plain" and set(kinds[1:]) == {"guided"}
+    d_plain = int(np.floor(PAPER / 0.05)) + 1  # 4
+    d_guided = int(np.floor(1.9 * PAPER / 0.05)) + 1  # 7
+    assert [c["arrival"] - c["obs_step"] for c in tr.chunks] == [d_plain] + [d_guided] * (
+        len(kinds) - 1
+    )
+    assert tr.chunks[1]["latency"] == pytest.approx(1.9 * PAPER)
+    # every guided query froze exactly the actions that really ran while it was computed,
+    # the very first one included (no guided latency had been observed yet)
+    delays = [p.delay for p in rec.prefixes if p is not None]
+    assert delays == [d_guided] * len(delays)
+    assert all(p.soft >= 1 for p in rec.prefixes if p is not None)
+    assert out["idle_ticks"] == d_plain and out["guided_cost"] == 1.9
+
+
+def test_guided_switch_lands_nearer_the_old_plan_than_a_naive_one(policy):
+    naive, _ = _run(policy, "realcore", PAPER, seconds=3.0)
+    guided, _ = _run(policy, "rtc", PAPER, seconds=3.0, guided_cost=1.0)
+    assert guided["switch_gap"] < 0.5 * naive["switch_gap"]

@@ -1,10 +1,10 @@
-"""The wall-clock runtime: no idle ticks within the latency budget, watchdog, clean shutdown."""
+"""The wall-clock runtime: the policy in its own process, watchdog, hung and failing policies."""
 
-import threading
+import os
+import time
 
 import numpy as np
 import pytest
-import torch
 
 from dwamlib.deploy import InferenceError, MujocoRobot, RealCore
 from dwamlib.sim import make_env
@@ -14,81 +14,135 @@ def _robot(seed=0):
     return MujocoRobot(make_env("line_cube", seed=seed, clock="realtime", cameras=("head",)))
 
 
-def _threads():
-    return [t for t in threading.enumerate() if t.name == "dwamlib-control"]
+def _gone(pid) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
 
 
 def test_realtime_episode_has_no_idle_tick_after_the_first_chunk(policy):
     robot = _robot()
-    core = RealCore(
-        policy,
-        robot,
-        robot.instruction,
-        execution="rtc",
-        generator=torch.Generator().manual_seed(0),
-    )
+    core = RealCore(policy, robot, robot.instruction, execution="rtc", seed=0)
     out = core.run(2.5)
     tr = core.trace
     first = tr.executed.index(True)
-    # the budget: the chunk is requested with prefetch - 1 actions left (4 - 1 = 3 ticks, more
-    # when the measured delay asks for it)
-    budget_ms = 1e3 * core.dt * (core.ex.prefetch() - 1)
+    # the budget: the chunk is requested with H - s = 10 actions left (more if the delay needs)
+    budget_ms = 1e3 * core.dt * (core.ex.request_at() - 1)
     assert out["latency_p95_ms"] < budget_ms, out
     assert out["queries"] >= 3
     assert not any(e is False for e in tr.executed[first:]), out
     assert first <= 4  # only the first chunk is waited for
+    assert {c["kind"] for c in tr.chunks[1:]} == {"guided"}
+    assert set(out["warmup_latency_ms"]) == {"plain", "guided"}
     # the simulator advanced one control period per tick, in step with the wall clock
     assert robot.env.time == pytest.approx(0.05 * (out["ticks"] + out["late_ticks"] + 1), abs=1e-6)
-    assert not _threads()
+    assert not core.inference.alive and _gone(core.inference.pid)
     robot.close()
 
 
-class _Stalling:
-    """A policy whose queries after the warm-up and the first one block until released."""
+class _Slow:
+    """A policy (picklable: it runs in the inference process) whose ``slow_call``-th query takes
+    ``seconds`` longer; ``fail`` raises instead."""
 
-    def __init__(self, policy):
-        self.policy, self.calls, self.release = policy, 0, threading.Event()
-        self.camera = policy.camera
+    def __init__(self, policy, slow_call=3, seconds=2.0, fail=False):
+        self.policy, self.slow_call, self.seconds, self.fail = policy, slow_call, seconds, fail
+        self.camera, self.cfg, self.calls = policy.camera, policy.cfg, 0
 
     def new_history(self):
         return self.policy.new_history()
 
     def query(self, *a, **kw):
         self.calls += 1
-        if self.calls > 2:
-            self.release.wait(10)
+        if self.fail:
+            raise RuntimeError("boom")
+        if self.calls == self.slow_call:
+            time.sleep(self.seconds)
         return self.policy.query(*a, **kw)
+
+
+class _CountingRobot(MujocoRobot):
+    def __init__(self, env):
+        super().__init__(env)
+        self.log = []  # per control period: "command" or "hold", with the wall time
+
+    def command(self, q, gripper):
+        self.log.append(("command", time.perf_counter()))
+        super().command(q, gripper)
+
+    def hold(self):
+        self.log.append(("hold", time.perf_counter()))
+        super().hold()
 
 
 def test_watchdog_holds_position_when_inference_stalls(policy):
     robot = _robot()
-    stall = _Stalling(policy)
+    # warm-up: 2 queries, then the first real one; the second real one stalls 2 s
     core = RealCore(
-        stall, robot, robot.instruction, execution="realcore", timeout=0.3, abort_after=5.0
+        _Slow(policy, slow_call=4), robot, robot.instruction, execution="realcore", timeout=0.3
     )
-    core.on_tick = lambda k, c: k == 0 and threading.Timer(2.0, stall.release.set).start()
-    out = core.run(1.6)
+    out = core.run(3.6)
     tr = core.trace
-    last = max(i for i, e in enumerate(tr.executed) if e)
-    assert last < len(tr.executed) - 5  # the queue ran dry
-    held = np.asarray(tr.q[last:])
+    idle = [i for i, e in enumerate(tr.executed) if not e]
+    first = tr.executed.index(True)
+    dry = [i for i in idle if i > first]
+    assert len(dry) >= 5  # the queue ran dry while the query stalled
+    last = dry[0] - 1
+    held = np.asarray(tr.q[last : dry[-1] + 1])
     assert np.all(held == held[0])  # and the command stayed where it was
-    assert not any(tr.executed[last + 1 :])
-    assert out["timeouts"] >= 1  # the stalled query (under load the first may count too)
+    assert out["timeouts"] >= 1
+    # the stalled chunk came back 2 s old: discarded as stale (timeout 0.3 s), asked again,
+    # and the robot moves on
+    assert out["stale_chunks"] == 1
+    assert any(tr.executed[dry[-1] + 1 :])
     robot.close()
 
 
-class _Failing(_Stalling):
-    def query(self, *a, **kw):
-        raise RuntimeError("boom")
+def test_a_hung_policy_is_held_every_period_aborted_and_cleaned_up(policy):
+    robot = _CountingRobot(make_env("line_cube", seed=0, clock="realtime", cameras=("head",)))
+    hung = _Slow(policy, slow_call=4, seconds=3600.0)
+    core = RealCore(
+        hung, robot, robot.instruction, execution="realcore", timeout=0.3, abort_after=1.0
+    )
+    with pytest.raises(InferenceError, match="stalled"):
+        core.run(30.0)
+    t_raise = time.perf_counter()
+    tr = core.trace
+    in_flight = [i for i, f in enumerate(tr.in_flight) if f]
+    # from the tick the hung query was asked for, the loop ticked on the wall clock until
+    # abort_after had passed, and gave up within one more period
+    start = max(i for i in in_flight if i == 0 or not tr.in_flight[i - 1])
+    assert (len(tr.steps) - start) * core.dt <= 1.0 + 2 * core.dt
+    assert t_raise - robot.log[-1][1] < 2.5  # the process was stopped promptly
+    # every control period got a command or a hold, also after the queue ran dry
+    kinds = [k for k, _ in robot.log]
+    assert kinds.count("command") + kinds.count("hold") >= len(tr.steps)
+    dry = [i for i, e in enumerate(tr.executed) if not e and i > tr.executed.index(True)]
+    assert len(dry) >= 5 and in_flight
+    gaps = np.diff([t for _, t in robot.log[-len(dry) :]])
+    assert gaps.max() < 3 * core.dt  # held every period, never left unattended
+    assert not core.inference.alive and _gone(core.inference.pid)
+    robot.close()
 
 
 def test_inference_error_stops_the_run_cleanly(policy):
     robot = _robot()
-    core = RealCore(_Failing(policy), robot, robot.instruction, warmup=False)
+    core = RealCore(_Slow(policy, fail=True), robot, robot.instruction, warmup=False)
     with pytest.raises(InferenceError, match="boom"):
         core.run(2.0)
-    assert not _threads()
+    assert not core.inference.alive
+    robot.close()
+
+
+def test_an_unpicklable_policy_is_named(policy):
+    class Local(_Slow):  # defined in a function: cannot be sent to another process
+        pass
+
+    robot = _robot()
+    core = RealCore(Local(policy), robot, robot.instruction)
+    with pytest.raises(InferenceError, match="its own process"):
+        core.run(1.0)
     robot.close()
 
 
@@ -102,5 +156,5 @@ def test_ctrl_c_ends_with_a_summary(policy):
     core = RealCore(policy, robot, robot.instruction, on_tick=interrupt)
     out = core.run(5.0)
     assert out["interrupted"] and out["ticks"] + out["late_ticks"] == 6
-    assert not _threads()
+    assert not core.inference.alive
     robot.close()

@@ -152,13 +152,13 @@ def test_blend_chunks_paper_weights():
     [
         (dict(inference_delay=9), "execution_horizon"),
         (dict(execution_horizon=1, inference_delay=2), "execution_horizon"),
-        (dict(method="bidirectional"), "method"),
         (dict(schedule="cos"), "schedule"),
         (dict(max_guidance_weight=0), "max_guidance_weight"),
-        (dict(prefetch=0), "prefetch"),
+        (dict(overlap=0), "overlap"),
+        (dict(blend_max_weight=2), "blend_max_weight"),
     ],
 )
 def test_rtc_config_validation(kw, field):
     with pytest.raises(ValueError, match=f"RTCConfig.{field}"):
         RTCConfig(**kw)
-    assert RTCConfig().execution_horizon == 13
+    assert RTCConfig().execution_horizon == 6

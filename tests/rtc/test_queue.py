@@ -11,12 +11,12 @@ def chunk(start, h=16):
 
 
 def test_splicing_drops_exactly_the_executed_actions():
-    q = ActionQueue(prefetch=4)
+    q = ActionQueue()
     assert q.pop() is None and q.idle_ticks == 1  # nothing planned yet: idle
     q.push(chunk(100), obs_step=1)  # arrives in the step it was asked for
     got = [q.pop()[0] for _ in range(13)]
     assert got == list(range(100, 113))
-    assert len(q) == 3 and q.needs_query()
+    assert len(q) == 3 and q.needs_query(3) and not q.needs_query(2)
     obs = q.step  # query from the observation of step 14
     q.pop(), q.pop()  # two actions executed while inference ran
     dropped = q.push(chunk(200), obs_step=obs)

@@ -1,0 +1,143 @@
+"""``python -m dwamlib bench deploy``: what real-time chunking buys, and what the runtime costs.
+
+1. The cost of a guided (RTC) query relative to an unguided one, the policy alone.
+2. On the simulator's clock at the paper's 173.7 ms (a guided query pays that ratio on top):
+   per execution, the *switch gap* (how far each new chunk's first executed action lies from the
+   old plan's action for the same step, rad) and the chunk-boundary jerk, against RealCore
+   (naive switching). Targets: switch gap <= 0.25x, boundary jerk <= 0.7x RealCore's.
+3. ``RealCore`` on the wall clock: the query's compute time inside the runtime (the policy in its
+   own process beside the 20 Hz loop) against the same policy alone with the same PyTorch threads.
+   Target: <= 1.2x.
+
+The policy is the shipped ``data/policies/full`` where it exists (else an untrained one: the
+numbers then say little about smoothness, nothing about skill).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+PAPER_LATENCY = 0.1737
+# (label, execution, RTCConfig overrides, pay the guided cost): the rows, then two diagnostics
+ROWS = (
+    ("realcore", "realcore", {}, True),
+    ("blend", "blend", {}, True),
+    ("rtc_hard", "rtc_hard", {}, True),
+    ("rtc", "rtc", {}, True),
+    ("rtc_paper", "rtc_paper", {}, True),
+    ("rtc, no VJP cost", "rtc", {}, False),
+    ("rtc, beta 100", "rtc", {"max_guidance_weight": 100.0}, True),
+)
+
+
+def _policy():
+    from dwamlib.policy import Policy
+
+    shipped = Path(__file__).resolve().parents[2] / "data" / "policies" / "full"
+    if (shipped / "weights.safetensors").exists():
+        return Policy.load(shipped), str(shipped)
+    return Policy.untrained(seed=0), "untrained"
+
+
+def _alone(policy, queries: int) -> float:
+    from dwamlib.deploy.core import _probe_observation
+
+    images, state, motion = _probe_observation(policy)
+    out = []
+    for i in range(queries + 1):
+        t0 = time.perf_counter()
+        policy.query(images, state, motion, "pick up the object")
+        if i:
+            out.append(time.perf_counter() - t0)
+    return float(np.median(out))
+
+
+def run(quick: bool = False, tasks: tuple[str, ...] | None = None, seeds: int = 2) -> dict:
+    from dwamlib.deploy import MujocoRobot, RealCore, measure_guided_cost, simulate_execution
+    from dwamlib.deploy.inference import default_threads
+    from dwamlib.rtc import RTCConfig
+    from dwamlib.sim import make_env
+
+    tasks = tasks or (("line_cube",) if quick else ("line_cube", "tt_cube", "complex_cube_a"))
+    seeds = 1 if quick else seeds
+    seconds = 3.0 if quick else 6.0
+    policy, name = _policy()
+    print(f"policy: {name}")
+    threads = default_threads()
+    torch.set_num_threads(threads)
+    cost = measure_guided_cost(policy, repeats=3 if quick else 10)
+    print(f"1. guided / unguided query cost, alone, {threads} thread(s): {cost:.2f}x")
+
+    res = {}
+    rows = ROWS[:1] + ROWS[3:5] if quick else ROWS
+    for label, e, over, pay in rows:
+        rtc = RTCConfig.for_execution(e, horizon=policy.cfg.chunk, **over)
+        gaps, jerks = [], []
+        for task in tasks:
+            for i in range(seeds):
+                env = make_env(task, seed=10_000 + i, clock="realtime", cameras=(policy.camera,))
+                out, _ = simulate_execution(
+                    policy,
+                    env,
+                    execution=e,
+                    rtc=rtc,
+                    latency=PAPER_LATENCY,
+                    guided_cost=cost if pay else 1.0,
+                    seed=10_000 + i,
+                    max_seconds=seconds,
+                    generator=torch.Generator().manual_seed(i),
+                )
+                env.close()
+                gaps.append(out["switch_gap"])
+                jerks.append(out["boundary_jerk"])
+        res[label] = {
+            "switch_gap": float(np.nanmean(gaps)),
+            "boundary_jerk": float(np.nanmean(jerks)),
+        }
+    base = res["realcore"]
+    print(
+        f"2. simulated clock, {PAPER_LATENCY * 1e3:.1f} ms ({len(tasks)} tasks x {seeds} seeds, "
+        f"{seconds:.0f} s each)"
+    )
+    print(
+        f"{'execution':>10} {'switch gap rad':>15} {'ratio':>6} {'boundary jerk':>14} {'ratio':>6}"
+    )
+    for e, r in res.items():
+        r["switch_gap_ratio"] = r["switch_gap"] / base["switch_gap"]
+        r["boundary_jerk_ratio"] = r["boundary_jerk"] / base["boundary_jerk"]
+        print(
+            f"{e:>18} {r['switch_gap']:15.4f} {r['switch_gap_ratio']:6.2f} "
+            f"{r['boundary_jerk']:14.0f} {r['boundary_jerk_ratio']:6.2f}"
+        )
+    print("   targets: switch gap <= 0.25x, boundary jerk <= 0.7x RealCore's")
+
+    alone = _alone(policy, 5 if quick else 30)
+    robot = MujocoRobot(make_env(tasks[0], seed=10_000, clock="realtime", cameras=(policy.camera,)))
+    core = RealCore(policy, robot, robot.instruction, execution="realcore", seed=0, threads=threads)
+    out = core.run(3.0 if quick else 10.0)
+    robot.close()
+    inside = [c["compute"] for c in core.trace.chunks if c.get("kind") == "plain"]
+    rtt = [c["latency"] for c in core.trace.chunks if c.get("kind") == "plain"]
+    ratio = float(np.median(inside)) / alone
+    print(
+        f"3. RealCore on the wall clock ({threads} inference thread(s)): an unguided query "
+        f"computes in {1e3 * np.median(inside):.1f} ms inside the runtime (round trip "
+        f"{1e3 * np.median(rtt):.1f} ms) vs {1e3 * alone:.1f} ms alone: {ratio:.2f}x "
+        f"(target <= 1.2x); idle ticks {out['idle_ticks']} of {out['ticks']}"
+    )
+    return {
+        "policy": name,
+        "guided_cost": cost,
+        "simulated": res,
+        "realcore": {
+            "compute_ms": 1e3 * float(np.median(inside)),
+            "round_trip_ms": 1e3 * float(np.median(rtt)),
+            "alone_ms": 1e3 * alone,
+            "ratio": ratio,
+            "threads": threads,
+        },
+    }
