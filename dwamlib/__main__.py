@@ -13,10 +13,34 @@ bench motion|sim|latency|train|deploy   benchmarks that print measured numbers
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 from dwamlib import quick_mode
 from dwamlib.rtc.contract import EXECUTIONS
+
+
+def _number(kind, low: float, inclusive: bool):
+    """An argparse type: a finite ``kind`` >= low (or > low), with an error naming the rule."""
+    rule = f"{'>=' if inclusive else '>'} {low:g}"
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a {kind.__name__}") from None
+        if not math.isfinite(v) or (v < low if inclusive else v <= low):
+            raise argparse.ArgumentTypeError(f"must be a finite number {rule}, got {text!r}")
+        return v
+
+    parse.__name__ = f"{kind.__name__} {rule}"
+    return parse
+
+
+POSITIVE_INT = _number(int, 0, inclusive=False)
+COUNT = _number(int, 0, inclusive=True)
+POSITIVE = _number(float, 0, inclusive=False)
+SECONDS = _number(float, 0, inclusive=True)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -33,14 +57,19 @@ def _parser() -> argparse.ArgumentParser:
     col = sub.add_parser("collect", help="record scripted-expert demonstrations")
     col.add_argument("--tasks", default="all", help="comma-separated task names, or 'all'")
     col.add_argument(
-        "--episodes", type=int, default=None, help="episodes per task (default 40, 2 in quick mode)"
+        "--episodes",
+        type=POSITIVE_INT,
+        default=None,
+        help="episodes per task (default 40, 2 in quick mode)",
     )
     col.add_argument("--out", required=True, help="dataset folder (created; resumed if present)")
-    col.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
-    col.add_argument("--image-size", type=int, default=64, help="square camera resolution")
+    col.add_argument(
+        "--workers", type=POSITIVE_INT, default=None, help="processes (default: all cores)"
+    )
+    col.add_argument("--image-size", type=POSITIVE_INT, default=64, help="square camera resolution")
     col.add_argument("--cameras", default="head,side", help="comma-separated cameras")
     col.add_argument("--motion", default=None, help="domino-1|2|3 instead of the task's motion")
-    col.add_argument("--seed-offset", type=int, default=0, help="first seed")
+    col.add_argument("--seed-offset", type=COUNT, default=0, help="first seed")
 
     view = sub.add_parser("view", help="serve the viser 3D viewer on localhost")
     view.add_argument("--task", default="tt_cube")
@@ -49,7 +78,7 @@ def _parser() -> argparse.ArgumentParser:
     view.add_argument("--port", type=int, default=8080)
     view.add_argument(
         "--seconds",
-        type=float,
+        type=POSITIVE,
         default=None,
         help="stop after this long (default: run until Ctrl-C)",
     )
@@ -68,8 +97,8 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--variant", default="full", help="static|flow_only|kinematic_only|full|rgb_history"
     )
-    tr.add_argument("--steps", type=int, default=None, help="override the stage's steps")
-    tr.add_argument("--batch-size", type=int, default=None)
+    tr.add_argument("--steps", type=POSITIVE_INT, default=None, help="override the stage's steps")
+    tr.add_argument("--batch-size", type=POSITIVE_INT, default=None)
     tr.add_argument("--vae", default=None, help="the Stage-0a run folder (stages after it)")
     tr.add_argument("--teacher", default=None, help="the Stage-0b run folder (Stage 1)")
     tr.add_argument(
@@ -97,11 +126,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     dep.add_argument(
         "--execution-horizon",
-        type=int,
+        type=POSITIVE_INT,
         default=None,
         help="s: request the next chunk with H - s actions left (default 6)",
     )
-    dep.add_argument("--seconds", type=float, default=15.0, help="episode length limit")
+    dep.add_argument("--seconds", type=POSITIVE, default=15.0, help="episode length limit")
     dep.add_argument("--seed", type=int, default=0)
     dep.add_argument(
         "--clock",
@@ -110,7 +139,7 @@ def _parser() -> argparse.ArgumentParser:
         help="wall: RealCore on the wall clock; sim: the simulator's clock",
     )
     dep.add_argument(
-        "--latency", type=float, default=None, help="injected latency, s (--clock sim)"
+        "--latency", type=SECONDS, default=None, help="injected latency, s (--clock sim)"
     )
     dep.add_argument("--viewer", action="store_true", help="serve the viser viewer")
     dep.add_argument("--port", type=int, default=8080)
@@ -125,42 +154,44 @@ def _parser() -> argparse.ArgumentParser:
     )
     rep.add_argument("--work", default=None, help="data and runs (default runs/reproduce[_quick])")
     rep.add_argument("--results", default=None, help="default results (results/quick with --quick)")
-    rep.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    rep.add_argument(
+        "--workers", type=POSITIVE_INT, default=None, help="processes (default: all cores)"
+    )
 
     exp = sub.add_parser("experiment", help="one experiment on trained policies")
     exp.add_argument("name", choices=["ablation", "execution", "latency", "visual", "sweep", "rgb"])
     exp.add_argument("--runs", required=True, help="a pipeline run folder (<variant>_s3/policy)")
     exp.add_argument("--out", required=True, help="folder for <name>.json / .md and the trials")
-    exp.add_argument("--trials", type=int, default=10, help="trials per task")
+    exp.add_argument("--trials", type=POSITIVE_INT, default=10, help="trials per task")
     exp.add_argument("--tasks", default="all", help="comma-separated task names, or 'all'")
     exp.add_argument(
         "--latency",
-        type=float,
+        type=SECONDS,
         default=None,
         help="execution: injected latency in s (default: the paper's 0.1737)",
     )
-    exp.add_argument("--max-seconds", type=float, default=None)
-    exp.add_argument("--workers", type=int, default=None)
+    exp.add_argument("--max-seconds", type=POSITIVE, default=None)
+    exp.add_argument("--workers", type=POSITIVE_INT, default=None)
 
     bench = sub.add_parser("bench", help="benchmarks that print measured numbers")
     bench.add_argument(
         "name", choices=["motion", "sim", "latency", "train", "deploy"], help="what to measure"
     )
-    bench.add_argument("--queries", type=int, default=200, help="policy queries (latency)")
+    bench.add_argument("--queries", type=POSITIVE_INT, default=200, help="policy queries (latency)")
     bench.add_argument(
         "--paper-cpu",
         action="store_true",
         help="also time one forward of the paper configuration on the CPU (latency)",
     )
-    bench.add_argument("--seeds", type=int, default=50, help="expert seeds per task (sim)")
+    bench.add_argument("--seeds", type=POSITIVE_INT, default=50, help="expert seeds per task (sim)")
     bench.add_argument(
         "--quick",
         action="store_true",
         default=quick_mode(),
         help="a few iterations only (default on when DWAM_QUICK is set)",
     )
-    bench.add_argument("--frames", type=int, default=400, help="episode length (motion)")
-    bench.add_argument("--size", type=int, default=128, help="camera resolution (motion)")
+    bench.add_argument("--frames", type=POSITIVE_INT, default=400, help="episode length (motion)")
+    bench.add_argument("--size", type=POSITIVE_INT, default=128, help="camera resolution (motion)")
     return p
 
 
@@ -175,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         from dwamlib.sim import TASKS
 
         tasks = list(TASKS) if args.tasks == "all" else args.tasks.split(",")
-        episodes = args.episodes or (2 if quick_mode() else 40)
+        episodes = args.episodes if args.episodes is not None else (2 if quick_mode() else 40)
         cfg = CollectConfig(
             image_size=(args.image_size, args.image_size),
             cameras=tuple(args.cameras.split(",")),

@@ -40,6 +40,25 @@ class QueryTiming:
     extra: dict = field(default_factory=dict)
 
 
+def _check_observation(image, state, camera: str) -> None:
+    """Refuse what would silently give a wrong chunk: a non-uint8 or misshapen frame (a float
+    image in [0, 1] would read as almost black) and a non-finite or misshapen state."""
+    im = np.asarray(image)
+    if im.dtype != np.uint8 or im.ndim != 3 or im.shape[2] != 3:
+        lo, hi = (float(im.min()), float(im.max())) if im.size else (0.0, 0.0)
+        raise ValueError(
+            f"the {camera!r} image must be (H, W, 3) uint8 in 0..255, got {im.shape} {im.dtype} "
+            f"in [{lo:g}, {hi:g}] (for a float image in [0, 1]: (image * 255).round()."
+            "astype(np.uint8))"
+        )
+    st = np.asarray(state, dtype=np.float64)
+    if st.shape != (8,) or not np.isfinite(st).all():
+        raise ValueError(
+            f"the state must be 8 finite values (7 joint positions in rad + gripper opening), "
+            f"got shape {st.shape} with {int((~np.isfinite(st)).sum())} non-finite"
+        )
+
+
 class Policy:
     def __init__(
         self,
@@ -143,6 +162,7 @@ class Policy:
             )
         if self.camera not in images:
             raise KeyError(f"the policy needs the {self.camera!r} camera, got {list(images)}")
+        _check_observation(images[self.camera], state, self.camera)
         t0 = time.perf_counter() if _motion_start is None else _motion_start
         feats = self.descriptor_stats.standardise(
             motion.features, motion.interval_valid, motion.acceleration_valid

@@ -149,7 +149,9 @@ def collect(
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     out = Path(out)
+    check_collect_folder(out, cfg, motion_cfg)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "collect.json", _settings(cfg, motion_cfg))
     (out / "motion").mkdir(parents=True, exist_ok=True)
     jobs, skipped = [], 0
     cfg_dict = asdict(cfg)
@@ -177,6 +179,61 @@ def collect(
     summary = write_manifest(out, cfg, motion_cfg)
     summary.update(collected=len(results), skipped=skipped)
     return summary
+
+
+def _settings(cfg: CollectConfig, motion_cfg: MotionConfig) -> dict:
+    """What a dataset's episodes and motion depend on, as the manifest records it."""
+    return dict(
+        cameras=list(cfg.cameras),
+        image_size=list(cfg.image_size),
+        flow_camera=cfg.flow_camera,
+        task_motion=cfg.motion,
+        visual_shift=cfg.visual_shift,
+        motion=motion_cfg.to_dict(),
+    )
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON ({e}); move it away to collect here") from None
+
+
+def check_collect_folder(out: Path, cfg: CollectConfig, motion_cfg: MotionConfig) -> None:
+    """Refuse to collect into a folder that is not this dataset: one whose ``manifest.json`` or
+    ``descriptor_stats.json`` belongs to something else (the shipped artefacts in ``data/``),
+    or a dataset recorded with other settings (a rerun would mix two kinds of episodes under a
+    manifest that claims one). The error names the differing field and the way out."""
+    manifest, started = out / "manifest.json", out / "collect.json"
+    if manifest.exists():
+        m = _read_json(manifest)
+        if not {"format_version", "episodes", "cameras"} <= set(m):
+            raise ValueError(
+                f"{manifest} is not a dataset manifest (it has {sorted(m)[:5]}...): {out} holds "
+                "something else (the shipped artefacts?); collect into a new folder, e.g. "
+                "--out data/demos"
+            )
+    elif (out / "descriptor_stats.json").exists() and not started.exists():
+        raise ValueError(
+            f"{out} holds descriptor_stats.json but no dataset manifest: it is not a dataset "
+            "folder; collect into a new folder, e.g. --out data/demos"
+        )
+    want = json.loads(json.dumps(_settings(cfg, motion_cfg)))  # as JSON holds it
+    for path in (manifest, started):
+        if not path.exists():
+            continue
+        have = _read_json(path)
+        diff = [k for k in want if k in have and have[k] != want[k]]
+        if diff:
+            what = "; ".join(
+                f"{k}: the folder has {have[k]!r}, this run asks {want[k]!r}" for k in diff
+            )
+            raise ValueError(
+                f"{out} was collected with other settings ({what}). Rerun with the folder's "
+                "settings to resume it, or collect into a new --out (derive_motion gives the "
+                "same episodes another motion configuration)"
+            )
 
 
 def compute_motion(
@@ -299,17 +356,7 @@ def write_manifest(out: Path, cfg: CollectConfig, motion_cfg: MotionConfig) -> d
             )
         )
     stats = fit_descriptor_stats(out, entries, motion_cfg)
-    manifest = dict(
-        format_version=1,
-        cameras=list(cfg.cameras),
-        image_size=list(cfg.image_size),
-        flow_camera=cfg.flow_camera,
-        control_hz=20,
-        motion=motion_cfg.to_dict(),
-        task_motion=cfg.motion,
-        visual_shift=cfg.visual_shift,
-        episodes=entries,
-    )
+    manifest = dict(format_version=1, control_hz=20, **_settings(cfg, motion_cfg), episodes=entries)
     atomic_write_json(out / "manifest.json", manifest)
     n_ok = sum(e["success"] for e in entries)
     return dict(

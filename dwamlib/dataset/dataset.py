@@ -57,7 +57,16 @@ class DemoDataset:
                 f"{mpath} not found: is {self.root} a dwamlib dataset? "
                 "Create one with `python -m dwamlib collect`."
             )
-        self.manifest = json.loads(mpath.read_text())
+        try:
+            self.manifest = json.loads(mpath.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{mpath} is not valid JSON ({e}): recollect the dataset") from None
+        missing = [k for k in ("motion", "flow_camera", "episodes") if k not in self.manifest]
+        if missing:
+            raise ValueError(
+                f"{mpath} is not a dataset manifest: it lacks {missing} (written by "
+                "`python -m dwamlib collect`?)"
+            )
         if split not in ("train", "validation", "all"):
             raise ValueError(f"split must be 'train', 'validation' or 'all', got {split!r}")
         self.split = split
@@ -97,13 +106,22 @@ class DemoDataset:
         return np.array([e["steps"] for e in self.entries])
 
     def fingerprint(self) -> str:
-        """A short hash of the episode list (stored with checkpoints)."""
-        import hashlib
+        """A short hash of what training reads (stored with checkpoints, checked on resume): the
+        motion configuration, the flow camera and the content of every episode and motion file
+        of this split, so the same names with other frames, or the same episodes under another
+        motion configuration, are another dataset. Computed once per instance."""
+        if getattr(self, "_fingerprint", None) is None:
+            import hashlib
 
-        h = hashlib.sha256()
-        for e in self.entries:
-            h.update(f"{e['name']}:{e['steps']}:{e['success']};".encode())
-        return h.hexdigest()[:16]
+            h = hashlib.sha256()
+            h.update(json.dumps([self.manifest["motion"], self.flow_camera]).encode())
+            for e in self.entries:
+                h.update(f"{e['name']}:{e['steps']}:{e['success']};".encode())
+                for sub in ("episodes", "motion"):
+                    with open(self.root / sub / f"{e['name']}.npz", "rb") as f:
+                        h.update(hashlib.file_digest(f, "sha256").digest())
+            self._fingerprint = h.hexdigest()[:16]
+        return self._fingerprint
 
 
 class WindowSampler:

@@ -27,6 +27,7 @@ import io
 import json
 import os
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -77,8 +78,21 @@ class Episode:
                 )
         if self.qpos.shape[0] != t:
             raise ValueError(f"episode qpos has {self.qpos.shape[0]} rows, expected {t}")
+        for name, arr in (("state", self.state), ("action", self.action), ("time", self.time)):
+            bad = ~np.isfinite(np.asarray(arr, dtype=np.float64))
+            if bad.any():
+                rows = np.flatnonzero(bad.reshape(len(arr), -1).any(axis=1))
+                raise ValueError(
+                    f"episode {name} has non-finite values at {len(rows)} steps (first: step "
+                    f"{rows[0]}); a policy trained on it would be non-finite"
+                )
         if t and (np.diff(self.time) < 0).any():
             raise ValueError("episode timestamps go backwards")
+        if t > 1 and np.diff(self.time).max() > 10.0:
+            raise ValueError(
+                f"episode timestamps jump by {np.diff(self.time).max():.3g} between steps: "
+                "time must be in seconds (not ms or ns)"
+            )
 
 
 def episode_name(task: str, seed: int) -> str:
@@ -123,16 +137,25 @@ def load_episode(path: str | os.PathLike) -> Episode:
             )
     except FileNotFoundError:
         raise FileNotFoundError(f"episode file not found: {path}") from None
-    except (zipfile.BadZipFile, KeyError, EOFError, OSError, json.JSONDecodeError) as e:
+    except (zipfile.BadZipFile, zlib.error, KeyError, EOFError, OSError) as e:
+        raise ValueError(
+            f"{path} is not a readable dwamlib episode ({type(e).__name__}: {e}); delete it and "
+            "rerun `python -m dwamlib collect` with the same --out to record it again"
+        ) from None
+    except (json.JSONDecodeError, ValueError) as e:
         raise ValueError(f"{path} is not a readable dwamlib episode: {e}") from None
-    ep.validate()
+    try:
+        ep.validate()
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
     return ep
 
 
 def is_complete(path: str | os.PathLike) -> bool:
-    """True when ``path`` is a readable episode (used to resume a collection)."""
+    """True when ``path`` is a whole, valid episode: every array decompresses (its CRC checks)
+    and validates. A damaged file is not complete, so a resumed collection records it again."""
     try:
-        with np.load(path, allow_pickle=False) as z:
-            return "meta" in z.files and "format_version" in z.files
-    except Exception:
+        load_episode(path)
+        return True
+    except (ValueError, FileNotFoundError):
         return False

@@ -54,6 +54,15 @@ def deploy(
         raise ValueError(f"clock must be 'wall' or 'sim', got {clock!r}")
     if latency is not None and clock == "wall":
         raise ValueError("--latency injects a latency on the simulator's clock: use --clock sim")
+    if out is not None:  # refuse a bad --out now, not after the whole episode has run
+        out = Path(out)
+        if out.is_dir():
+            raise IsADirectoryError(
+                f"--out {out} is a folder: give a file for the summary, e.g. {out / 'deploy.json'}"
+            )
+        if out.parent.exists() and not out.parent.is_dir():
+            raise NotADirectoryError(f"--out {out}: {out.parent} is not a folder")
+        out.parent.mkdir(parents=True, exist_ok=True)
     ckpt = Path(checkpoint)
     if not (ckpt / "weights.safetensors").exists():
         raise FileNotFoundError(
@@ -142,9 +151,19 @@ def deploy(
         injected_latency=latency,
         rtc=rtc.to_dict(),
     )
-    if out is not None:
-        atomic_write_json(Path(out), summary)
+    if out is not None:  # strict JSON: an undefined number (no chunk boundary, ...) is null
+        atomic_write_json(out, _strict(summary))
     return summary
+
+
+def _strict(obj):
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _strict(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_strict(v) for v in obj]
+    return obj
 
 
 def print_summary(summary: dict) -> None:

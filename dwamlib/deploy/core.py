@@ -22,6 +22,7 @@ import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from dwamlib.deploy.inference import InferenceError, InferenceProcess
@@ -497,7 +498,10 @@ class RealCore:
         hist = self.policy.new_history()
         images = self.robot.read_images()
         hist.push(images[self.policy.camera], 0.0)
-        obs = self._observe(images, self.robot.read_state(), hist.observation())
+        state = np.asarray(self.robot.read_state(), np.float64)
+        if state.shape != (8,) or not np.isfinite(state).all():  # timing needs no true state
+            state = np.concatenate([(self.safety.q_min + self.safety.q_max) / 2, [1.0]])
+        obs = self._observe(images, state, hist.observation())
         chunk = None
         kinds = ["plain"] + (["guided"] if self.ex.join in ("guided", "hard") else [])
         for kind in kinds:
@@ -520,6 +524,10 @@ class RealCore:
         (``execution_metrics`` + safety counts + the robot's outcome where it has one)."""
         proc = self.inference = InferenceProcess(self.policy, threads=self.threads, seed=self.seed)
         error: BaseException | None = None
+        # the loop's optical flow (a few ms a tick) on one OpenCV thread: the other cores stay
+        # with the inference process (restored afterwards)
+        cv_threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)
         try:
             proc.start()
             if self.warmup:
@@ -536,6 +544,7 @@ class RealCore:
             except Exception as e:
                 error = error or e
             proc.close()
+            cv2.setNumThreads(cv_threads)
         if error is not None:
             raise error
         out = execution_metrics(self.trace)
@@ -548,6 +557,7 @@ class RealCore:
             clipped_position=self.safety.clipped_position,
             clipped_velocity=self.safety.clipped_velocity,
             refused=self.safety.refused,
+            refused_state=self.safety.refused_state,
         )
         if hasattr(self.robot, "outcome"):
             out.update(self.robot.outcome())
@@ -555,7 +565,7 @@ class RealCore:
 
     def _loop(self, seconds: float, proc: InferenceProcess) -> None:
         robot, ex, tr = self.robot, self.ex, self.trace
-        q_cmd = np.asarray(robot.read_state()[:7], np.float64)
+        q_cmd = None  # the last command sent: the first trusted reading until then
         in_flight: tuple | None = None  # (request id, step, kind, start time)
         timed_out, k = False, 0
         t_start = robot.now()
@@ -582,8 +592,13 @@ class RealCore:
                     self.last_chunk = chunk
                 in_flight = None
             images, state = robot.read_images(), robot.read_state()
+            trusted = self.safety.check_state(state)  # non-finite or out of range: hold
+            if trusted and q_cmd is None:
+                q_cmd = np.asarray(state[:7], np.float64)
             self.history.push(images[self.policy.camera], k * self.dt)
-            if in_flight is None and ex.wants_query():
+            if not trusted:
+                pass  # no query from a reading that cannot be trusted
+            elif in_flight is None and ex.wants_query():
                 kind = ex.next_kind()
                 motion = self.history.observation()
                 self.last_flow = motion.flow_rgb
@@ -591,7 +606,7 @@ class RealCore:
                     *self._observe(images, state, motion), self.instruction, ex.query_kwargs()
                 )
                 in_flight, timed_out = (rid, k, kind, now), False
-            elif in_flight is not None:
+            if in_flight is not None:
                 stalled = now - in_flight[3]
                 if stalled > self.timeout and not timed_out:
                     tr.timeouts, timed_out = tr.timeouts + 1, True
@@ -602,13 +617,17 @@ class RealCore:
                     robot.hold()
                     raise InferenceError(f"the inference process ended (exit code {proc.exitcode})")
             a, cid, idx = ex.pop()
-            safe = None if a is None else self.safety.filter(a, q_cmd)
+            safe = None
+            if a is not None and trusted and q_cmd is not None:
+                safe = self.safety.filter(a, q_cmd)
             if safe is None:  # the watchdog: hold position
                 robot.hold()
+                a = None
             else:
                 q_cmd = safe[0]
                 robot.command(q_cmd, safe[1])
-            _record(tr, ex, k, now - t_start, a, q_cmd, cid, idx, in_flight is not None)
+            shown = q_cmd if q_cmd is not None else np.full(7, np.nan)
+            _record(tr, ex, k, now - t_start, a, shown, cid, idx, in_flight is not None)
             if self.on_tick is not None:
                 self.on_tick(k, self)
             k += 1

@@ -108,19 +108,39 @@ class MujocoRobot(Robot):
 
 @dataclass
 class SafetyLayer:
-    """Joint position and velocity limits on every command; non-finite actions are refused.
+    """Joint position and velocity limits on every command; bad input makes the robot hold.
 
-    Defaults: the FR3's FCI limits (``dwamlib.sim.robot``). ``filter`` returns the command that
-    may be sent, or None when the action must be refused (the runtime then holds position).
+    Defaults: the FR3's FCI limits (``dwamlib.sim.robot``). ``check_state`` says whether a robot
+    reading can be trusted (8 finite values, joints inside the limits up to ``state_tolerance``
+    rad, gripper in [0, 1]); ``filter`` returns the command that may be sent, or None when the
+    action or the last command is non-finite, misshapen or out of range (the runtime then holds
+    position). The command it returns always lies inside the position limits and within one
+    period's velocity limit of the last command.
     """
 
     q_min: np.ndarray = field(default_factory=lambda: Q_MIN.copy())
     q_max: np.ndarray = field(default_factory=lambda: Q_MAX.copy())
     dq_max: np.ndarray = field(default_factory=lambda: DQ_MAX.copy())
     dt: float = CONTROL_DT
+    state_tolerance: float = 0.05  # rad beyond a limit that a reading may show (sensor noise)
     clipped_position: int = 0
     clipped_velocity: int = 0
-    refused: int = 0
+    refused: int = 0  # actions refused (non-finite)
+    refused_state: int = 0  # readings or last commands refused (non-finite, out of range)
+
+    def check_state(self, state) -> bool:
+        """True when a ``read_state()`` (8,) can be used; counts the refusals."""
+        s = np.asarray(state, dtype=np.float64)
+        tol = self.state_tolerance
+        ok = (
+            s.shape == (8,)
+            and bool(np.isfinite(s).all())
+            and bool(np.all(s[:7] >= self.q_min - tol) and np.all(s[:7] <= self.q_max + tol))
+            and -tol <= s[7] <= 1 + tol
+        )
+        if not ok:
+            self.refused_state += 1
+        return ok
 
     def filter(self, action: np.ndarray, last_q: np.ndarray) -> tuple[np.ndarray, float] | None:
         a = np.asarray(action, dtype=np.float64)
@@ -129,9 +149,20 @@ class SafetyLayer:
         if not np.isfinite(a).all():
             self.refused += 1
             return None
+        last = np.asarray(last_q, dtype=np.float64)
+        tol = self.state_tolerance
+        if (
+            last.shape != (7,)
+            or not np.isfinite(last).all()
+            or np.any(last < self.q_min - tol)
+            or np.any(last > self.q_max + tol)
+        ):
+            self.refused_state += 1
+            return None
+        last = np.clip(last, self.q_min, self.q_max)
         q = np.clip(a[:7], self.q_min, self.q_max)
         self.clipped_position += int(np.sum(q != a[:7]))
         step = self.dq_max * self.dt
-        dq = np.clip(q - last_q, -step, step)
-        self.clipped_velocity += int(np.sum(np.abs(q - last_q) > step + 1e-12))
-        return last_q + dq, float(np.clip(a[7], 0.0, 1.0))
+        dq = np.clip(q - last, -step, step)
+        self.clipped_velocity += int(np.sum(np.abs(q - last) > step + 1e-12))
+        return np.clip(last + dq, self.q_min, self.q_max), float(np.clip(a[7], 0.0, 1.0))

@@ -126,7 +126,9 @@ def evaluate(
 
     ``policies`` maps a name (e.g. a variant) to a policy folder. Seeds are
     ``EVAL_SEED_OFFSET + i`` for trial i, the same for every policy. With ``out`` (a .jsonl file)
-    finished trials are kept and skipped on a rerun.
+    finished trials are kept and skipped on a rerun of the same protocol (``EvalConfig``) with the
+    same policy (``checkpoint_id``: its weights and metadata); another policy under the same name
+    is evaluated anew.
     """
     cfg = cfg or EvalConfig()
     for t in tasks:
@@ -137,10 +139,19 @@ def evaluate(
     for name, folder in policies.items():
         if not (Path(folder) / "weights.safetensors").exists():
             raise FileNotFoundError(f"policy {name!r}: {folder} has no weights.safetensors")
+    from dwamlib.model.checkpoint import checkpoint_id
+
     path = Path(out) if out is not None else None
     done = _read_rows(path) if path is not None else []
     key = cfg.key()
-    have = {(r["name"], r["task"], r["seed"]) for r in done if r.get("config") == key}
+    # a trial is reused only for the same protocol and the same policy (its weights and
+    # metadata hashes), never for another policy trained into the same name
+    ids = {name: checkpoint_id(folder) for name, folder in policies.items()}
+
+    def reusable(r):
+        return r.get("config") == key and ids.get(r["name"]) == r.get("policy_id")
+
+    have = {(r["name"], r["task"], r["seed"]) for r in done if reusable(r)}
     jobs = [
         (name, str(folder), t, EVAL_SEED_OFFSET + i, asdict(cfg))
         for name, folder in policies.items()
@@ -148,9 +159,7 @@ def evaluate(
         for i in range(trials)
         if (name, t, EVAL_SEED_OFFSET + i) not in have
     ]
-    rows = [
-        r for r in done if r.get("config") == key and r["name"] in policies and r["task"] in tasks
-    ]
+    rows = [r for r in done if reusable(r) and r["task"] in tasks]
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
     sink = open(path, "a") if path is not None else None  # noqa: SIM115
@@ -158,6 +167,7 @@ def evaluate(
     workers = max(1, min(workers or (os.cpu_count() or 1), len(jobs) or 1))
 
     def keep(r):
+        r["policy_id"] = ids[r["name"]]
         rows.append(r)
         if sink is not None:
             sink.write(json.dumps(r) + "\n")

@@ -1,7 +1,11 @@
 """Checkpoints: safetensors weights + JSON metadata, loaded without pickle.
 
-A checkpoint is a folder with ``weights.safetensors`` and ``meta.json``; the metadata records the
-SHA-256 of the weights file, so a truncated or altered file is detected and named.
+A checkpoint is a folder with ``weights.safetensors`` and ``meta.json``. The metadata records the
+SHA-256 of the weights file (``weights_sha256``) and of itself (``meta_sha256``: the canonical JSON
+of every other field, the weights hash included), so a truncated or altered weights file and an
+edited ``meta.json`` (variant, normalisers, camera) are both detected and named. Both hashes are
+required: a checkpoint that cannot be verified is refused. ``checkpoint_id`` is the identity of a
+checkpoint (both hashes together), by which evaluation results are reused.
 """
 
 from __future__ import annotations
@@ -31,8 +35,28 @@ def save_checkpoint(
     folder = Path(folder)
     data = st_save({k: v.detach().contiguous().cpu() for k, v in tensors.items()})
     atomic_write_bytes(folder / WEIGHTS, data)
-    atomic_write_json(folder / META, {**meta, "weights_sha256": hashlib.sha256(data).hexdigest()})
+    meta = {k: v for k, v in meta.items() if k not in ("weights_sha256", "meta_sha256")}
+    meta["weights_sha256"] = hashlib.sha256(data).hexdigest()
+    atomic_write_json(folder / META, sign_meta(meta))
     return folder
+
+
+def _canonical(meta: dict) -> bytes:
+    body = {k: v for k, v in meta.items() if k != "meta_sha256"}
+    return json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+
+
+def sign_meta(meta: dict) -> dict:
+    """``meta`` with its ``meta_sha256`` (over every other field, ``weights_sha256`` included)."""
+    return {**meta, "meta_sha256": hashlib.sha256(_canonical(meta)).hexdigest()}
+
+
+def checkpoint_id(folder: str | os.PathLike) -> str:
+    """A checkpoint's identity: the hash of its weights' and its metadata's hashes (read from
+    ``meta.json``; ``load_checkpoint`` verifies them)."""
+    meta = json.loads((Path(folder) / META).read_text())
+    both = f"{meta.get('weights_sha256')}:{meta.get('meta_sha256')}"
+    return hashlib.sha256(both.encode()).hexdigest()[:16]
 
 
 def convert_checkpoint(
@@ -42,6 +66,7 @@ def convert_checkpoint(
     cast them back when loading: ``load_state_dict`` copies into float32 parameters)."""
     tensors, meta = load_checkpoint(src)
     meta.pop("weights_sha256", None)
+    meta.pop("meta_sha256", None)
     conv = {k: v.to(dtype) if v.is_floating_point() else v for k, v in tensors.items()}
     return save_checkpoint(dst, conv, {**meta, "stored_dtype": str(dtype).replace("torch.", "")})
 
@@ -56,9 +81,22 @@ def load_checkpoint(folder: str | os.PathLike) -> tuple[dict[str, torch.Tensor],
         meta = json.loads(mpath.read_text())
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{mpath} is not valid JSON: {e}") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{mpath} is not a checkpoint's metadata (a JSON object)")
+    for key in ("weights_sha256", "meta_sha256"):
+        if not meta.get(key):
+            raise CheckpointError(
+                f"{mpath} has no {key}: the checkpoint cannot be verified and is refused; "
+                "re-save it with dwamlib (dwamlib.model.checkpoint.save_checkpoint) from a "
+                "trusted copy"
+            )
+    if hashlib.sha256(_canonical(meta)).hexdigest() != meta["meta_sha256"]:
+        raise CheckpointError(
+            f"{mpath} was changed after it was written (its meta_sha256 does not match its "
+            "content): a checkpoint's variant, normalisers and camera are part of it"
+        )
     data = wpath.read_bytes()
-    want = meta.get("weights_sha256")
-    if want and hashlib.sha256(data).hexdigest() != want:
+    if hashlib.sha256(data).hexdigest() != meta["weights_sha256"]:
         raise CheckpointError(f"{wpath} is damaged: its SHA-256 does not match {mpath}")
     try:
         tensors = st_load(data)

@@ -18,6 +18,8 @@ import torch
 from dwamlib.model.config import ModelConfig
 from dwamlib.model.dynamicwam import WAMInputs
 
+MIN_STD = 1e-4
+
 
 @dataclass
 class Normalizer:
@@ -27,8 +29,18 @@ class Normalizer:
     std: np.ndarray
 
     def __post_init__(self):
-        self.mean = np.asarray(self.mean, np.float32)
-        self.std = np.maximum(np.asarray(self.std, np.float32), 1e-4)
+        mean, std = np.asarray(self.mean, np.float64), np.asarray(self.std, np.float64)
+        if mean.shape != std.shape or mean.ndim != 1:
+            raise ValueError(f"Normalizer: mean {mean.shape} and std {std.shape} must be (D,)")
+        if not (np.isfinite(mean).all() and np.isfinite(std).all()) or (std < 0).any():
+            raise ValueError(
+                f"Normalizer: mean and std must be finite and std >= 0 (mean {mean.tolist()}, "
+                f"std {std.tolist()}); the data it was fitted on holds NaN or inf"
+            )
+        self.mean = mean.astype(np.float32)
+        # a dimension that (almost) never varied in the data is centred but not scaled: dividing
+        # by a tiny std would turn any deviation at run time into a huge input
+        self.std = np.where(std < MIN_STD, 1.0, std).astype(np.float32)
 
     @classmethod
     def fit(cls, x: np.ndarray) -> Normalizer:

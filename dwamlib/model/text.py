@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -71,6 +72,19 @@ class TextEncoder:
                 emb = np.load(path, allow_pickle=False)
             except (ValueError, OSError):
                 emb = None  # a damaged cache entry is recomputed
+            if emb is not None and (
+                emb.dtype != np.float32
+                or emb.ndim != 2
+                or emb.shape[1] != TEXT_DIM
+                or len(emb) == 0
+                or not np.isfinite(emb).all()
+            ):
+                warnings.warn(
+                    f"text cache entry {path} is not a finite (n, {TEXT_DIM}) float32 array "
+                    f"(got {emb.shape} {emb.dtype}); recomputing it",
+                    stacklevel=2,
+                )
+                emb = None
         if emb is None:
             with torch.no_grad():
                 out = self._load().encode([text], output_value="token_embeddings")[0]

@@ -322,6 +322,9 @@ def precompute_episode(
     return EpisodeMotion(cfg, timestamps, stats, flow_rgb, pixel_valid, quality, fraction)
 
 
+MAX_FRAME_GAP_S = 10.0  # consecutive frames further apart than this are not one stream
+
+
 class MotionHistory:
     """Streaming motion history for a running robot.
 
@@ -364,6 +367,13 @@ class MotionHistory:
             raise ValueError(f"timestamp must be finite, got {timestamp!r}")
         if self._times and ts < self._times[-1]:
             raise ValueError(f"timestamp {ts} goes backwards (previous {self._times[-1]})")
+        if self._times and ts - self._times[-1] > MAX_FRAME_GAP_S:
+            raise ValueError(
+                f"timestamp {ts} is {ts - self._times[-1]:.3g} s after the previous frame "
+                f"(more than {MAX_FRAME_GAP_S:g} s): timestamps must be seconds, not "
+                "milliseconds or nanoseconds (divide by 1e3 or 1e9); after a real pause, start "
+                "a new MotionHistory"
+            )
         self._shape = frame_rgb.shape
         self._gray.append(to_flow_gray(frame_rgb, self.cfg))
         self._times.append(ts)

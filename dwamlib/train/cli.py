@@ -13,9 +13,9 @@ from dwamlib.utils.io import atomic_write_json
 
 def _with(tcfg, args):
     changes = {}
-    if args.steps:
+    if args.steps is not None:  # 0 is refused by the parser, never read as "not given"
         changes["steps"] = args.steps
-    if args.batch_size:
+    if args.batch_size is not None:
         changes["batch_size"] = args.batch_size
     return replace(tcfg, **changes) if changes else tcfg
 

@@ -54,6 +54,7 @@ from dwamlib.train.schedules import (
     motion_weight,
     sample_mixture,
 )
+from dwamlib.train.state import state_digest
 from dwamlib.train.trainer import TrainConfig, Trainer
 
 
@@ -164,7 +165,12 @@ def train_teacher(
         loss, _ = _video_fm(teacher, x, fut, s_v[sl], eps_v[sl])
         return {"loss": loss, "video": loss.detach()}
 
-    meta = dict(stage="teacher", model=teacher_cfg.to_dict(), fingerprint=batcher.ds.fingerprint())
+    meta = dict(
+        stage="teacher",
+        model=teacher_cfg.to_dict(),
+        fingerprint=batcher.ds.fingerprint(),
+        vae=state_digest(batcher.vae),
+    )
     trainer = Trainer(
         run, cfg, {"teacher": teacher}, [{"params": list(teacher.parameters())}], loss_fn, meta
     )
@@ -310,6 +316,7 @@ def distill(
         model=student_cfg.to_dict(),
         teacher=teacher.cfg.to_dict(),
         fingerprint=batcher.ds.fingerprint(),
+        vae=state_digest(batcher.vae),
         pca_explained=explained,
         hidden_map=student.hidden_map,
         motion_map=student.motion_map,
@@ -361,9 +368,11 @@ def reconstruction_metrics(
 
 
 def build_policy_model(
-    cfg: ModelConfig, video_state: dict, action_state: dict | None
+    cfg: ModelConfig, video_state: dict, action_state: dict | None, seed: int = 0
 ) -> DynamicWAM:
-    """The distilled video expert, the flow_only run's action expert (kinematic module fresh)."""
+    """The distilled video expert, the flow_only run's action expert (kinematic module fresh).
+    The fresh parts are initialised from ``seed``: two fresh runs start from the same weights."""
+    torch.manual_seed(seed)
     model = DynamicWAM(cfg)
     model.video.load_state_dict(video_state, strict=True)
     if action_state is not None:
@@ -419,6 +428,7 @@ def train_policy(
         variant=variant,
         model=mcfg.to_dict(),
         fingerprint=batcher.ds.fingerprint(),
+        vae=state_digest(batcher.vae),
     )
     trainer = Trainer(run, cfg, {"model": model}, groups, loss_fn, meta)
     trainer.fit(resume=resume)

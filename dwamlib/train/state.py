@@ -48,6 +48,30 @@ def _unflatten_optimizer(tensors: dict, meta: dict) -> dict:
     return {"state": state, "param_groups": meta["param_groups"]}
 
 
+def _short(v, n: int = 80) -> str:
+    text = repr(v)
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _first_difference(have, want, path: str = "") -> str:
+    """'' or ' (first difference: model.video_dim 192 vs 256)' for nested dicts."""
+    if isinstance(have, dict) and isinstance(want, dict):
+        for k in sorted(set(have) | set(want), key=str):
+            if k not in have or k not in want:
+                side = "run" if k in want else "checkpoint"
+                return f" (first difference: {path}{k} only in the {side})"
+            sub = _first_difference(have[k], want[k], f"{path}{k}.")
+            if sub:
+                return sub
+        return ""
+    same = json.dumps(have, sort_keys=True, default=str) == json.dumps(
+        want, sort_keys=True, default=str
+    )
+    if same or not path:
+        return ""
+    return f" (first difference: {path.rstrip('.')} {_short(have, 40)} vs {_short(want, 40)})"
+
+
 def save_train_state(
     run: str | Path,
     step: int,
@@ -70,6 +94,29 @@ def save_train_state(
     for old in done[:-keep_last] if keep_last > 0 else []:
         shutil.rmtree(old, ignore_errors=True)
     return folder
+
+
+class CheckpointMismatch(CheckpointError):
+    """An intact checkpoint of another run (other data, configuration, VAE, ...)."""
+
+
+def state_digest(module: torch.nn.Module) -> str:
+    """A short hash of a module's parameters and buffers (names, shapes, dtypes, values): the
+    identity of a frozen input such as the VAE, stored with checkpoints and checked on resume."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for k, v in sorted(module.state_dict().items()):
+        t = v.detach().cpu().contiguous()
+        h.update(f"{k}:{tuple(t.shape)}:{t.dtype};".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()[:16]
+
+
+def checkpoints(run: str | Path) -> list[Path]:
+    """The run's checkpoint folders that have their metadata, newest first."""
+    ck = Path(run) / "checkpoints"
+    return sorted((p for p in ck.glob("step_*") if (p / "meta.json").exists()), reverse=True)
 
 
 def latest_checkpoint(run: str | Path) -> Path | None:
@@ -101,9 +148,11 @@ def load_train_state(
         if json.dumps(have, sort_keys=True, default=str) != json.dumps(
             want, sort_keys=True, default=str
         ):
-            raise CheckpointError(
+            raise CheckpointMismatch(
                 f"{folder}/meta.json does not match this run: {key} is "
-                f"{have!r} in the checkpoint but {want!r} here"
+                f"{_short(have)} in the checkpoint but {_short(want)} here"
+                f"{_first_difference(have, want)}; resume with the run's own inputs, or train "
+                "into a new --out"
             )
     for name, m in modules.items():
         load_state_strict(m, tensors, f"{name}/", f"{folder}/weights.safetensors")

@@ -18,6 +18,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -25,9 +26,20 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
+from dwamlib.model.checkpoint import CheckpointError
 from dwamlib.train.schedules import lr_factor
-from dwamlib.train.state import latest_checkpoint, load_train_state, save_train_state
-from dwamlib.utils.io import atomic_write_json
+from dwamlib.train.state import (
+    CheckpointMismatch,
+    checkpoints,
+    latest_checkpoint,
+    load_train_state,
+    save_train_state,
+)
+from dwamlib.utils.io import atomic_write_json, atomic_write_text
+
+
+class NonFiniteLossError(FloatingPointError):
+    """The loss or the gradient became non-finite: the run stops before the weights are hit."""
 
 
 @dataclass
@@ -102,22 +114,62 @@ class Trainer:
         self.optimizer = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.step = 0
         self.history: list[dict] = []
+        self.resumed_from: Path | None = None
         self.rank, self.world = distributed()
 
     # ----------------------------------------------------------------------------------------
     def _expect(self) -> dict:
-        keys = ("stage", "model", "teacher", "fingerprint", "variant")
+        keys = ("stage", "model", "teacher", "fingerprint", "variant", "vae")
         return {k: self.meta[k] for k in keys if k in self.meta}
 
     def resume(self) -> bool:
-        """Continue from the run's newest checkpoint, if any. Returns whether it did."""
-        folder = latest_checkpoint(self.run)
-        if folder is None:
-            return False
-        meta = load_train_state(folder, self.modules, self.optimizer, self._expect())
-        self.step = int(meta["step"])
-        self.history = list(meta.get("history", []))
-        return True
+        """Continue from the run's newest intact checkpoint, if any. Returns whether it did.
+
+        A damaged checkpoint (truncated or altered weights, unreadable metadata) is skipped with
+        a warning and the previous one is used; one of another run is refused
+        (``CheckpointMismatch`` names the differing key)."""
+        newest = latest_checkpoint(self.run)
+        candidates = checkpoints(self.run)
+        if newest is not None and newest in candidates:  # the published one first
+            candidates.remove(newest)
+            candidates.insert(0, newest)
+        damaged = []
+        for folder in candidates:
+            try:
+                meta = load_train_state(folder, self.modules, self.optimizer, self._expect())
+            except CheckpointMismatch:
+                raise
+            except (CheckpointError, ValueError, OSError, KeyError) as e:
+                damaged.append(f"{folder.name} ({e})")
+                warnings.warn(
+                    f"{folder} is damaged ({e}); resuming from an older checkpoint",
+                    stacklevel=2,
+                )
+                continue
+            self.step = int(meta["step"])
+            self.history = list(meta.get("history", []))
+            self.resumed_from = folder
+            return True
+        if damaged:
+            raise CheckpointError(
+                f"every checkpoint of {self.run} is damaged: {'; '.join(damaged)}; delete "
+                f"{self.run / 'checkpoints'} to train from the start"
+            )
+        return False
+
+    def _trim_log(self, log_path: Path) -> None:
+        """Drop the log rows written after the checkpoint the run resumed from (they will be
+        written again), so that log.csv has each step once."""
+        if not log_path.exists():
+            return
+        with open(log_path, newline="") as f:
+            rows = list(csv.DictReader(f))
+        keep = [r for r in rows if float(r.get("step", 0)) <= self.step]
+        if len(keep) == len(rows) or not rows:
+            return
+        fields = list(rows[0])
+        lines = [",".join(fields)] + [",".join(r[k] for k in fields) for r in keep]
+        atomic_write_text(log_path, "\n".join(lines) + "\n")
 
     def save(self) -> Path:
         return save_train_state(
@@ -155,6 +207,8 @@ class Trainer:
             m.train()
         self.run.mkdir(parents=True, exist_ok=True)
         log_path = self.run / "log.csv"
+        if self.rank == 0:
+            self._trim_log(log_path)
         bar = tqdm(
             total=cfg.steps,
             initial=self.step,
@@ -178,6 +232,16 @@ class Trainer:
                     logged[k] = logged.get(k, 0.0) + float(v.detach()) / cfg.grad_accum
             self._all_reduce()
             gnorm = torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
+            bad = {k: v for k, v in logged.items() if not math.isfinite(v)}
+            if bad or not math.isfinite(float(gnorm)):
+                last = latest_checkpoint(self.run)
+                raise NonFiniteLossError(
+                    f"{self.meta.get('stage', 'training')}: non-finite "
+                    f"{bad or {'grad_norm': float(gnorm)}} at step {self.step + 1}; the weights "
+                    f"were not updated and nothing was saved past "
+                    f"{last.name if last else 'the start'}. Check the data for NaN or inf "
+                    "(DemoDataset validates every episode it loads) or lower the learning rate"
+                )
             self.optimizer.step()
             self.step += 1
             logged.update(

@@ -46,7 +46,8 @@ def test_flow_on_random_frames_is_finite(a, seed):
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
-    dts=st.lists(st.floats(0.0, 1e6, allow_nan=False), min_size=1, max_size=8),
+    # any clock within the accepted frame gap (longer gaps are refused: seconds, not ms)
+    dts=st.lists(st.floats(0.0, 10.0, allow_nan=False), min_size=1, max_size=8),
     seed=st.integers(0, 2**16),
 )
 def test_streaming_on_random_clocks_is_finite(dts, seed):

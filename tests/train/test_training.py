@@ -173,12 +173,22 @@ def test_mismatching_or_corrupted_checkpoint_raises(batcher, tmp_path):
             stage=2,
             model=fresh_model("flow_only"),
         )
+    # a damaged newest checkpoint: the run says so and resumes from the previous intact one
     w = tmp_path / "r" / "checkpoints" / "step_0000002" / "weights.safetensors"
     w.write_bytes(w.read_bytes()[:-50])
-    with pytest.raises(CheckpointError, match="step_0000002/weights.safetensors is damaged"):
+    with pytest.warns(UserWarning, match="step_0000002.*damaged"):
         stages.train_policy(
             batcher, tmp_path / "r", tc(3), variant="full", stage=2, model=fresh_model()
         )
+    assert (tmp_path / "r" / "checkpoints" / "latest").read_text().strip() == "step_0000003"
+    # every checkpoint damaged: refused with the folder to delete named
+    for w in (tmp_path / "r" / "checkpoints").glob("step_*/weights.safetensors"):
+        w.write_bytes(w.read_bytes()[:-50])
+    with pytest.raises(CheckpointError, match="every checkpoint .* is damaged"):
+        with pytest.warns(UserWarning, match="damaged"):
+            stages.train_policy(
+                batcher, tmp_path / "r", tc(4), variant="full", stage=2, model=fresh_model()
+            )
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,0 +1,423 @@
+"""Faults a user or a broken machine produces, one test per class: each is refused with an error
+that names the input and the fix, and nothing already on disk is lost."""
+
+import json
+import shutil
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from dwamlib.__main__ import _parser
+from dwamlib.dataset import CollectConfig, DemoDataset, collect
+from dwamlib.dataset.format import Episode, is_complete, load_episode, save_episode
+from dwamlib.model import ModelConfig
+from dwamlib.model.checkpoint import CheckpointError
+from dwamlib.train.stages import build_policy_model
+from dwamlib.train.state import CheckpointMismatch, state_digest
+from dwamlib.train.trainer import NonFiniteLossError, TrainConfig, Trainer
+
+# --------------------------------------------------------------------------------------------
+# unclear or late errors: zero and non-finite options
+
+
+@pytest.mark.parametrize(
+    "argv, option",
+    [
+        (["collect", "--episodes", "0", "--out", "x"], "--episodes"),
+        (["train", "--data", "d", "--out", "o", "--steps", "0"], "--steps"),
+        (["train", "--data", "d", "--out", "o", "--batch-size", "0"], "--batch-size"),
+        (["deploy", "--checkpoint", "c", "--latency", "nan"], "--latency"),
+        (["deploy", "--checkpoint", "c", "--seconds", "-1"], "--seconds"),
+        (["experiment", "ablation", "--runs", "r", "--out", "o", "--trials", "0"], "--trials"),
+    ],
+)
+def test_zero_or_non_finite_options_are_refused_by_name(argv, option, capsys):
+    with pytest.raises(SystemExit) as e:
+        _parser().parse_args(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert option in err and "finite number" in err
+
+
+# --------------------------------------------------------------------------------------------
+# bad data: non-finite demonstrations, damaged episodes
+
+
+def _episode(t=6, nan_at=None):
+    rng = np.random.default_rng(0)
+    action = rng.normal(size=(t, 8)).astype(np.float32)
+    if nan_at is not None:
+        action[nan_at, 2] = np.nan
+    return Episode(
+        {"head": rng.integers(0, 255, (t, 8, 8, 3), dtype=np.uint8)},
+        rng.normal(size=(t, 8)).astype(np.float32),
+        action,
+        np.arange(t) * 0.05,
+        np.zeros((t, 9)),
+        {"task": "line_cube", "seed": 0},
+    )
+
+
+def test_non_finite_demonstrations_are_refused_with_the_file_and_step(tmp_path):
+    with pytest.raises(ValueError, match=r"action has non-finite values .* step 3"):
+        save_episode(tmp_path / "a.npz", _episode(nan_at=3))
+    # a file written by something else, with NaN actions inside
+    ep = _episode(nan_at=4)
+    arrays = {"image_head": ep.images["head"], "state": ep.state, "action": ep.action}
+    arrays.update(time=ep.time, qpos=ep.qpos, meta=np.array(json.dumps(ep.meta)))
+    np.savez(tmp_path / "b.npz", format_version=np.array(1), **arrays)
+    with pytest.raises(ValueError, match=r"b\.npz.*action has non-finite values .* step 4"):
+        load_episode(tmp_path / "b.npz")
+    assert not is_complete(tmp_path / "b.npz")
+
+
+def test_a_damaged_episode_is_not_complete_and_names_its_file(tmp_path):
+    path = save_episode(tmp_path / "e.npz", _episode(t=40))
+    assert is_complete(path)
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 3
+    data[mid : mid + 64] = bytes(64)  # compressed image bytes overwritten
+    path.write_bytes(bytes(data))
+    assert not is_complete(path)  # a resumed collection records it again
+    with pytest.raises(ValueError, match=r"e\.npz is not a readable dwamlib episode.*rerun"):
+        load_episode(path)
+
+
+# --------------------------------------------------------------------------------------------
+# reruns into existing folders
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("faults") / "demos"
+    collect(["line_cube"], 2, root, workers=1, progress=False)
+    return root
+
+
+def test_collect_never_writes_over_a_foreign_manifest(tmp_path):
+    art = tmp_path / "data"
+    art.mkdir()
+    shipped = {"date": "2026-12-14", "files": {"descriptor_stats.json": {"bytes": 1}}}
+    (art / "manifest.json").write_text(json.dumps(shipped))
+    (art / "descriptor_stats.json").write_text("{}")
+    before = {p.name: p.read_bytes() for p in art.iterdir()}
+    with pytest.raises(ValueError, match=r"manifest\.json is not a dataset manifest.*new folder"):
+        collect(["line_cube"], 1, art, workers=1, progress=False)
+    assert {p.name: p.read_bytes() for p in art.iterdir()} == before  # untouched
+
+
+def test_a_rerun_with_other_settings_is_refused_with_the_difference(dataset):
+    before = (dataset / "manifest.json").read_bytes()
+    with pytest.raises(ValueError, match=r"image_size: the folder has \[64, 64\].*\[96, 96\]"):
+        collect(["line_cube"], 2, dataset, cfg=CollectConfig(image_size=(96, 96)), workers=1)
+    with pytest.raises(ValueError, match="task_motion"):
+        collect(["line_cube"], 2, dataset, cfg=CollectConfig(motion="domino-1"), workers=1)
+    assert (dataset / "manifest.json").read_bytes() == before
+    # the same settings resume (nothing recorded again)
+    out = collect(["line_cube"], 2, dataset, workers=1, progress=False)
+    assert out["skipped"] == 2 and out["collected"] == 0
+
+
+# --------------------------------------------------------------------------------------------
+# identity of what a resumed run or a result reuses
+
+
+def test_the_fingerprint_covers_content_and_motion(dataset, tmp_path):
+    base = DemoDataset(dataset).fingerprint()
+    copy = tmp_path / "copy"
+    shutil.copytree(dataset, copy)
+    assert DemoDataset(copy).fingerprint() == base  # the same content is the same dataset
+    name = DemoDataset(copy).entries[0]["name"]
+    ep = load_episode(copy / "episodes" / f"{name}.npz")
+    ep.images = {k: 255 - v for k, v in ep.images.items()}  # same name and length, other frames
+    save_episode(copy / "episodes" / f"{name}.npz", ep)
+    assert DemoDataset(copy).fingerprint() != base
+    m = json.loads((dataset / "manifest.json").read_text())
+    m["motion"]["policy_stride"] *= 2  # the same episodes, another motion configuration
+    other = tmp_path / "other"
+    shutil.copytree(dataset, other)
+    (other / "manifest.json").write_text(json.dumps(m))
+    assert DemoDataset(other).fingerprint() != base
+
+
+class _Linear:
+    """A one-parameter trainer target: loss (w - 3)^2, NaN from step ``nan_at`` on."""
+
+    def __init__(self, nan_at=None):
+        self.w = torch.nn.Linear(1, 1, bias=False)
+        self.nan_at = nan_at
+
+    def loss(self, step, micro, rank, world):
+        v = (self.w.weight.sum() - 3.0) ** 2
+        if self.nan_at is not None and step + 1 >= self.nan_at:
+            v = v * float("nan")
+        return {"loss": v}
+
+
+def _trainer(run, steps, target, **meta):
+    cfg = TrainConfig(steps=steps, lr=0.1, warmup=0, log_every=1, ckpt_every=2, progress=False)
+    return Trainer(
+        run,
+        cfg,
+        {"w": target.w},
+        [{"params": list(target.w.parameters())}],
+        target.loss,
+        {"stage": "toy", **meta},
+    )
+
+
+def test_a_non_finite_loss_stops_training_before_the_weights_are_hit(tmp_path):
+    target = _Linear(nan_at=4)
+    tr = _trainer(tmp_path / "run", 6, target)
+    with pytest.raises(NonFiniteLossError, match=r"toy: non-finite .*loss.* at step 4"):
+        tr.fit()
+    assert torch.isfinite(target.w.weight).all()
+    assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").glob("step_*")) == [
+        "step_0000002"
+    ]
+
+
+def test_resume_refuses_another_vae_and_names_it(tmp_path):
+    _trainer(tmp_path / "run", 2, _Linear(), vae="aaaa").fit()
+    with pytest.raises(CheckpointMismatch, match=r"vae is 'aaaa' in the checkpoint but 'bbbb'"):
+        _trainer(tmp_path / "run", 4, _Linear(), vae="bbbb").fit()
+    a, b = ModelConfig.tiny(), ModelConfig.tiny()
+    from dwamlib.model import CausalVideoVAE
+
+    torch.manual_seed(0)
+    v1 = CausalVideoVAE(a.vae)
+    torch.manual_seed(1)
+    v2 = CausalVideoVAE(b.vae)
+    assert state_digest(v1) != state_digest(v2) and state_digest(v1) == state_digest(v1)
+
+
+def test_resume_falls_back_to_the_newest_intact_checkpoint_and_logs_each_step_once(tmp_path):
+    run = tmp_path / "run"
+    _trainer(run, 4, _Linear()).fit()  # checkpoints at 2 and 4
+    w = run / "checkpoints" / "step_0000004" / "weights.safetensors"
+    w.write_bytes(w.read_bytes()[:-20])
+    t = _trainer(run, 6, _Linear())
+    with pytest.warns(UserWarning, match="step_0000004 is damaged"):
+        t.fit()
+    assert t.resumed_from.name == "step_0000002"
+    steps = [int(float(r.split(",")[-1])) for r in (run / "log.csv").read_text().split()[1:]]
+    assert steps == [1, 2, 3, 4, 5, 6]  # rows 3-4 of the first run were dropped, written again
+    # every checkpoint damaged: refused, with the folder to delete
+    for w in run.glob("checkpoints/step_*/weights.safetensors"):
+        w.write_bytes(b"x")
+    with pytest.raises(CheckpointError, match="every checkpoint"), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _trainer(run, 8, _Linear()).fit()
+
+
+def test_two_fresh_stage2_models_start_from_the_same_weights():
+    cfg = ModelConfig.tiny()
+    torch.manual_seed(123)
+    video = build_policy_model(cfg, _video_state(cfg), None).video.state_dict()
+    torch.manual_seed(7)  # whatever the global RNG did before
+    a = build_policy_model(cfg, video, None)
+    torch.manual_seed(99)
+    b = build_policy_model(cfg, video, None)
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, b.state_dict()[k]), k
+
+
+def _video_state(cfg):
+    from dwamlib.model import DynamicWAM
+
+    return DynamicWAM(cfg).video.state_dict()
+
+
+# --------------------------------------------------------------------------------------------
+# the safety layer trusts nothing the robot reports
+
+
+def test_safety_layer_holds_on_bad_readings_and_clips_the_final_command():
+    from dwamlib.deploy import SafetyLayer
+    from dwamlib.sim.robot import HOME_Q, Q_MAX
+
+    s = SafetyLayer(dt=0.05)
+    good = np.concatenate([HOME_Q, [1.0]])
+    assert s.check_state(good)
+    for bad in (
+        np.full(8, np.nan),
+        np.concatenate([HOME_Q[:6], [np.inf], [1.0]]),
+        np.concatenate([Q_MAX + 0.5, [1.0]]),
+        np.zeros(7),
+    ):
+        assert not s.check_state(bad)
+    assert s.refused_state == 4
+    act = np.concatenate([HOME_Q, [1.0]])
+    assert s.filter(act, np.full(7, np.nan)) is None  # a NaN last command: hold, never NaN out
+    assert s.filter(act, Q_MAX + 0.5) is None  # far outside the limits: hold
+    q, _ = s.filter(np.concatenate([Q_MAX + 1, [1.0]]), Q_MAX + 0.01)  # just outside: clipped
+    assert np.all(q <= Q_MAX)
+
+
+class _BadReadings:
+    """A MujocoRobot whose first ``n`` readings are NaN; logs every command it is sent."""
+
+    def __init__(self, robot, n=6):
+        self.robot, self.n, self.reads, self.commands, self.holds = robot, n, 0, [], 0
+        self.instruction = robot.instruction
+
+    def read_state(self):
+        self.reads += 1
+        s = self.robot.read_state()
+        return np.full(8, np.nan) if self.reads <= self.n else s
+
+    def read_images(self):
+        return self.robot.read_images()
+
+    def command(self, q, gripper):
+        self.commands.append(np.concatenate([q, [gripper]]))
+        self.robot.command(q, gripper)
+
+    def hold(self):
+        self.holds += 1
+        self.robot.hold()
+
+    def now(self):
+        return self.robot.now()
+
+    @property
+    def done(self):
+        return self.robot.done
+
+    def end_thread(self):
+        self.robot.end_thread()
+
+
+def test_realcore_holds_while_the_robot_reports_nan_and_never_sends_one():
+    from dwamlib.deploy import MujocoRobot, RealCore
+    from dwamlib.policy import Policy
+    from dwamlib.sim import make_env
+
+    inner = MujocoRobot(make_env("line_cube", seed=0, clock="realtime", cameras=("head",)))
+    robot = _BadReadings(inner, n=8)
+    core = RealCore(Policy.untrained(seed=0), robot, inner.instruction, execution="realcore")
+    out = core.run(1.5)
+    assert out["refused_state"] >= 8 - 1  # the warm-up read one of them
+    assert robot.commands and np.isfinite(np.asarray(robot.commands)).all()
+    assert not any(core.trace.executed[:6])  # held while the readings were NaN
+    inner.close()
+
+
+# --------------------------------------------------------------------------------------------
+# inputs that would silently give a wrong chunk or a NaN model
+
+
+def test_policy_refuses_a_float_image_and_a_nan_state():
+    from dwamlib.policy import Policy
+
+    pol = Policy.untrained(seed=0)
+    hist = pol.new_history()
+    img = np.zeros((64, 64, 3), np.uint8)
+    hist.push(img, 0.0)
+    obs = hist.observation()
+    state = np.zeros(8)
+    with pytest.raises(ValueError, match=r"'head' image must be .* uint8 .*float"):
+        pol.query({"head": img.astype(np.float32) / 255}, state, obs, "pick it up")
+    with pytest.raises(ValueError, match="state must be 8 finite values"):
+        pol.query({"head": img}, np.full(8, np.nan), obs, "pick it up")
+
+
+def test_normalisers_refuse_nan_and_the_text_cache_recomputes_a_bad_entry(tmp_path):
+    from dwamlib.model.inputs import Normalizer
+    from dwamlib.model.text import TextEncoder
+
+    with pytest.raises(ValueError, match="finite"):
+        Normalizer.fit(np.array([[0.0, 1.0], [np.nan, 2.0]]))
+    constant = Normalizer.fit(np.ones((4, 2)))  # a dimension that never varied
+    assert constant.normalise(np.ones(2)).tolist() == [0.0, 0.0]
+    assert constant.normalise(np.full(2, 1.5)).tolist() == [0.5, 0.5]  # not 5000
+    enc = TextEncoder(cache_dir=tmp_path)
+    good = enc.token_embeddings("pick up the cube")
+    path = enc._path("pick up the cube")
+    np.save(path, np.full((3, 384), np.nan, np.float32))
+    with pytest.warns(UserWarning, match="recomputing"):
+        again = TextEncoder(cache_dir=tmp_path).token_embeddings("pick up the cube")
+    np.testing.assert_allclose(again, good, atol=1e-5)
+
+
+def test_deploy_refuses_a_folder_as_out_before_running_and_writes_strict_json(tmp_path):
+    from dwamlib.deploy.cli import deploy
+    from dwamlib.policy import Policy
+
+    ckpt = Policy.untrained(seed=0).save(tmp_path / "policy")
+    folder = tmp_path / "results"
+    folder.mkdir()
+    t0 = __import__("time").perf_counter()
+    with pytest.raises(IsADirectoryError, match="is a folder: give a file"):
+        deploy(ckpt, "line_cube", out=folder, clock="sim", seconds=5.0, live=False)
+    assert __import__("time").perf_counter() - t0 < 5.0  # refused before the episode ran
+    out = tmp_path / "new" / "run.json"
+    deploy(ckpt, "line_cube", execution="sync", out=out, clock="sim", seconds=0.5, live=False)
+    text = out.read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
+
+
+def test_timestamps_in_milliseconds_are_refused_not_read_as_seconds():
+    from dwamlib.motion import MotionHistory
+
+    h = MotionHistory()
+    frame = np.zeros((64, 64, 3), np.uint8)
+    h.push(frame, 0.0)
+    h.push(frame, 0.05)  # seconds: fine
+    with pytest.raises(ValueError, match="not milliseconds or nanoseconds"):
+        h.push(frame, 100.0)  # 50 ms steps written in ms
+    ep = _episode()
+    ep.time = np.arange(len(ep.time)) * 50.0
+    with pytest.raises(ValueError, match="seconds"):
+        ep.validate()
+
+
+def test_a_foreign_manifest_is_named_when_a_dataset_is_opened(tmp_path):
+    (tmp_path / "manifest.json").write_text(json.dumps({"files": {}}))
+    with pytest.raises(ValueError, match=r"manifest\.json is not a dataset manifest.*lacks"):
+        DemoDataset(tmp_path)
+    (tmp_path / "manifest.json").write_text("{oops")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        DemoDataset(tmp_path)
+
+
+# --------------------------------------------------------------------------------------------
+# checkpoints that cannot be verified, results that belong to another policy
+
+
+def test_an_edited_meta_or_a_missing_hash_is_refused(tmp_path):
+    from dwamlib.policy import Policy
+
+    folder = Policy.untrained(seed=0).save(tmp_path / "p")
+    meta_path = folder / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    edited = {**meta, "camera": "side"}
+    meta_path.write_text(json.dumps(edited))
+    with pytest.raises(CheckpointError, match="changed after it was written"):
+        Policy.load(folder)
+    for key in ("weights_sha256", "meta_sha256"):
+        meta_path.write_text(json.dumps({k: v for k, v in meta.items() if k != key}))
+        with pytest.raises(CheckpointError, match=f"no {key}: .*cannot be verified"):
+            Policy.load(folder)
+    meta_path.write_text(json.dumps(meta))
+    assert Policy.load(folder).camera == "head"
+
+
+def test_trials_of_another_policy_under_the_same_name_are_not_reused(tmp_path):
+    from dwamlib.eval.rollout import EvalConfig, evaluate
+    from dwamlib.policy import Policy
+
+    a = Policy.untrained(seed=0).save(tmp_path / "a")
+    b = Policy.untrained(seed=1).save(tmp_path / "b")
+    cfg = EvalConfig(max_seconds=0.3)
+    rows_file = tmp_path / "trials.jsonl"
+    first = evaluate({"full": a}, ["line_cube"], 1, cfg, out=rows_file, workers=1, progress=False)
+    again = evaluate({"full": a}, ["line_cube"], 1, cfg, out=rows_file, workers=1, progress=False)
+    assert again[0]["policy_id"] == first[0]["policy_id"]
+    assert len(rows_file.read_text().splitlines()) == 1  # the same policy: reused
+    other = evaluate({"full": b}, ["line_cube"], 1, cfg, out=rows_file, workers=1, progress=False)
+    assert other[0]["policy_id"] != first[0]["policy_id"]
+    assert len(rows_file.read_text().splitlines()) == 2  # evaluated anew, not reused
