@@ -94,7 +94,7 @@ def test_bench_deploy_quick_prints_ratios_against_realcore():
     }
     assert set(rows) >= {"realcore", "rtc", "rtc_paper"}
     assert float(rows["realcore"][2]) == 1.0  # the ratios are against RealCore
-    assert "inside the runtime" in out and "alone" in out
+    assert "inside the" in out and "median ratio" in out
 
 
 def test_train_pipeline_quick_runs_every_stage_and_resumes(tmp_path):

@@ -15,6 +15,7 @@ numbers then say little about smoothness, nothing about skill).
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -65,6 +66,9 @@ def run(quick: bool = False, tasks: tuple[str, ...] | None = None, seeds: int = 
     tasks = tasks or (("line_cube",) if quick else ("line_cube", "tt_cube", "complex_cube_a"))
     seeds = 1 if quick else seeds
     seconds = 3.0 if quick else 6.0
+    # the simulated robot's software renderer (llvmpipe) on one thread: it stands for a camera,
+    # which costs the runtime's cores nothing (set before the first GL context)
+    os.environ.setdefault("LP_NUM_THREADS", "1")
     policy, name = _policy()
     print(f"policy: {name}")
     threads = default_threads()
@@ -115,27 +119,44 @@ def run(quick: bool = False, tasks: tuple[str, ...] | None = None, seeds: int = 
         )
     print("   targets: switch gap <= 0.25x, boundary jerk <= 0.7x RealCore's")
 
-    alone = _alone(policy, 5 if quick else 30)
-    robot = MujocoRobot(make_env(tasks[0], seed=10_000, clock="realtime", cameras=(policy.camera,)))
-    core = RealCore(policy, robot, robot.instruction, execution="realcore", seed=0, threads=threads)
-    out = core.run(3.0 if quick else 10.0)
-    robot.close()
-    inside = [c["compute"] for c in core.trace.chunks if c.get("kind") == "plain"]
-    rtt = [c["latency"] for c in core.trace.chunks if c.get("kind") == "plain"]
-    ratio = float(np.median(inside)) / alone
     print(
-        f"3. RealCore on the wall clock ({threads} inference thread(s)): an unguided query "
-        f"computes in {1e3 * np.median(inside):.1f} ms inside the runtime (round trip "
-        f"{1e3 * np.median(rtt):.1f} ms) vs {1e3 * alone:.1f} ms alone: {ratio:.2f}x "
-        f"(target <= 1.2x); idle ticks {out['idle_ticks']} of {out['ticks']}"
+        f"3. RealCore on the wall clock ({threads} inference thread(s)); alone = the same policy "
+        "and threads in this process, timed just before and just after each run"
     )
+    runs = []
+    for rep in range(1 if quick else 3):
+        before = _alone(policy, 5 if quick else 20)
+        robot = MujocoRobot(
+            make_env(tasks[0], seed=10_000 + rep, clock="realtime", cameras=(policy.camera,))
+        )
+        core = RealCore(
+            policy, robot, robot.instruction, execution="realcore", seed=rep, threads=threads
+        )
+        out = core.run(3.0 if quick else 8.0)
+        robot.close()
+        alone = (before + _alone(policy, 5 if quick else 20)) / 2
+        plain = [c for c in core.trace.chunks if c.get("kind") == "plain"]
+        inside = float(np.median([c["compute"] for c in plain]))
+        rtt = float(np.median([c["latency"] for c in plain]))
+        runs.append(dict(inside=inside, rtt=rtt, alone=alone, ratio=inside / alone))
+        print(
+            f"   run {rep + 1}: an unguided query computes in {1e3 * inside:.1f} ms inside the "
+            f"runtime (round trip {1e3 * rtt:.1f} ms) vs {1e3 * alone:.1f} ms alone: "
+            f"{inside / alone:.2f}x; idle ticks {out['idle_ticks']} of {out['ticks']}"
+        )
+    ratio = float(np.median([r["ratio"] for r in runs]))
+    inside = float(np.median([r["inside"] for r in runs]))
+    rtt = float(np.median([r["rtt"] for r in runs]))
+    alone = float(np.median([r["alone"] for r in runs]))
+    print(f"   median ratio {ratio:.2f}x (target <= 1.2x)")
     return {
         "policy": name,
         "guided_cost": cost,
         "simulated": res,
         "realcore": {
-            "compute_ms": 1e3 * float(np.median(inside)),
-            "round_trip_ms": 1e3 * float(np.median(rtt)),
+            "runs": runs,
+            "compute_ms": 1e3 * inside,
+            "round_trip_ms": 1e3 * rtt,
             "alone_ms": 1e3 * alone,
             "ratio": ratio,
             "threads": threads,
