@@ -103,13 +103,16 @@ def execution_ablation(
             progress=progress,
             desc=f"execution {e}",
         )
+    summary = summarise(rows, by="name", extra=METRICS)
+    for e, b in summary.items():  # the cost the guided rows paid in latency
+        b["guided_cost"] = guided_cost if JOINS[e] == "guided" else None
     result = {
         "policy": str(policy_folder),
         "latency": "measured" if latency is None else latency,
         "tasks": list(tasks),
         "trials_per_task": trials,
         "guided_cost": guided_cost,
-        "execution": summarise(rows, by="name", extra=METRICS),
+        "execution": summary,
         "rows": rows,
     }
     if out is not None:

@@ -33,6 +33,7 @@ from dwamlib.rtc import (
     LatencyTracker,
     RTCConfig,
     check_execution,
+    delay_steps,
     make_prefix,
 )
 from dwamlib.sim.env import CONTROL_DT
@@ -196,11 +197,6 @@ class ChunkExecutor:
             return None, -1, -1
         cid, idx = self._where.pop(step)
         return a, cid, idx
-
-
-def delay_steps(latency: float, dt: float) -> int:
-    """Control steps executed while a query of ``latency`` seconds runs: floor(L / dt) + 1."""
-    return LatencyTracker().delay_steps(dt, latency)
 
 
 def _record(trace, ex, step, t, a, q, cid, idx, in_flight):
@@ -400,10 +396,8 @@ def simulate_execution(
 
 def _deliver(ex, trace, chunk, obs_step, arrival, latency, kind, **extra) -> int | None:
     """Deliver a chunk to the executor and record it (or its refusal) in the trace."""
-    refused, stale = ex.refused, ex.stale
     cid = ex.deliver(chunk, obs_step, latency, kind)
-    trace.refused_chunks += ex.refused - refused
-    trace.stale_chunks += ex.stale - stale
+    trace.refused_chunks, trace.stale_chunks = ex.refused, ex.stale
     if cid is not None:
         trace.chunks.append(
             dict(
@@ -437,7 +431,7 @@ class RealCore:
     than ``timeout`` s is counted; past ``abort_after`` s the run stops with ``InferenceError``
     within one control period, and the inference process is terminated.
 
-    Processes: the loop runs in the calling thread; the policy runs in a spawned process
+    Processes: the loop runs in the calling thread; the policy runs in a child process
     (``InferenceProcess``, ``threads`` PyTorch threads, default all cores but one), so the loop
     never shares the GIL or waits on PyTorch. Before the loop, warm-up queries on the first
     observation load the text encoder, allocate the kernels' buffers and measure an unguided and
@@ -503,20 +497,16 @@ class RealCore:
             state = np.concatenate([(self.safety.q_min + self.safety.q_max) / 2, [1.0]])
         obs = self._observe(images, state, hist.observation())
         chunk = None
-        kinds = ["plain"] + (["guided"] if self.ex.join in ("guided", "hard") else [])
-        for kind in kinds:
+        for kind in ("plain", "guided") if self.ex.join == "guided" else ("plain",):
             kw = {}
             if kind == "guided":
-                prefix = make_prefix(
-                    chunk[: self.rtc.request_at()], self.rtc.inference_delay, self.rtc, self.ex.join
-                )
-                kw = {"prefix": prefix}
+                start = chunk[: self.rtc.request_at()]
+                kw = {"prefix": make_prefix(start, self.rtc.inference_delay, self.rtc)}
             for timed in (False, True):
                 chunk, _, rtt = proc.wait(proc.submit(*obs, self.instruction, kw), timeout)
                 if timed:
                     self.warmup_latency[kind] = rtt
-        for kind, lat in self.warmup_latency.items():
-            self.ex.latency[kind if self.ex.join == "guided" else "plain"].record(lat)
+                    self.ex.latency[kind].record(rtt)
         return dict(self.warmup_latency)
 
     def run(self, seconds: float) -> dict:
@@ -596,9 +586,8 @@ class RealCore:
             if trusted and q_cmd is None:
                 q_cmd = np.asarray(state[:7], np.float64)
             self.history.push(images[self.policy.camera], k * self.dt)
-            if not trusted:
-                pass  # no query from a reading that cannot be trusted
-            elif in_flight is None and ex.wants_query():
+            # never a query from a reading that cannot be trusted
+            if trusted and in_flight is None and ex.wants_query():
                 kind = ex.next_kind()
                 motion = self.history.observation()
                 self.last_flow = motion.flow_rgb

@@ -128,16 +128,20 @@ class SafetyLayer:
     refused: int = 0  # actions refused (non-finite)
     refused_state: int = 0  # readings or last commands refused (non-finite, out of range)
 
+    def _joints_ok(self, q: np.ndarray) -> bool:
+        """7 finite joint positions within the limits, up to ``state_tolerance``."""
+        tol = self.state_tolerance
+        return (
+            q.shape == (7,)
+            and bool(np.isfinite(q).all())
+            and bool(np.all(q >= self.q_min - tol) and np.all(q <= self.q_max + tol))
+        )
+
     def check_state(self, state) -> bool:
         """True when a ``read_state()`` (8,) can be used; counts the refusals."""
         s = np.asarray(state, dtype=np.float64)
         tol = self.state_tolerance
-        ok = (
-            s.shape == (8,)
-            and bool(np.isfinite(s).all())
-            and bool(np.all(s[:7] >= self.q_min - tol) and np.all(s[:7] <= self.q_max + tol))
-            and -tol <= s[7] <= 1 + tol
-        )
+        ok = s.shape == (8,) and self._joints_ok(s[:7]) and bool(-tol <= s[7] <= 1 + tol)
         if not ok:
             self.refused_state += 1
         return ok
@@ -150,13 +154,7 @@ class SafetyLayer:
             self.refused += 1
             return None
         last = np.asarray(last_q, dtype=np.float64)
-        tol = self.state_tolerance
-        if (
-            last.shape != (7,)
-            or not np.isfinite(last).all()
-            or np.any(last < self.q_min - tol)
-            or np.any(last > self.q_max + tol)
-        ):
+        if not self._joints_ok(last):
             self.refused_state += 1
             return None
         last = np.clip(last, self.q_min, self.q_max)

@@ -91,10 +91,6 @@ def execution(
         workers=workers,
         rows_file=work / "execution.jsonl",
     )
-    from dwamlib.rtc import JOINS
-
-    for e, b in res["execution"].items():  # the cost the guided rows paid in latency
-        b["guided_cost"] = res["guided_cost"] if JOINS[e] == "guided" else None
     return res["rows"], res["execution"]
 
 

@@ -27,7 +27,7 @@ from dwamlib.rtc.guidance import (
     naive_denoise,
     prefix_weights,
 )
-from dwamlib.rtc.queue import ActionQueue, LatencyTracker
+from dwamlib.rtc.queue import ActionQueue, LatencyTracker, delay_steps
 
 __all__ = [
     "EXECUTIONS",
@@ -40,6 +40,7 @@ __all__ = [
     "blend_chunks",
     "blend_weights",
     "check_execution",
+    "delay_steps",
     "guidance_weight",
     "guided_denoise",
     "guided_step_velocity",

@@ -20,6 +20,13 @@ import numpy as np
 from dwamlib.rtc.guidance import blend_chunks
 
 
+def delay_steps(latency: float, dt: float) -> int:
+    """Control steps executed while one inference of ``latency`` seconds runs: floor(L / dt) + 1."""
+    if dt <= 0:
+        raise ValueError(f"dt must be > 0, got {dt}")
+    return int(math.floor(latency / dt + 1e-9)) + 1
+
+
 class LatencyTracker:
     """Recent inference latencies (s) -> a conservative estimate and the delay in control steps."""
 
@@ -43,13 +50,13 @@ class LatencyTracker:
         return self.initial
 
     def delay_steps(self, dt: float, latency: float | None = None) -> int:
-        """Control steps executed while one inference runs: floor(L / dt) + 1."""
-        if dt <= 0:
-            raise ValueError(f"dt must be > 0, got {dt}")
+        """Control steps executed while one inference runs (``delay_steps``); 1 before any."""
         lat = self.estimate() if latency is None else latency
         if lat is None:
+            if dt <= 0:
+                raise ValueError(f"dt must be > 0, got {dt}")
             return 1
-        return int(math.floor(lat / dt + 1e-9)) + 1
+        return delay_steps(lat, dt)
 
 
 class ActionQueue:

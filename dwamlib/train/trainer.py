@@ -16,6 +16,7 @@ same parameters.
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 import warnings
@@ -167,9 +168,11 @@ class Trainer:
         keep = [r for r in rows if float(r.get("step", 0)) <= self.step]
         if len(keep) == len(rows) or not rows:
             return
-        fields = list(rows[0])
-        lines = [",".join(fields)] + [",".join(r[k] for k in fields) for r in keep]
-        atomic_write_text(log_path, "\n".join(lines) + "\n")
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(keep)
+        atomic_write_text(log_path, buf.getvalue())
 
     def save(self) -> Path:
         return save_train_state(
