@@ -6,7 +6,7 @@ view                 the viser 3D viewer (live expert or a replay)
 train                a training stage, --pipeline for all of them, --sweep per motion setting
 deploy               a trained policy on the MuJoCo robot in real time (sync|realcore|rtc)
 reproduce [--quick]  collect, train every stage and variant, run the experiments -> results/
-experiment NAME      ablation | execution | latency | visual | sweep | rgb on trained policies
+experiment NAME      an experiment of the registry (ablation, execution, ...) on trained policies
 bench motion|sim|latency|train|deploy   benchmarks that print measured numbers
 """
 
@@ -68,7 +68,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     col.add_argument("--image-size", type=POSITIVE_INT, default=64, help="square camera resolution")
     col.add_argument("--cameras", default="head,side", help="comma-separated cameras")
-    col.add_argument("--motion", default=None, help="domino-1|2|3 instead of the task's motion")
+    col.add_argument(
+        "--trajectory", default=None, help="domino-1|2|3 instead of the task's carrier path"
+    )
     col.add_argument("--seed-offset", type=COUNT, default=0, help="first seed")
 
     view = sub.add_parser("view", help="serve the viser 3D viewer on localhost")
@@ -159,7 +161,9 @@ def _parser() -> argparse.ArgumentParser:
     )
 
     exp = sub.add_parser("experiment", help="one experiment on trained policies")
-    exp.add_argument("name", choices=["ablation", "execution", "latency", "visual", "sweep", "rgb"])
+    from dwamlib.eval.experiments import EXPERIMENTS
+
+    exp.add_argument("name", choices=list(EXPERIMENTS))
     exp.add_argument("--runs", required=True, help="a pipeline run folder (<variant>_s3/policy)")
     exp.add_argument("--out", required=True, help="folder for <name>.json / .md and the trials")
     exp.add_argument("--trials", type=POSITIVE_INT, default=10, help="trials per task")
@@ -210,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = CollectConfig(
             image_size=(args.image_size, args.image_size),
             cameras=tuple(args.cameras.split(",")),
-            motion=args.motion,
+            trajectory=args.trajectory,
         )
         summary = collect(
             tasks, episodes, args.out, cfg=cfg, workers=args.workers, seed_offset=args.seed_offset
@@ -228,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
 
         serve(args.task, seed=args.seed, episode=args.episode, port=args.port, seconds=args.seconds)
     elif args.command == "deploy":
-        from dwamlib.deploy.cli import deploy, print_summary
+        from dwamlib.eval.deploy import deploy, print_summary
 
         summary = deploy(
             args.checkpoint,
@@ -245,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         print_summary(summary)
     elif args.command == "reproduce":
-        from dwamlib.eval.experiments import reproduce
+        from dwamlib.eval.reproduce import reproduce
 
         tag = "_quick" if args.quick else ""
         reproduce(
@@ -255,9 +259,18 @@ def main(argv: list[str] | None = None) -> int:
             workers=args.workers,
         )
     elif args.command == "experiment":
-        from dwamlib.eval.experiments import run_experiment
+        from dwamlib.eval.reproduce import run_experiment
 
-        run_experiment(args)
+        run_experiment(
+            args.name,
+            args.runs,
+            args.out,
+            trials=args.trials,
+            tasks=None if args.tasks == "all" else tuple(args.tasks.split(",")),
+            workers=args.workers,
+            max_seconds=args.max_seconds,
+            latency=args.latency,
+        )
     elif args.command == "bench":
         if args.name == "motion":
             from dwamlib.bench import motion

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +20,8 @@ import torch
 from dwamlib.model.checkpoint import load_checkpoint, load_state_strict, save_checkpoint
 from dwamlib.model.config import ModelConfig
 from dwamlib.model.dynamicwam import DynamicWAM
-from dwamlib.model.inputs import Normalizer, condition_video, make_inputs
+from dwamlib.model.inputs import Normalizer, ObservationEncoder
+from dwamlib.model.sampling import action_field, predict, sample
 from dwamlib.model.text import TextEncoder
 from dwamlib.model.vae import CausalVideoVAE
 from dwamlib.motion import DescriptorStats, MotionConfig, MotionHistory, MotionObservation
@@ -37,7 +38,14 @@ class QueryTiming:
     text: float = 0.0
     denoise: float = 0.0
     total: float = 0.0
-    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class Imagined:
+    """A chunk and the future the video expert imagined while sampling it."""
+
+    actions: np.ndarray  # (H, 8) in robot units
+    frames: np.ndarray  # (F, H, W, 3) in [0, 1], decoded by the frozen VAE
 
 
 def _check_observation(image, state, camera: str) -> None:
@@ -87,6 +95,10 @@ class Policy:
         self.text = text_encoder or TextEncoder(max_tokens=model.cfg.text_tokens)
         self.camera = camera
         self.meta = meta or {}
+        # the one observation -> model-input path, shared with the training batches
+        self.encoder = ObservationEncoder(
+            self.cfg, self.vae, self.text, descriptor_stats, state_norm
+        )
         self.timing = QueryTiming()
 
     @classmethod
@@ -94,7 +106,7 @@ class Policy:
         """A randomly initialised policy whose actions stay near the FR3's home pose (its action
         normalisation is centred there). It exercises the runtime, the queue and the viewer
         before a trained checkpoint exists; it has no skill."""
-        from dwamlib.sim.robot import HOME_Q
+        from dwamlib.fr3 import HOME_Q
 
         torch.manual_seed(seed)
         cfg = cfg or ModelConfig.tiny(variant="full")
@@ -126,6 +138,32 @@ class Policy:
         obs = history.observation()
         return self.query(images, state, obs, instruction, _motion_start=t0, **kw)
 
+    def _encode(self, images, state, motion: MotionObservation, instruction: str, t0: float):
+        """The checked observation through the encoder: (WAMInputs, the part timestamps)."""
+        if self.camera not in images:
+            raise KeyError(f"the policy needs the {self.camera!r} camera, got {list(images)}")
+        _check_observation(images[self.camera], state, self.camera)
+        t1 = time.perf_counter()
+        past = None if motion.past_rgb is None else motion.past_rgb[None]
+        cond = self.encoder.condition(images[self.camera][None], motion.flow_rgb[None], past)
+        t2 = time.perf_counter()
+        x = self.encoder.inputs(
+            cond,
+            [instruction],
+            np.asarray(state)[None],
+            motion.features[None],
+            motion.interval_valid[None],
+            motion.acceleration_valid[None],
+        )
+        return x, (t0, t1, t2, time.perf_counter())
+
+    def _record_timing(self, t: tuple[float, ...]) -> None:
+        t0, t1, t2, t3 = t
+        t4 = time.perf_counter()
+        self.timing = QueryTiming(
+            1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2), 1e3 * (t4 - t3), 1e3 * (t4 - t0)
+        )
+
     @torch.no_grad()
     def query(
         self,
@@ -138,73 +176,55 @@ class Policy:
         num_steps: int | None = None,
         cache: bool = True,
         generator: torch.Generator | None = None,
-        return_future: bool = False,
         _motion_start: float | None = None,
-    ):
+    ) -> np.ndarray:
         """Actions (H, 8) in robot units from an observation whose motion history is already
         computed (a real-time loop computes it while holding its history lock).
 
         With a ``prefix`` (``dwamlib.rtc.make_prefix``: the previous plan aligned with this
         chunk, its delay and weights) the chunk is sampled with real-time chunking, guided or
-        hard-masked as the prefix says. ``return_future=True`` also returns the future frames the
-        video expert imagined (F, H, W, 3) in [0, 1], decoded with the frozen VAE: (actions,
-        frames); it samples without real-time chunking, so it refuses a prefix.
+        hard-masked as the prefix says.
         """
-        if return_future and prefix is not None:
-            raise ValueError(
-                "return_future=True samples without real-time chunking: drop the prefix to look "
-                "at the imagined frames"
-            )
         if prefix is not None and prefix.horizon != self.cfg.chunk:
             raise ValueError(
                 f"the prefix spans {prefix.horizon} actions, the policy's chunk {self.cfg.chunk}: "
                 "build it with RTCConfig(horizon=policy.cfg.chunk)"
             )
-        if self.camera not in images:
-            raise KeyError(f"the policy needs the {self.camera!r} camera, got {list(images)}")
-        _check_observation(images[self.camera], state, self.camera)
         t0 = time.perf_counter() if _motion_start is None else _motion_start
-        feats = self.descriptor_stats.standardise(
-            motion.features, motion.interval_valid, motion.acceleration_valid
-        )
-        t1 = time.perf_counter()
-        past = None if motion.past_rgb is None else motion.past_rgb[None]
-        video = condition_video(images[self.camera][None], motion.flow_rgb[None], self.cfg, past)
-        cond = self.vae.encode(video)
-        t2 = time.perf_counter()
-        text, mask = self.text.encode([instruction])
-        t3 = time.perf_counter()
-        x = make_inputs(
-            cond,
-            text,
-            mask,
-            self.state_norm.normalise(state)[None],
-            feats[None],
-            motion.interval_valid[None],
-            motion.acceleration_valid[None],
-        )
-        if return_future:
-            a, z = self.model.predict(
-                x, num_steps=num_steps, cache=cache, generator=generator, return_video=True
-            )
-        elif prefix is None:
-            a = self.model.predict(x, num_steps=num_steps, cache=cache, generator=generator)
+        x, t = self._encode(images, state, motion, instruction, t0)
+        if prefix is None:
+            a = predict(self.model, x, num_steps, cache, generator=generator)
         else:
             a = self._rtc_sample(x, prefix, num_steps, cache, generator)
-        t4 = time.perf_counter()
-        self.timing = QueryTiming(
-            1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2), 1e3 * (t4 - t3), 1e3 * (t4 - t0)
+        self._record_timing(t)
+        return self.action_norm.denormalise(a[0].numpy())
+
+    @torch.no_grad()
+    def imagine(
+        self,
+        images: dict[str, np.ndarray],
+        state: np.ndarray,
+        motion: MotionObservation,
+        instruction: str,
+        *,
+        num_steps: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Imagined:
+        """A chunk (without real-time chunking) and the future frames the video expert imagined
+        while sampling it, decoded with the frozen VAE."""
+        x, t = self._encode(images, state, motion, instruction, time.perf_counter())
+        pred = sample(self.model, x, num_steps, generator=generator)
+        self._record_timing(t)
+        first = self.encoder.frame_latent(images[self.camera])  # O_t alone (causal VAE)
+        frames = self.vae.decode(torch.cat([first, pred.video], dim=2))[0, 1:].clamp(0, 1)
+        return Imagined(
+            self.action_norm.denormalise(pred.actions[0].numpy()),
+            frames.permute(0, 2, 3, 1).numpy(),
         )
-        actions = self.action_norm.denormalise(a[0].numpy())
-        if not return_future:
-            return actions
-        first = self.vae.encode(video[:, -1:])  # the current frame alone (causal VAE)
-        frames = self.vae.decode(torch.cat([first, z], dim=2))[0, 1:].clamp(0, 1)
-        return actions, frames.permute(0, 2, 3, 1).numpy()
 
     def _rtc_sample(self, x, prefix: RTCPrefix, num_steps, cache, generator) -> torch.Tensor:
         cfg = self.cfg
-        field = self.model.action_field(x, num_steps, cache, generator=generator)
+        field = action_field(self.model, x, num_steps, cache, generator=generator)
         noise = torch.randn(1, cfg.chunk, cfg.action_size, generator=generator).to(field.dtype)
         y = np.zeros((cfg.chunk, cfg.action_size), dtype=np.float32)
         n = prefix.planned

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from dwamlib.eval import EVAL_SEED_OFFSET, EvalConfig, evaluate, markdown_table, summarise
+from dwamlib.eval import EVAL_SEED_OFFSET, EvalConfig, evaluate, success_table, summarise
 from dwamlib.policy import Policy
 
 
@@ -37,7 +37,7 @@ def test_evaluate_resumes_and_summarises(folder, tmp_path):
     assert s["trials"] == 4 and set(s["levels"]) == {"1", "2"}
     assert s["levels"]["1"]["trials"] == 2 and s["tasks"]["tt_cube"]["trials"] == 2
     assert sum(s["failures"].values()) == 4 - s["successes"]
-    assert "a |" in markdown_table(summarise(again))
+    assert "a |" in success_table(summarise(again))
 
 
 def test_summary_interval_and_rates():

@@ -95,20 +95,7 @@ def run(
         if len(parts["total"]) >= queries:
             break
     # uncached: the same query with a full joint forward at every denoising step
-    from dwamlib.model.inputs import condition_video, make_inputs
-
-    obs = hist.observation()
-    cond = pol.vae.encode(condition_video(seq.frames[-1][None], obs.flow_rgb[None], pol.cfg))
-    text, mask = pol.text.encode([instruction])
-    x = make_inputs(
-        cond,
-        text,
-        mask,
-        state[None],
-        obs.features[None],
-        obs.interval_valid[None],
-        obs.acceleration_valid[None],
-    )
+    x = pol.encoder.observation(seq.frames[-1], state, hist.observation(), instruction)
     cached = []
     for _ in range(max(3, queries // 4)):
         t0 = time.perf_counter()

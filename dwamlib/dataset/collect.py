@@ -34,7 +34,7 @@ from dwamlib.utils.io import atomic_write_json
 class CollectConfig:
     image_size: tuple[int, int] = (64, 64)
     cameras: tuple[str, ...] = ("head", "side")
-    motion: str | None = None  # None: each task's own motion; "domino-1|2|3"
+    trajectory: str | None = None  # None: each task's own carrier path; "domino-1|2|3"
     visual_shift: str | None = None
     flow_camera: str = "head"
 
@@ -48,7 +48,7 @@ def record_episode(task: str, seed: int, cfg: CollectConfig = CollectConfig()) -
         task,
         image_size=tuple(cfg.image_size),
         cameras=tuple(cfg.cameras),
-        motion=cfg.motion,
+        trajectory=cfg.trajectory,
         visual_shift=cfg.visual_shift,
     )
     expert = ScriptedExpert(env)
@@ -79,7 +79,7 @@ def record_episode(task: str, seed: int, cfg: CollectConfig = CollectConfig()) -
         duration=float(env.time),
         split=split_of(seed),
         params=_jsonable(env.params.description),
-        motion=cfg.motion,
+        motion=cfg.trajectory,  # the on-disk key of the trajectory
         visual_shift=cfg.visual_shift,
     )
     env.close()
@@ -187,7 +187,7 @@ def _settings(cfg: CollectConfig, motion_cfg: MotionConfig) -> dict:
         cameras=list(cfg.cameras),
         image_size=list(cfg.image_size),
         flow_camera=cfg.flow_camera,
-        task_motion=cfg.motion,
+        task_motion=cfg.trajectory,  # the on-disk key of the trajectory
         visual_shift=cfg.visual_shift,
         motion=motion_cfg.to_dict(),
     )

@@ -16,7 +16,7 @@ from dwamlib.deploy.core import (
     simulate_execution,
 )
 from dwamlib.deploy.inference import InferenceError, InferenceProcess
-from dwamlib.deploy.robot import MujocoRobot, Robot, SafetyLayer
+from dwamlib.deploy.robot import Robot, SafetyLayer
 from dwamlib.rtc import EXECUTIONS
 
 __all__ = [
@@ -24,7 +24,6 @@ __all__ = [
     "ChunkExecutor",
     "InferenceError",
     "InferenceProcess",
-    "MujocoRobot",
     "RealCore",
     "Robot",
     "SafetyLayer",

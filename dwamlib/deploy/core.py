@@ -27,6 +27,7 @@ import numpy as np
 
 from dwamlib.deploy.inference import InferenceError, InferenceProcess
 from dwamlib.deploy.robot import Robot, SafetyLayer
+from dwamlib.fr3 import CONTROL_DT
 from dwamlib.rtc import (
     JOINS,
     ActionQueue,
@@ -36,7 +37,6 @@ from dwamlib.rtc import (
     delay_steps,
     make_prefix,
 )
-from dwamlib.sim.env import CONTROL_DT
 
 KINDS = ("plain", "guided")  # an unguided query and a guided (vector-Jacobian product) one
 
@@ -55,6 +55,7 @@ class Trace:
     queue_len: list[int] = field(default_factory=list)
     in_flight: list[bool] = field(default_factory=list)
     chunks: list[dict] = field(default_factory=list)  # id, obs_step, arrival, latency, chunk
+    flow: np.ndarray | None = None  # the history flow (K, h, w, 3) of the newest query
     late_ticks: int = 0
     timeouts: int = 0
     refused_chunks: int = 0  # non-finite chunks, never entered into the queue
@@ -329,7 +330,7 @@ def simulate_execution(
     ``latency`` (s) is injected for every unguided query; a guided query is injected
     ``latency * guided_cost`` (default: ``measure_guided_cost(policy)`` on this machine), so RTC
     pays for its vector-Jacobian product. None uses each query's measured wall time. The delay d
-    of every query is known exactly from the start. Under ``env.clock == "sync"`` the world does
+    of every query is known exactly from the start. Under ``env.clock == "frozen"`` the world does
     not move while the robot holds, so with ``execution="sync"`` and ``latency=0`` this is
     DOMINO's synchronous protocol. Returns (outcome and metrics, trace).
     """
@@ -357,10 +358,12 @@ def simulate_execution(
         if pending is None and ex.wants_query():
             kind = ex.next_kind()
             t0 = time.perf_counter()
-            chunk = policy(
+            motion = history.observation()
+            trace.flow = motion.flow_rgb
+            chunk = policy.query(
                 {policy.camera: image},
                 env.state(),
-                history,
+                motion,
                 obs.instruction,
                 generator=generator,
                 **ex.query_kwargs(),
@@ -374,7 +377,7 @@ def simulate_execution(
         a, cid, idx = ex.pop()
         safe = None if a is None else safety.filter(a, q_cmd)
         if safe is None:
-            info = env.advance(CONTROL_DT) or info  # frozen under the sync clock
+            info = env.advance(CONTROL_DT) or info  # nothing moves under the frozen clock
         else:
             q_cmd = safe[0]
             _, info = env.step(np.concatenate([q_cmd, [safe[1]]]))
@@ -479,8 +482,6 @@ class RealCore:
         self._interrupted = False
         self.trace = Trace(self.dt)
         self.warmup_latency: dict[str, float] = {}
-        self.last_chunk: np.ndarray | None = None
-        self.last_flow: np.ndarray | None = None
         self.inference: InferenceProcess | None = None
 
     def _observe(self, images, state, motion) -> tuple:
@@ -577,9 +578,7 @@ class RealCore:
                 if in_flight is None or rid != in_flight[0]:
                     continue  # an answer nobody waits for any more
                 _, s, kind, _ = in_flight
-                cid = _deliver(ex, tr, chunk, s, k, rtt, kind, compute=compute)
-                if cid is not None:
-                    self.last_chunk = chunk
+                _deliver(ex, tr, chunk, s, k, rtt, kind, compute=compute)
                 in_flight = None
             images, state = robot.read_images(), robot.read_state()
             trusted = self.safety.check_state(state)  # non-finite or out of range: hold
@@ -590,7 +589,7 @@ class RealCore:
             if trusted and in_flight is None and ex.wants_query():
                 kind = ex.next_kind()
                 motion = self.history.observation()
-                self.last_flow = motion.flow_rgb
+                tr.flow = motion.flow_rgb
                 rid = proc.submit(
                     *self._observe(images, state, motion), self.instruction, ex.query_kwargs()
                 )
@@ -618,5 +617,5 @@ class RealCore:
             shown = q_cmd if q_cmd is not None else np.full(7, np.nan)
             _record(tr, ex, k, now - t_start, a, shown, cid, idx, in_flight is not None)
             if self.on_tick is not None:
-                self.on_tick(k, self)
+                self.on_tick(k, ex, tr)
             k += 1

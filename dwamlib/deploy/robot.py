@@ -1,11 +1,10 @@
-"""The robot seen by the real-time runtime, a MuJoCo-backed implementation and the safety layer.
+"""The robot seen by the real-time runtime, and the safety layer between a policy and the arm.
 
 ``Robot`` is what a user implements for their own arm: ``read_state`` (8,) = 7 joint positions
 (rad) + gripper opening in [0, 1], ``read_images`` (camera -> (H, W, 3) uint8), ``command(q,
 gripper)`` for one control period, ``hold()`` to keep the last command for one period, ``now()``
-in seconds, and ``done`` when the episode is over. ``MujocoRobot`` drives a ``MovingTargetEnv``
-under its realtime clock: a command runs one 50 ms control period of physics, a hold lets the world
-move on with the arm still, so the world advances in step with the wall-clock ticks of the loop.
+in seconds, and ``done`` when the episode is over. The simulator's implementation is
+``dwamlib.sim.MujocoRobot``; nothing here needs MuJoCo.
 """
 
 from __future__ import annotations
@@ -16,8 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dwamlib.sim.env import CONTROL_DT, MovingTargetEnv, StepInfo
-from dwamlib.sim.robot import DQ_MAX, Q_MAX, Q_MIN
+from dwamlib.fr3 import CONTROL_DT, DQ_MAX, Q_MAX, Q_MIN, clip_command
 
 
 class Robot(ABC):
@@ -50,67 +48,12 @@ class Robot(ABC):
         return None
 
 
-class MujocoRobot(Robot):
-    """A ``MovingTargetEnv`` (realtime clock) behind the ``Robot`` interface."""
-
-    def __init__(self, env: MovingTargetEnv, seed: int | None = None):
-        if env.clock != "realtime":
-            raise ValueError(
-                "MujocoRobot needs an environment with clock='realtime' (the world must move "
-                f"while the policy thinks), got clock={env.clock!r}"
-            )
-        self.env = env
-        self.obs = env.reset(seed)
-        self.last_info: StepInfo | None = None
-        self.instruction = self.obs.instruction
-
-    def read_state(self) -> np.ndarray:
-        return self.env.state()
-
-    def read_images(self) -> dict[str, np.ndarray]:
-        return {c: self.env.render(c) for c in self.env.cameras}
-
-    def command(self, q: np.ndarray, gripper: float) -> None:
-        if self.env.done:
-            return
-        _, self.last_info = self.env.step(np.concatenate([np.asarray(q, float), [gripper]]))
-
-    def hold(self) -> None:
-        if not self.env.done:
-            self.last_info = self.env.advance(CONTROL_DT) or self.last_info
-
-    @property
-    def done(self) -> bool:
-        return self.env.done
-
-    def outcome(self) -> dict:
-        info = self.last_info
-        if info is None:
-            return {
-                "success": False,
-                "manipulation_score": 0.0,
-                "failure_reason": None,
-                "sim_time": float(self.env.time),
-            }
-        return {
-            "success": bool(info.success),
-            "manipulation_score": float(self.env.manipulation_score()),
-            "failure_reason": info.failure_reason,
-            "sim_time": float(self.env.time),
-        }
-
-    def end_thread(self) -> None:
-        self.env.release_renderers()  # OpenGL contexts belong to the thread that made them
-
-    def close(self) -> None:
-        self.env.close()
-
-
 @dataclass
 class SafetyLayer:
     """Joint position and velocity limits on every command; bad input makes the robot hold.
 
-    Defaults: the FR3's FCI limits (``dwamlib.sim.robot``). ``check_state`` says whether a robot
+    Defaults: the FR3's FCI limits (``dwamlib.fr3``), applied by ``clip_command`` as in the
+    simulator. ``check_state`` says whether a robot
     reading can be trusted (8 finite values, joints inside the limits up to ``state_tolerance``
     rad, gripper in [0, 1]); ``filter`` returns the command that may be sent, or None when the
     action or the last command is non-finite, misshapen or out of range (the runtime then holds
@@ -157,10 +100,9 @@ class SafetyLayer:
         if not self._joints_ok(last):
             self.refused_state += 1
             return None
-        last = np.clip(last, self.q_min, self.q_max)
-        q = np.clip(a[:7], self.q_min, self.q_max)
-        self.clipped_position += int(np.sum(q != a[:7]))
-        step = self.dq_max * self.dt
-        dq = np.clip(q - last, -step, step)
-        self.clipped_velocity += int(np.sum(np.abs(q - last) > step + 1e-12))
-        return np.clip(last + dq, self.q_min, self.q_max), float(np.clip(a[7], 0.0, 1.0))
+        q, clipped_position, clipped_velocity = clip_command(
+            a[:7], last, q_min=self.q_min, q_max=self.q_max, dq_max=self.dq_max, dt=self.dt
+        )
+        self.clipped_position += clipped_position
+        self.clipped_velocity += clipped_velocity
+        return q, float(np.clip(a[7], 0.0, 1.0))

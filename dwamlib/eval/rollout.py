@@ -1,7 +1,7 @@
 """Rollout evaluation: N trials per task on fixed seeds disjoint from training (DESIGN section 8).
 
 A trial is one episode of a saved policy on one task and seed under an ``EvalConfig``: the clock
-(``sync``: the world frozen while the policy infers, 16 actions executed per query, DOMINO's
+(``frozen``: the world frozen while the policy infers, 16 actions executed per query, DOMINO's
 protocol; ``realtime``: the world moves on by the measured or injected latency), the execution
 mode (``dwamlib.rtc.EXECUTIONS``), a visual shift and the instruction split (held out by
 default). Trials run in parallel processes and are appended to a JSON-lines file as they finish,
@@ -31,7 +31,7 @@ _POLICIES: dict = {}  # per worker process: each policy is loaded once
 
 @dataclass(frozen=True)
 class EvalConfig:
-    clock: str = "sync"
+    clock: str = "frozen"
     execution: str = "sync"
     latency: float | None = None  # s injected per query; None: measured (realtime clock)
     visual_shift: str | None = None
@@ -43,9 +43,9 @@ class EvalConfig:
 
     def __post_init__(self):
         from dwamlib.rtc import EXECUTIONS
+        from dwamlib.sim.env import check_clock
 
-        if self.clock not in ("sync", "realtime"):
-            raise ValueError(f"EvalConfig.clock must be 'sync' or 'realtime', got {self.clock!r}")
+        check_clock(self.clock)
         if self.execution not in EXECUTIONS:
             raise ValueError(f"EvalConfig.execution must be one of {list(EXECUTIONS)}")
         if self.latency is not None and not (np.isfinite(self.latency) and self.latency >= 0):
@@ -232,23 +232,3 @@ def summarise(rows: list[dict], by: str = "name", extra: tuple[str, ...] = ()) -
             block[key] = _mean(rs, key)
         out[g] = block
     return out
-
-
-def markdown_table(summary: dict, label: str = "variant", paper: dict | None = None) -> str:
-    """Rows: SR % [95% CI] (successes / trials), MS, per-level SR (where the blocks have levels);
-    a paper column if given."""
-    levels = sorted({lv for b in summary.values() for lv in b.get("levels", {})})
-    head = [label, "SR % [95% CI]", "successes / trials", "MS"] + [f"L{lv} SR %" for lv in levels]
-    if paper:
-        head.append("paper SR %")
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for g, b in summary.items():
-        lo, hi = b["sr_ci95"]
-        row = [g, f"{b['sr']:.1f} [{lo:.1f}, {hi:.1f}]", f"{b['successes']} / {b['trials']}"]
-        row.append(f"{b['ms']:.1f}")
-        lv_of = b.get("levels", {})
-        row += [f"{lv_of[lv]['sr']:.0f}" if lv in lv_of else "-" for lv in levels]
-        if paper:
-            row.append(str(paper.get(g, "-")))
-        lines.append("| " + " | ".join(row) + " |")
-    return "\n".join(lines)

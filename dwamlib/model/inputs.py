@@ -1,4 +1,11 @@
-"""From observations (or dataset batches) to the model's inputs.
+"""From observations (or dataset batches) to the model's inputs: one path for training and serving.
+
+``ObservationEncoder`` is the one place where an observation becomes ``WAMInputs``: the current
+head image and the history-flow renderings become the condition video and its frozen-VAE latents,
+the instruction its text tokens, the state and the kinematic descriptors their normalised forms.
+The policy's queries (``dwamlib.policy``) and the training batches (``dwamlib.train.data``) both
+call it, so what a model is trained on is what it is served (a test feeds one episode window
+through both and compares the tensors).
 
 The condition video is ``[R_1, ..., R_K, O_t]`` along time (paper "History-Flow Conditioning"):
 the K history-flow renderings and the current head image, encoded by the frozen VAE. Variants:
@@ -16,9 +23,30 @@ import numpy as np
 import torch
 
 from dwamlib.model.config import ModelConfig
-from dwamlib.model.dynamicwam import WAMInputs
 
 MIN_STD = 1e-4
+
+
+@dataclass
+class WAMInputs:
+    """Conditioning of one query (tensors on the model's device).
+
+    cond_latents (B, C, Fc, h, w); text (B, Lt, text_dim); text_mask (B, Lt) bool;
+    state (B, S) normalised; features (B, K, 12) standardised; interval_valid and
+    acceleration_valid (B, K) bool.
+    """
+
+    cond_latents: torch.Tensor
+    text: torch.Tensor
+    text_mask: torch.Tensor
+    state: torch.Tensor
+    features: torch.Tensor
+    interval_valid: torch.Tensor
+    acceleration_valid: torch.Tensor
+
+    @property
+    def batch(self) -> int:
+        return self.cond_latents.shape[0]
 
 
 @dataclass
@@ -121,25 +149,74 @@ def future_video(current: np.ndarray, future: np.ndarray, cfg: ModelConfig) -> t
     return _to_tensor(frames)
 
 
-def make_inputs(
-    cond_latents: torch.Tensor,
-    text: torch.Tensor,
-    text_mask: torch.Tensor,
-    state: np.ndarray,
-    features_std: np.ndarray,
-    interval_valid: np.ndarray,
-    acceleration_valid: np.ndarray,
-    device="cpu",
-) -> WAMInputs:
-    def t(x, dtype=torch.float32):
-        return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
+class ObservationEncoder:
+    """Observations -> ``WAMInputs`` with a policy's frozen VAE, text encoder, descriptor
+    statistics and state normalisation.
 
-    return WAMInputs(
-        cond_latents.to(device),
-        text.to(device),
-        text_mask.to(device),
-        t(state),
-        t(features_std),
-        t(interval_valid, torch.bool),
-        t(acceleration_valid, torch.bool),
-    )
+    ``condition(current, flow_rgb, past_rgb)`` gives the condition latents (the expensive part:
+    training caches them per window); ``inputs(cond, ...)`` adds the text tokens and the
+    normalised state and descriptors; ``observation(...)`` does both for one query.
+    """
+
+    def __init__(self, cfg: ModelConfig, vae, text, descriptor_stats, state_norm: Normalizer):
+        self.cfg, self.vae, self.text = cfg, vae, text
+        self.descriptor_stats, self.state_norm = descriptor_stats, state_norm
+
+    @torch.no_grad()
+    def condition(
+        self,
+        current: np.ndarray,
+        flow_rgb: np.ndarray | None,
+        past_rgb: np.ndarray | None = None,
+    ) -> torch.Tensor:
+        """Condition latents (B, C, Fc, h, w) of ``condition_video`` (arguments as there)."""
+        return self.vae.encode(condition_video(current, flow_rgb, self.cfg, past_rgb))
+
+    @torch.no_grad()
+    def frame_latent(self, image: np.ndarray) -> torch.Tensor:
+        """One frame (H, W, 3) uint8 alone through the causal VAE: (1, C, 1, h, w), the first
+        latent of ``future_video`` (the decoder's anchor for imagined frames)."""
+        frames = _resize(np.asarray(image)[None], self.cfg.vae.image_size)[:, None]
+        return self.vae.encode(_to_tensor(frames))
+
+    def inputs(
+        self,
+        cond_latents: torch.Tensor,
+        instructions: list[str],
+        state: np.ndarray,
+        features: np.ndarray,
+        interval_valid: np.ndarray,
+        acceleration_valid: np.ndarray,
+        device="cpu",
+    ) -> WAMInputs:
+        """state (B, 8) in robot units; features (B, K, 12) raw descriptors with their masks
+        (B, K); standardised and normalised here."""
+        feats = self.descriptor_stats.standardise(features, interval_valid, acceleration_valid)
+        text, mask = self.text.encode(list(instructions))
+
+        def t(x, dtype=torch.float32):
+            return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
+
+        return WAMInputs(
+            cond_latents.to(device),
+            text.to(device),
+            mask.to(device),
+            t(self.state_norm.normalise(state)),
+            t(feats),
+            t(interval_valid, torch.bool),
+            t(acceleration_valid, torch.bool),
+        )
+
+    def observation(self, image: np.ndarray, state: np.ndarray, motion, instruction: str):
+        """``WAMInputs`` (batch 1) of one query: the head image (H, W, 3) uint8, the state (8,),
+        a ``MotionObservation`` and the instruction."""
+        past = None if motion.past_rgb is None else motion.past_rgb[None]
+        cond = self.condition(image[None], motion.flow_rgb[None], past)
+        return self.inputs(
+            cond,
+            [instruction],
+            np.asarray(state)[None],
+            motion.features[None],
+            motion.interval_valid[None],
+            motion.acceleration_valid[None],
+        )

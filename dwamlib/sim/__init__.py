@@ -24,6 +24,7 @@ from dwamlib.sim.env import (  # noqa: E402
     StepInfo,
     make_env,
 )
+from dwamlib.sim.mujoco_robot import MujocoRobot  # noqa: E402
 from dwamlib.sim.tasks import TASK_LIST, TASKS, TaskSpec, get_task, sample_params  # noqa: E402
 
 __all__ = [
@@ -34,6 +35,7 @@ __all__ = [
     "TASKS",
     "TASK_LIST",
     "MovingTargetEnv",
+    "MujocoRobot",
     "Observation",
     "StepInfo",
     "TaskSpec",

@@ -6,7 +6,7 @@ Control is 20 Hz joint-position targets for the seven FR3 joints plus a gripper 
 own interpolator would. The carrier's joints are prescribed at every physics step from its
 trajectory, so the target rides on it by contact and friction.
 
-Clocks: ``"sync"`` freezes the world while the policy infers (``advance`` does nothing: DOMINO's
+Clocks: ``"frozen"`` freezes the world while the policy infers (``advance`` does nothing: DOMINO's
 protocol); ``"realtime"`` lets the world run on during ``advance(seconds)``, with the robot holding
 its last command, which is what breaks slow synchronous policies on a real robot.
 
@@ -25,7 +25,8 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from dwamlib.sim.robot import DQ_MAX, FINGER_MAX, GRIP_SITE, HOME_Q, Q_MAX, Q_MIN, joint_ids
+from dwamlib.fr3 import CONTROL_DT, CONTROL_HZ, HOME_Q, clip_command  # noqa: F401
+from dwamlib.sim.robot import FINGER_MAX, GRIP_SITE, joint_ids
 from dwamlib.sim.scene import (
     CARRIER_JOINTS,
     DISC_JOINT,
@@ -37,8 +38,6 @@ from dwamlib.sim.scene import (
 from dwamlib.sim.tasks import TaskParams, TaskSpec, get_task, sample_params
 from dwamlib.sim.trajectories import Workspace
 
-CONTROL_HZ = 20
-CONTROL_DT = 1.0 / CONTROL_HZ
 SUBSTEPS = round(CONTROL_DT / TIMESTEP)
 CONTACT_EVERY = 5
 EPISODE_SECONDS = 30.0
@@ -54,6 +53,22 @@ FAILURE_REASONS = (
     "slip_after_contact",
     "other",
 )
+
+
+CLOCKS = ("frozen", "realtime")
+
+
+def check_clock(clock: str) -> str:
+    """The clock by its name; refuses anything else (the name ``sync`` belongs to the execution
+    mode of ``dwamlib.rtc.EXECUTIONS``; the frozen clock was called so before)."""
+    if clock == "sync":
+        raise ValueError(
+            "clock='sync' is now clock='frozen' (the world frozen while the policy infers); "
+            "'sync' names the synchronous execution mode"
+        )
+    if clock not in CLOCKS:
+        raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
+    return clock
 
 
 @dataclass(frozen=True)
@@ -86,17 +101,16 @@ class MovingTargetEnv:
         task: str | TaskSpec,
         *,
         seed: int | None = None,
-        clock: str = "sync",
+        clock: str = "frozen",
         visual_shift: str | None = None,
         image_size: tuple[int, int] = (64, 64),
         cameras: tuple[str, ...] = ("head", "side"),
-        motion: str | None = None,
+        trajectory: str | None = None,
         instructions: str = "train",
         wrist_camera: bool = False,
     ):
         self.task = task if isinstance(task, TaskSpec) else get_task(task)
-        if clock not in ("sync", "realtime"):
-            raise ValueError(f"clock must be 'sync' or 'realtime', got {clock!r}")
+        clock = check_clock(clock)
         if visual_shift not in VISUAL_SHIFTS:
             raise ValueError(
                 f"visual_shift must be one of {list(VISUAL_SHIFTS)}, got {visual_shift!r}"
@@ -109,7 +123,7 @@ class MovingTargetEnv:
         for c in cameras:
             if c not in cams:
                 raise ValueError(f"unknown camera {c!r}; available: {cams}")
-        self.clock, self.visual_shift, self.motion = clock, visual_shift, motion
+        self.clock, self.visual_shift, self.trajectory = clock, visual_shift, trajectory
         self.image_size, self.cameras, self.instruction_split = (
             image_size,
             tuple(cameras),
@@ -188,7 +202,7 @@ class MovingTargetEnv:
         """Start an episode; the same seed gives the same episode."""
         if seed is not None:
             self._seed = seed
-        self.params = sample_params(self.task, self._seed, self.motion)
+        self.params = sample_params(self.task, self._seed, self.trajectory)
         self._build(self.params)
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
@@ -311,12 +325,7 @@ class MovingTargetEnv:
         if self._done:
             raise RuntimeError("the episode is over; call reset()")
         a = self._check_action(action)
-        q = np.clip(a[:7], Q_MIN, Q_MAX)
-        clipped_pos = int(np.sum(q != a[:7]))
-        max_dq = DQ_MAX * CONTROL_DT
-        dq = np.clip(q - self._command, -max_dq, max_dq)
-        clipped_vel = int(np.sum(np.abs(q - self._command) > max_dq + 1e-12))
-        q_new = self._command + dq
+        q_new, clipped_pos, clipped_vel = clip_command(a[:7], self._command)
         grip = float(np.clip(a[7], 0.0, 1.0))
         if self._gripper >= 0.5 > grip:
             self._record_close()
@@ -336,10 +345,10 @@ class MovingTargetEnv:
     def advance(self, seconds: float) -> StepInfo | None:
         """Under the realtime clock, let the world run on for ``seconds`` with the robot holding
         its last command (the policy is thinking); returns the episode's state afterwards. Does
-        nothing (and returns None) under the sync clock or once the episode is over."""
+        nothing (and returns None) under the frozen clock or once the episode is over."""
         if not math.isfinite(seconds) or seconds < 0:
             raise ValueError(f"seconds must be finite and >= 0, got {seconds!r}")
-        if self.clock == "sync" or self._done or seconds == 0:
+        if self.clock == "frozen" or self._done or seconds == 0:
             return None
         n = int(round(seconds / TIMESTEP))
         self.data.ctrl[:7] = self._command
@@ -520,15 +529,16 @@ def make_env(
     task: str,
     *,
     seed: int | None = None,
-    clock: str = "sync",
+    clock: str = "frozen",
     visual_shift: str | None = None,
     image_size: tuple[int, int] = (64, 64),
     cameras: tuple[str, ...] = ("head", "side"),
-    motion: str | None = None,
+    trajectory: str | None = None,
     instructions: str = "train",
     wrist_camera: bool = False,
 ) -> MovingTargetEnv:
-    """Create the simulator of one task (see ``dwamlib.sim.TASKS``)."""
+    """Create the simulator of one task (see ``dwamlib.sim.TASKS``). ``trajectory``
+    ``"domino-1|2|3"`` replaces the task's carrier path by a DOMINO-style one."""
     return MovingTargetEnv(
         task,
         seed=seed,
@@ -536,7 +546,7 @@ def make_env(
         visual_shift=visual_shift,
         image_size=image_size,
         cameras=cameras,
-        motion=motion,
+        trajectory=trajectory,
         instructions=instructions,
         wrist_camera=wrist_camera,
     )

@@ -9,7 +9,7 @@ Changes to the Menagerie model, and why:
 - every robot body gets ``gravcomp=1``: the real FR3's controller compensates gravity, and without
   it the position servos sag by millimetres;
 - joint ranges are set to the FCI limits (Menagerie uses the tighter URDF limits); commands are
-  clipped to the FCI position and velocity limits in ``dwamlib.sim.env``;
+  clipped to the FCI position and velocity limits by ``dwamlib.fr3.clip_command``;
 - a ``grip`` site between the fingertips is the end-effector point for IK and metrics.
 """
 
@@ -20,13 +20,10 @@ import os
 import mujoco
 import numpy as np
 
+# the FCI limits and the home pose live in dwamlib.fr3 (shared with the runtime, no MuJoCo)
+from dwamlib.fr3 import DQ_MAX, HOME_Q, Q_MAX, Q_MIN  # noqa: F401
+
 JOINT_NAMES = tuple(f"fr3_joint{i}" for i in range(1, 8))
-# Franka FCI limits (DESIGN section 7)
-Q_MAX = np.array([2.9007, 1.8361, 2.9007, -0.1169, 2.8763, 4.6216, 3.0508])
-Q_MIN = np.array([-2.9007, -1.8361, -2.9007, -3.0770, -2.8763, 0.4398, -3.0508])
-DQ_MAX = np.array([2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26])
-# a ready pose with the hand pointing down over the workspace
-HOME_Q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785398])
 HAND_MOUNT_QUAT = np.array([0.9238795, 0.0, 0.0, -0.3826834])  # -45 degrees about z
 FINGER_MAX = 0.04  # m per finger: the hand opens 8 cm
 GRIP_SITE = "grip"

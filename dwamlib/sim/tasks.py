@@ -405,10 +405,10 @@ def get_task(name: str) -> TaskSpec:
     return TASKS[name]
 
 
-def sample_params(task: TaskSpec, seed: int, motion: str | None = None) -> TaskParams:
+def sample_params(task: TaskSpec, seed: int, trajectory: str | None = None) -> TaskParams:
     """The episode parameters of ``seed``: seeds 2k and 2k + 1 differ only in the motion sign.
 
-    ``motion="domino-1"|"domino-2"|"domino-3"`` replaces the carrier's path by a DOMINO-style
+    ``trajectory="domino-1"|"domino-2"|"domino-3"`` replaces the carrier's path by a DOMINO-style
     trajectory from the same start (turntables keep their spin and ride it).
     """
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -417,11 +417,12 @@ def sample_params(task: TaskSpec, seed: int, motion: str | None = None) -> TaskP
     rng = np.random.default_rng([index, int(seed) // 2])
     sign = 1 if seed % 2 == 0 else -1
     params = task.sample(rng, sign)
-    if motion is None or motion == "task":
+    if trajectory is None or trajectory == "task":
         return params
-    if not (isinstance(motion, str) and motion.startswith("domino-") and motion[-1] in "123"):
-        raise ValueError(f"motion must be None, 'task' or 'domino-1|2|3', got {motion!r}")
-    level = int(motion[-1])
+    t = trajectory
+    if not (isinstance(t, str) and t.startswith("domino-") and t[-1] in "123"):
+        raise ValueError(f"trajectory must be None, 'task' or 'domino-1|2|3', got {t!r}")
+    level = int(t[-1])
     start = params.trajectory.state(0.0)
     mrng = np.random.default_rng([index, int(seed), level, 7])
     traj = domino_trajectory(level, mrng, start=tuple(start.pos), z=float(start.pos[2]))
@@ -432,7 +433,7 @@ def sample_params(task: TaskSpec, seed: int, motion: str | None = None) -> TaskP
         params.target_offset,
         params.target_yaw,
         sign,
-        {**params.description, "motion": motion},
+        {**params.description, "motion": trajectory},
     )
 
 

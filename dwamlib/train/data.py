@@ -13,8 +13,7 @@ import torch
 
 from dwamlib.dataset import BatchConfig, DemoDataset, WindowSampler, make_batch
 from dwamlib.model.config import ModelConfig
-from dwamlib.model.dynamicwam import WAMInputs
-from dwamlib.model.inputs import Normalizer, condition_video, future_video
+from dwamlib.model.inputs import Normalizer, ObservationEncoder, future_video
 from dwamlib.model.text import TextEncoder
 
 
@@ -131,51 +130,60 @@ class LatentBatcher:
         self.action_norm = Normalizer.fit(np.concatenate(actions))
         self.latents = LatentStore()
 
-    def _encode(self, key: tuple, video_fn) -> torch.Tensor:
+    def encoder(self, variant: str | None = None) -> ObservationEncoder:
+        """The observation encoder of the policy this batcher trains (for ``variant``)."""
+        cfg = self.cfg if variant is None else self.cfg.with_variant(variant)
+        return ObservationEncoder(
+            cfg, self.vae, self.text, self.ds.descriptor_stats, self.state_norm
+        )
+
+    def _vae_encode(self, video: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return self.vae.encode(video)
+
+    def _cached(self, key: tuple, latents_fn) -> torch.Tensor:
+        """The latents of ``key``, computed by ``latents_fn`` once (the VAE is frozen)."""
         if key in self.latents:
             return self.latents.get(key)
-        with torch.no_grad():
-            return self.latents.put(key, self.vae.encode(video_fn())[0])
+        return self.latents.put(key, latents_fn())
 
     def inputs(self, items: list[tuple[int, int]], variant: str | None = None):
         """(WAMInputs, future latents (B, C, Ff, h, w), actions (B, H, A), action mask (B, H))."""
-        cfg = self.cfg if variant is None else self.cfg.with_variant(variant)
+        enc = self.encoder(variant)
+        cfg = enc.cfg
         b = make_batch(self.ds, items, self.batch_cfg)
         kind = cfg.history_kind
         cond = torch.stack(
             [
-                self._encode(
+                self._cached(
                     ("cond", kind, e, t),
-                    lambda j=j: condition_video(
+                    lambda j=j: enc.condition(
                         b["images"][j : j + 1, 0],
                         b["flow_rgb"][j : j + 1],
-                        cfg,
                         b["past_rgb"][j : j + 1],
-                    ),
+                    )[0],
                 )
                 for j, (e, t) in enumerate(items)
             ]
         )
         fut = torch.stack(
             [
-                self._encode(
+                self._cached(
                     ("future", e, t),
-                    lambda j=j: future_video(
-                        b["images"][j : j + 1, 0], b["future"][j : j + 1], cfg
-                    ),
+                    lambda j=j: self._vae_encode(
+                        future_video(b["images"][j : j + 1, 0], b["future"][j : j + 1], cfg)
+                    )[0],
                 )[:, 1:]
                 for j, (e, t) in enumerate(items)
             ]
         )
-        text, mask = self.text.encode(b["instruction"])
-        x = WAMInputs(
+        x = enc.inputs(
             cond,
-            text,
-            mask,
-            torch.from_numpy(self.state_norm.normalise(b["state"])),
-            torch.from_numpy(b["features_std"]),
-            torch.from_numpy(b["interval_valid"]),
-            torch.from_numpy(b["acceleration_valid"]),
+            b["instruction"],
+            b["state"],
+            b["features"],
+            b["interval_valid"],
+            b["acceleration_valid"],
         )
         actions = torch.from_numpy(self.action_norm.normalise(b["actions"]))
         return x, fut, actions, torch.from_numpy(b["action_mask"])

@@ -6,7 +6,8 @@ import sys
 
 import pytest
 
-from dwamlib.deploy.ablation import execution_ablation, markdown_table
+from dwamlib.eval import Protocol
+from dwamlib.eval.experiments import execution
 
 
 @pytest.fixture(scope="module")
@@ -51,16 +52,11 @@ def test_deploy_names_a_missing_checkpoint(tmp_path):
     assert res.returncode != 0 and "not a policy folder" in res.stderr
 
 
-def test_execution_ablation_rows_and_summary(checkpoint):
-    res = execution_ablation(
-        checkpoint,
-        ["line_cube"],
-        trials=1,
-        latency=0.12,
-        max_seconds=1.5,
-        workers=1,
-        progress=False,
+def test_execution_ablation_rows_and_summary(checkpoint, tmp_path):
+    protocol = Protocol(
+        tmp_path, tasks=("line_cube",), trials=1, latency=0.12, max_seconds=1.5, workers=1
     )
+    res = execution.execution_ablation(checkpoint, protocol, progress=False)
     summ = res["execution"]
     assert list(summ) == ["sync", "realcore", "rtc", "rtc_paper"]
     assert all(summ[m]["trials"] == 1 for m in summ)
@@ -68,5 +64,5 @@ def test_execution_ablation_rows_and_summary(checkpoint):
     assert summ["sync"]["timing_offset_ms"] == pytest.approx(150.0)
     assert summ["rtc"]["timing_offset_ms"] == 0.0
     assert res["guided_cost"] > 1  # measured once, paid by both guided rows
-    table = markdown_table(summ)
+    table = execution.table(summ)
     assert "RealCore + RTC (reference)" in table and "RealCore + RTC (paper)" in table

@@ -102,8 +102,15 @@ def test_rtc_freezes_the_prefix_through_the_policy(policy):
     assert err(guided, slice(0, 4)) < 0.25 * err(free, slice(0, 4))
     assert err(guided, 4) < 0.5 * err(free, 4)  # the first executed action is pulled too
     np.testing.assert_allclose(hard[:4], prev[:4], atol=1e-4)
-    with pytest.raises(ValueError, match="return_future"):
-        policy(*args, prefix=make_prefix(prev[:10], 4, rtc), return_future=True)
+    im = policy.imagine(
+        obs.images,
+        obs.state,
+        hist.observation(),
+        obs.instruction,
+        generator=torch.Generator().manual_seed(2),
+    )
+    np.testing.assert_allclose(im.actions, free, atol=1e-5)  # the same sample, plus its future
+    assert im.frames.shape[1:] == (64, 64, 3) and 0 <= im.frames.min() <= im.frames.max() <= 1
     with pytest.raises(ValueError, match="horizon"):
         policy(*args, prefix=make_prefix(prev[:10], 4, RTCConfig(horizon=20)))
     env.close()
@@ -119,10 +126,10 @@ class _Recording:
     def new_history(self):
         return self.policy.new_history()
 
-    def __call__(self, *a, **kw):
+    def query(self, *a, **kw):
         self.calls += 1
         self.prefixes.append(kw.get("prefix"))
-        chunk = self.policy(*a, **kw)
+        chunk = self.policy.query(*a, **kw)
         return np.full_like(chunk, np.nan) if self.calls == self.nan_on else chunk
 
 

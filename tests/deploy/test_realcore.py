@@ -6,8 +6,8 @@ import time
 import numpy as np
 import pytest
 
-from dwamlib.deploy import InferenceError, MujocoRobot, RealCore
-from dwamlib.sim import make_env
+from dwamlib.deploy import InferenceError, RealCore
+from dwamlib.sim import MujocoRobot, make_env
 
 
 def _robot(seed=0):
@@ -149,7 +149,7 @@ def test_an_unpicklable_policy_is_named(policy):
 def test_ctrl_c_ends_with_a_summary(policy):
     robot = _robot()
 
-    def interrupt(k, core):
+    def interrupt(k, ex, trace):
         if k == 5:
             raise KeyboardInterrupt
 

@@ -95,8 +95,10 @@ def test_shapes_for_every_preset_and_variant(preset, variant):
         + cfg.registers
     )
     assert cfg.action_tokens == expected_tokens
-    actions, video = model.predict(x, return_video=True)
-    assert actions.shape == (2, cfg.chunk, cfg.action_size) and video.shape == fut.shape
+    from dwamlib.model.sampling import sample
+
+    pred = sample(model, x)
+    assert pred.actions.shape == (2, cfg.chunk, cfg.action_size) and pred.video.shape == fut.shape
 
 
 def test_paper_shapes_on_the_meta_device():

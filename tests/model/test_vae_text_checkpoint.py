@@ -193,8 +193,7 @@ def test_condition_video_pads_to_the_vae_length_and_takes_past_frames():
 
 @pytest.mark.parametrize("k", [2, 8])
 def test_other_history_lengths_build_and_predict(k):
-    from dwamlib.model import DynamicWAM
-    from dwamlib.model.inputs import make_inputs
+    from dwamlib.model import DynamicWAM, WAMInputs
 
     torch.manual_seed(0)
     cfg = ModelConfig.tiny(history_count=k)
@@ -206,14 +205,14 @@ def test_other_history_lengths_build_and_predict(k):
     with torch.no_grad():
         cond = vae.encode(video)
     assert cond.shape[2] == cfg.condition_latent_frames
-    x = make_inputs(
+    x = WAMInputs(
         cond,
         torch.zeros(1, cfg.text_tokens, cfg.text_dim),
         torch.ones(1, cfg.text_tokens, dtype=torch.bool),
-        np.zeros((1, 8)),
-        np.zeros((1, k, 12)),
-        np.ones((1, k), bool),
-        np.ones((1, k), bool),
+        torch.zeros(1, 8),
+        torch.zeros(1, k, 12),
+        torch.ones(1, k, dtype=torch.bool),
+        torch.ones(1, k, dtype=torch.bool),
     )
     with torch.no_grad():
         a = model.predict(x, num_steps=2)

@@ -113,7 +113,7 @@ def test_a_rerun_with_other_settings_is_refused_with_the_difference(dataset):
     with pytest.raises(ValueError, match=r"image_size: the folder has \[64, 64\].*\[96, 96\]"):
         collect(["line_cube"], 2, dataset, cfg=CollectConfig(image_size=(96, 96)), workers=1)
     with pytest.raises(ValueError, match="task_motion"):
-        collect(["line_cube"], 2, dataset, cfg=CollectConfig(motion="domino-1"), workers=1)
+        collect(["line_cube"], 2, dataset, cfg=CollectConfig(trajectory="domino-1"), workers=1)
     assert (dataset / "manifest.json").read_bytes() == before
     # the same settings resume (nothing recorded again)
     out = collect(["line_cube"], 2, dataset, workers=1, progress=False)
@@ -291,9 +291,9 @@ class _BadReadings:
 
 
 def test_realcore_holds_while_the_robot_reports_nan_and_never_sends_one():
-    from dwamlib.deploy import MujocoRobot, RealCore
+    from dwamlib.deploy import RealCore
     from dwamlib.policy import Policy
-    from dwamlib.sim import make_env
+    from dwamlib.sim import MujocoRobot, make_env
 
     inner = MujocoRobot(make_env("line_cube", seed=0, clock="realtime", cameras=("head",)))
     robot = _BadReadings(inner, n=8)
@@ -343,7 +343,7 @@ def test_normalisers_refuse_nan_and_the_text_cache_recomputes_a_bad_entry(tmp_pa
 
 
 def test_deploy_refuses_a_folder_as_out_before_running_and_writes_strict_json(tmp_path):
-    from dwamlib.deploy.cli import deploy
+    from dwamlib.eval.deploy import deploy
     from dwamlib.policy import Policy
 
     ckpt = Policy.untrained(seed=0).save(tmp_path / "policy")

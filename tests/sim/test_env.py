@@ -97,7 +97,7 @@ def test_expert_succeeds_on_a_few_seeds(task):
 
 
 def test_realtime_clock_moves_the_world_during_advance():
-    rt, sync = make_env("line_car", clock="realtime"), make_env("line_car", clock="sync")
+    rt, sync = make_env("line_car", clock="realtime"), make_env("line_car", clock="frozen")
     for env in (rt, sync):
         env.reset(3)
         env.step(HOLD)
@@ -186,14 +186,14 @@ def test_closing_in_the_wrong_place_is_a_timing_or_spatial_error():
 
 
 def test_domino_motion_is_usable_by_any_task():
-    env = make_env("tt_cube", motion="domino-3", cameras=())
+    env = make_env("tt_cube", trajectory="domino-3", cameras=())
     env.reset(0)
     p0 = env.target_position()
     for _ in range(10):
         env.step(HOLD)
     assert np.linalg.norm(env.target_position() - p0) > 1e-3
-    with pytest.raises(ValueError, match="motion"):
-        make_env("tt_cube", motion="domino-4").reset(0)
+    with pytest.raises(ValueError, match="trajectory"):
+        make_env("tt_cube", trajectory="domino-4").reset(0)
 
 
 def test_prediction_matches_the_future():

@@ -44,10 +44,10 @@ def deploy(
     out: str | Path | None = None,
     live: bool = True,
 ) -> dict:
-    from dwamlib.deploy import MujocoRobot, RealCore, simulate_execution
+    from dwamlib.deploy import RealCore, simulate_execution
     from dwamlib.policy import Policy
     from dwamlib.rtc import RTCConfig, check_execution
-    from dwamlib.sim import make_env
+    from dwamlib.sim import MujocoRobot, make_env
 
     check_execution(execution)
     if clock not in ("wall", "sim"):
@@ -98,34 +98,21 @@ def deploy(
         if live:
             print("\r" + text, end="", file=sys.stderr, flush=True)
 
+    def on_tick(k, ex, trace):  # both runners call it after every control tick
+        last = trace.chunks[-1] if trace.chunks else None
+        lat = None if last is None else last["latency"] * 1e3
+        line(_status(k, ex, trace.dt, lat, len(trace.chunks)))
+        draw(k, ex, None if last is None else last["chunk"], trace.flow)
+
     try:
         if clock == "wall":
             robot = MujocoRobot(env, seed)
-
-            def on_tick(k, core):
-                lat = core.trace.chunks[-1]["latency"] * 1e3 if core.trace.chunks else None
-                line(_status(k, core.ex, core.dt, lat, len(core.trace.chunks)))
-                draw(k, core.ex, core.last_chunk, core.last_flow)
 
             core = RealCore(
                 policy, robot, robot.instruction, execution=execution, rtc=rtc, on_tick=on_tick
             )
             summary = core.run(seconds)
         else:
-
-            def on_tick(k, ex, trace):
-                last = trace.chunks[-1] if trace.chunks else None
-                line(
-                    _status(
-                        k,
-                        ex,
-                        0.05,
-                        None if last is None else last["latency"] * 1e3,
-                        len(trace.chunks),
-                    )
-                )
-                draw(k, ex, None if last is None else last["chunk"], None)
-
             summary, _ = simulate_execution(
                 policy,
                 env,

@@ -1,0 +1,74 @@
+"""The experiments that mirror the paper's tables: a registry that ``reproduce``, the
+``experiment`` command and notebook 09 loop over.
+
+Each experiment is a module with
+    inputs(runs) -> dict        the keyword arguments of ``run`` found in a pipeline run folder
+                                (``{"policies": {name: policy folder}, ...}``)
+    run(protocol, **inputs)     resumable trials under a ``Protocol`` -> a JSON-ready result
+    table(result) -> str        its markdown table (``dwamlib.eval.tables``)
+    summary(result) -> dict     its blocks of ``results/summary.json``
+    figure(result)              a matplotlib ``Figure`` (optional)
+
+    ablation    the two motion paths: static, flow_only, kinematic_only, full, synchronous protocol
+    execution   synchronous vs RealCore vs RTC under the realtime clock at the paper's latency
+    latency     success against injected latency, static and full, synchronous and RTC
+    visual      in-distribution vs background, object colour and lighting shifts
+    sweep       the full variant per motion setting (K, Delta, rendering scale)
+    rgb         the RGB-history control against flow_only
+
+Adding an experiment is adding a module and a line to ``EXPERIMENTS``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from types import ModuleType
+
+from dwamlib.eval.experiments import ablation, execution, latency, rgb, sweep, visual
+from dwamlib.model.config import VARIANTS
+
+
+@dataclass(frozen=True)
+class Experiment:
+    name: str
+    module: ModuleType
+    title: str
+
+    def inputs(self, runs) -> dict:
+        return self.module.inputs(runs)
+
+    def run(self, protocol, **inputs) -> dict:
+        return self.module.run(protocol, **inputs)
+
+    def table(self, result: dict) -> str:
+        return self.module.table(result)
+
+    def summary(self, result: dict) -> dict:
+        return self.module.summary(result)
+
+    def figure(self, result: dict):
+        """A matplotlib ``Figure``, or None where the experiment has none."""
+        fn = getattr(self.module, "figure", None)
+        return None if fn is None else fn(result)
+
+
+EXPERIMENTS: dict[str, Experiment] = {
+    e.name: e
+    for e in (
+        Experiment("ablation", ablation, "the two motion paths (synchronous protocol)"),
+        Experiment("rgb", rgb, "RGB-history control"),
+        Experiment("execution", execution, "execution ablation (realtime clock)"),
+        Experiment("latency", latency, "success against injected latency"),
+        Experiment("visual", visual, "visual shifts"),
+        Experiment("sweep", sweep, "motion-setting sweep"),
+    )
+}
+
+
+def get_experiment(name: str) -> Experiment:
+    if name not in EXPERIMENTS:
+        raise KeyError(f"unknown experiment {name!r}; experiments: {list(EXPERIMENTS)}")
+    return EXPERIMENTS[name]
+
+
+__all__ = ["EXPERIMENTS", "VARIANTS", "Experiment", "get_experiment"]

@@ -1,0 +1,105 @@
+"""Experiment ``ablation``: the two motion paths (the paper's ablation table).
+
+static, flow_only, kinematic_only and full on the 12 tasks under the synchronous protocol (the
+world frozen while the policy infers, 16 actions per query); the paper: 22.7 / 27.2 / 30.5 /
+38.2 % on DOMINO, 25.0 / 36.25 / 40.0 / 46.67 % in the real world. ``run_sync`` is the protocol
+itself, shared by the RGB control and the motion sweep.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from dwamlib.eval.protocol import Protocol
+from dwamlib.eval.rollout import EvalConfig, evaluate, summarise
+from dwamlib.eval.tables import success_table
+from dwamlib.model.config import VARIANTS
+
+PAPER = {  # SR %: (DOMINO, real world)
+    "static": (22.7, 25.0),
+    "flow_only": (27.2, 36.25),
+    "kinematic_only": (30.5, 40.0),
+    "full": (38.2, 46.67),
+}
+KEEP = ("successes", "trials", "sr", "sr_ci95", "ms")
+
+
+def strip(block: dict) -> dict:
+    """The fields of a success block that the summary keeps."""
+    return {k: block[k] for k in KEEP}
+
+
+def paper_column(names) -> dict[str, str]:
+    return {v: f"{PAPER[v][0]} / {PAPER[v][1]}" for v in names if v in PAPER}
+
+
+def run_sync(
+    policies: dict[str, Path], protocol: Protocol, file: str = "ablation.jsonl", desc: str = ""
+) -> dict:
+    """The synchronous protocol on ``policies`` (trials kept in ``protocol.out / file``):
+    ``summarise``'s blocks per policy."""
+    rows = evaluate(
+        policies,
+        list(protocol.tasks),
+        protocol.trials,
+        EvalConfig(clock="frozen", execution="sync", max_seconds=protocol.max_seconds),
+        out=protocol.out / file,
+        workers=protocol.workers,
+        desc=desc or "ablation",
+    )
+    return summarise(rows)
+
+
+def inputs(runs: Path) -> dict:
+    from dwamlib.train.pipeline import policy_dirs
+
+    found = {v: p for v, p in policy_dirs(runs).items() if (p / "weights.safetensors").exists()}
+    if not found:
+        raise FileNotFoundError(f"no trained policies under {runs} (<variant>_s3/policy)")
+    return {"policies": found}
+
+
+def run(protocol: Protocol, policies: dict[str, Path]) -> dict:
+    return run_sync(policies, protocol)
+
+
+def table(result: dict) -> str:
+    return success_table(result, "variant", paper_column(result))
+
+
+def summary(result: dict) -> dict:
+    return {
+        "ablation": {v: strip(b) for v, b in result.items()},
+        "ablation_levels": {
+            v: {lv: strip(x) for lv, x in b["levels"].items()} for v, b in result.items()
+        },
+        "ablation_tasks": {
+            v: {t: strip(x) for t, x in b["tasks"].items()} for v, b in result.items()
+        },
+        "failures": {v: b["failures"] for v, b in result.items()},
+    }
+
+
+def figure(result: dict):
+    from matplotlib.figure import Figure
+
+    names = [v for v in VARIANTS if v in result] or list(result)
+    sr = [result[v]["sr"] for v in names]
+    err = np.array(
+        [
+            [result[v]["sr"] - result[v]["sr_ci95"][0] for v in names],
+            [result[v]["sr_ci95"][1] - result[v]["sr"] for v in names],
+        ]
+    )
+    x = np.arange(len(names))
+    fig = Figure(figsize=(6.5, 3.6))
+    ax = fig.subplots()
+    ax.bar(x - 0.2, sr, 0.4, yerr=err, capsize=4, label="dwamlib tiny (sim, 95% CI)")
+    ax.bar(x + 0.2, [PAPER.get(v, (0,))[0] for v in names], 0.4, alpha=0.6, label="paper, DOMINO")
+    ax.set_xticks(x, names)
+    ax.set(ylabel="success rate %", title="ablation of the two motion paths")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,46 @@
+"""The FR3 facts that the runtime and the simulator share, without MuJoCo (DESIGN section 7).
+
+The Franka FCI joint limits, the home pose, the 20 Hz control period and the one rule that turns
+a joint target into a command the arm may execute (``clip_command``). ``dwamlib.sim`` applies it
+to every simulated step, ``dwamlib.deploy.SafetyLayer`` to every command sent to a robot, so a
+policy sees the same limits in simulation and on a real arm.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+CONTROL_HZ = 20
+CONTROL_DT = 1.0 / CONTROL_HZ
+JOINTS = 7
+# Franka FCI limits
+Q_MAX = np.array([2.9007, 1.8361, 2.9007, -0.1169, 2.8763, 4.6216, 3.0508])
+Q_MIN = np.array([-2.9007, -1.8361, -2.9007, -3.0770, -2.8763, 0.4398, -3.0508])
+DQ_MAX = np.array([2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26])
+# a ready pose with the hand pointing down over the workspace
+HOME_Q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785398])
+
+
+def clip_command(
+    target: np.ndarray,
+    last: np.ndarray,
+    *,
+    q_min: np.ndarray = Q_MIN,
+    q_max: np.ndarray = Q_MAX,
+    dq_max: np.ndarray = DQ_MAX,
+    dt: float = CONTROL_DT,
+) -> tuple[np.ndarray, int, int]:
+    """The joint command (7,) for one control period: ``target`` clipped to the position limits,
+    then moved from ``last`` by at most ``dq_max * dt`` per joint. Returns (command, joints
+    clipped to the position limits, joints clipped to the velocity limit). ``last`` is clipped
+    to the position limits first, so the command always lies inside them."""
+    target = np.asarray(target, dtype=np.float64)
+    last = np.clip(np.asarray(last, dtype=np.float64), q_min, q_max)
+    q = np.clip(target, q_min, q_max)
+    step = dq_max * dt
+    command = last + np.clip(q - last, -step, step)
+    return (
+        command,
+        int(np.sum(q != target)),
+        int(np.sum(np.abs(q - last) > step + 1e-12)),
+    )
