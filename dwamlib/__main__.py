@@ -95,7 +95,14 @@ def _parser() -> argparse.ArgumentParser:
         help="after --pipeline: the full variant per motion setting (K, Delta, scale)",
     )
     tr.add_argument("--stage", choices=["vae", "teacher", "1", "2", "3"], default=None)
-    tr.add_argument("--preset", choices=["tiny"], default="tiny")
+    from dwamlib.model.config import DEFAULT_PRESET, trainable_presets
+
+    tr.add_argument(
+        "--preset",
+        choices=trainable_presets(),
+        default=DEFAULT_PRESET,
+        help="the model size (dwamlib.model.config.PRESETS; default %(default)s)",
+    )
     tr.add_argument(
         "--variant", default="full", help="static|flow_only|kinematic_only|full|rgb_history"
     )

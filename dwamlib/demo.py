@@ -25,10 +25,7 @@ def _interior(mask: np.ndarray, margin: int = 4) -> np.ndarray:
 
 
 def run(out: str | Path = "results/demo", speeds: tuple[float, float] = (0.25, 0.5)) -> dict:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: the caller's backend stays as it is
 
     from dwamlib.viz.motion import plot_flow_history
 
@@ -51,7 +48,8 @@ def run(out: str | Path = "results/demo", speeds: tuple[float, float] = (0.25, 0
         - render_flow(masked.scaled(speeds[1] / speeds[0]), cfg).astype(int)
     ).max()
     speed_ratio = obs[1].features[:, 7] / np.maximum(obs[0].features[:, 7], 1e-9)
-    fig, axes = plt.subplots(2, cfg.history_count + 1, figsize=(12, 5.4))
+    fig = Figure(figsize=(12, 5.4))
+    axes = fig.subplots(2, cfg.history_count + 1)
     for row, (o, seq, s) in enumerate(zip(obs, seqs, speeds, strict=True)):
         plot_flow_history(o, seq.frames[t], axes=axes[row])
         axes[row, -1].set_title(f"O_t, object at {s} px/frame", fontsize=9)
@@ -62,7 +60,6 @@ def run(out: str | Path = "results/demo", speeds: tuple[float, float] = (0.25, 0
     fig.tight_layout()
     fig_path = out / "flow_history_two_speeds.png"
     fig.savefig(fig_path, dpi=110)
-    plt.close(fig)
     summary = {
         "speeds_px_per_frame": list(speeds),
         "median_rendering_difference_on_object": float(np.median(diff[on_object])),

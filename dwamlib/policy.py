@@ -95,6 +95,7 @@ class Policy:
         self.text = text_encoder or TextEncoder(max_tokens=model.cfg.text_tokens)
         self.camera = camera
         self.meta = meta or {}
+        self.source: str | None = None  # the folder it was loaded from (None: built in memory)
         # the one observation -> model-input path, shared with the training batches
         self.encoder = ObservationEncoder(
             self.cfg, self.vae, self.text, descriptor_stats, state_norm
@@ -122,6 +123,37 @@ class Policy:
             meta={"untrained": True, "seed": seed},
         )
 
+    @classmethod
+    def load_pretrained(
+        cls, variant: str = "full", *, untrained_fallback: bool = True, seed: int = 0
+    ) -> Policy:
+        """The trained policy of ``variant``, found where the project puts one: the folder in
+        ``$DWAM_POLICY``, then the shipped ``data/policies/<variant>``, then a pipeline run
+        (``runs/tiny/<variant>_s3/policy``, ``runs/reproduce/runs/<variant>_s3/policy``), each
+        under the current folder, its parent (notebooks run in ``notebooks/``) and the repository.
+        With none found, an untrained policy (``source`` None, ``meta["untrained"]``) or, with
+        ``untrained_fallback=False``, FileNotFoundError naming the places looked at."""
+        tried = pretrained_candidates(variant)
+        for folder in tried:
+            if (folder / "weights.safetensors").exists():
+                policy = cls.load(folder)
+                policy.source = str(folder)
+                return policy
+        if not untrained_fallback:
+            raise FileNotFoundError(
+                f"no trained {variant!r} policy in any of {[str(t) for t in tried]}; train one "
+                "with `python -m dwamlib reproduce` or set DWAM_POLICY"
+            )
+        return cls.untrained(ModelConfig.tiny(variant=variant), seed=seed)
+
+    def describe(self) -> str:
+        """Where the policy comes from, for a notebook's first line."""
+        if self.source is not None:
+            return f"{self.cfg.variant} policy from {self.source}"
+        if self.meta.get("untrained"):
+            return f"an UNTRAINED {self.cfg.variant} policy (no checkpoint found): no skill"
+        return f"{self.cfg.variant} policy (in memory)"
+
     def new_history(self) -> MotionHistory:
         return MotionHistory(self.motion_cfg, keep_rgb=self.cfg.history_kind == "rgb")
 
@@ -144,17 +176,9 @@ class Policy:
             raise KeyError(f"the policy needs the {self.camera!r} camera, got {list(images)}")
         _check_observation(images[self.camera], state, self.camera)
         t1 = time.perf_counter()
-        past = None if motion.past_rgb is None else motion.past_rgb[None]
-        cond = self.encoder.condition(images[self.camera][None], motion.flow_rgb[None], past)
+        cond = self.encoder.query_condition(images[self.camera], motion)
         t2 = time.perf_counter()
-        x = self.encoder.inputs(
-            cond,
-            [instruction],
-            np.asarray(state)[None],
-            motion.features[None],
-            motion.interval_valid[None],
-            motion.acceleration_valid[None],
-        )
+        x = self.encoder.query_inputs(cond, state, motion, instruction)
         return x, (t0, t1, t2, time.perf_counter())
 
     def _record_timing(self, t: tuple[float, ...]) -> None:
@@ -298,3 +322,17 @@ class Policy:
             camera=meta["camera"],
             meta=rest,
         )
+
+
+def pretrained_candidates(variant: str = "full") -> list[Path]:
+    """The folders ``Policy.load_pretrained`` looks at, in order."""
+    repo = Path(__file__).resolve().parents[1]
+    roots = list(dict.fromkeys([Path.cwd(), Path.cwd().parent, repo]))
+    rel = [
+        Path("data") / "policies" / variant,
+        Path("runs") / "tiny" / f"{variant}_s3" / "policy",
+        Path("runs") / "reproduce" / "runs" / f"{variant}_s3" / "policy",
+    ]
+    env = os.environ.get("DWAM_POLICY")
+    out = [Path(env)] if env else []
+    return out + [root / r for r in rel for root in roots]

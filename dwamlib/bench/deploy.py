@@ -58,10 +58,10 @@ def _alone(policy, queries: int) -> float:
 
 
 def run(quick: bool = False, tasks: tuple[str, ...] | None = None, seeds: int = 2) -> dict:
-    from dwamlib.deploy import MujocoRobot, RealCore, measure_guided_cost, simulate_execution
+    from dwamlib.deploy import RealCore, measure_guided_cost, simulate_execution
     from dwamlib.deploy.inference import default_threads
     from dwamlib.rtc import RTCConfig
-    from dwamlib.sim import make_env
+    from dwamlib.sim import MujocoRobot, make_env
 
     tasks = tasks or (("line_cube",) if quick else ("line_cube", "tt_cube", "complex_cube_a"))
     seeds = 1 if quick else seeds

@@ -144,10 +144,7 @@ class WindowSampler:
             raise ValueError(f"rank {rank} is outside world_size {world_size}")
         self.lengths = np.asarray(lengths, int)
         self.k, self.seed, self.rank, self.world_size = windows_per_episode, seed, rank, world_size
-        self.epoch = 0
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
+        self.epoch = 0  # the epoch that iterating the sampler yields
 
     def epoch_items(self, epoch: int | None = None) -> list[tuple[int, int]]:
         rng = np.random.default_rng([self.seed, self.epoch if epoch is None else epoch])

@@ -289,6 +289,8 @@ def measure_guided_cost(policy, rtc: RTCConfig | None = None, repeats: int = 5) 
     over ``repeats`` interleaved pairs (plain, guided) of their latency ratio, after one untimed
     query of each (interleaving cancels the machine's slow drifts in speed). Cached per policy
     object."""
+    if not getattr(policy, "guided_sampling", True):  # a regressor: a guided query is a query
+        return 1.0
     if policy in _GUIDED_COST:
         return _GUIDED_COST[policy]
     rtc = rtc or RTCConfig(horizon=policy.cfg.chunk)
@@ -352,21 +354,24 @@ def simulate_execution(
     q_cmd, info = np.asarray(obs.state[:7], np.float64), None
     pending, k = None, 0
     limit = max_seconds if max_seconds is not None else float("inf")
+    privileged = getattr(policy, "needs_privileged", False)  # the reference policies' ceiling
     while not env.done and k * CONTROL_DT < limit:
-        image = env.render(policy.camera)
+        image = None if policy.camera is None else env.render(policy.camera)
         history.push(image, k * CONTROL_DT)
         if pending is None and ex.wants_query():
             kind = ex.next_kind()
             t0 = time.perf_counter()
             motion = history.observation()
-            trace.flow = motion.flow_rgb
+            trace.flow = getattr(motion, "flow_rgb", None)
+            extra = {"privileged": env.privileged_state()} if privileged else {}
             chunk = policy.query(
-                {policy.camera: image},
+                {} if image is None else {policy.camera: image},
                 env.state(),
                 motion,
                 obs.instruction,
                 generator=generator,
                 **ex.query_kwargs(),
+                **extra,
             )
             lat = time.perf_counter() - t0 if latency is None else latency * cost[kind]
             pending = (chunk, k, ex.ready_step(k, lat), lat, kind)

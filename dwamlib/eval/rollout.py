@@ -59,11 +59,21 @@ class EvalConfig:
         return json.dumps(asdict(self), sort_keys=True)
 
 
-def _load(folder: str):
+def load_any_policy(folder: str | Path):
+    """A DynamicWAM policy or a reference policy (``dwamlib.baselines``), by its metadata."""
+    meta = json.loads((Path(folder) / "meta.json").read_text())
+    if meta.get("kind") == "dwamlib-reference":
+        from dwamlib.baselines import ReferencePolicy
+
+        return ReferencePolicy.load(folder)
     from dwamlib.policy import Policy
 
+    return Policy.load(folder)
+
+
+def _load(folder: str):
     if folder not in _POLICIES:
-        _POLICIES[folder] = Policy.load(folder)
+        _POLICIES[folder] = load_any_policy(folder)
     return _POLICIES[folder]
 
 
@@ -80,7 +90,7 @@ def run_trial(job: tuple) -> dict:
         task,
         seed=seed,
         clock=cfg.clock,
-        cameras=(policy.camera,),
+        cameras=() if policy.camera is None else (policy.camera,),
         visual_shift=cfg.visual_shift,
         instructions=cfg.instructions,
     )

@@ -10,6 +10,7 @@ larger video model that the tiny video expert is distilled from.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 
 VARIANTS = ("static", "flow_only", "kinematic_only", "full")
@@ -41,13 +42,6 @@ class VAEConfig:
         if frames < 1 or (frames - 1) % f:
             raise ValueError(f"the VAE encodes 1 + {f}k frames, got {frames}")
         return 1 + (frames - 1) // f
-
-    def latent_size(self) -> tuple[int, int]:
-        h, w = self.image_size
-        f = self.spatial_factor
-        if h % f or w % f:
-            raise ValueError(f"image size {self.image_size} is not divisible by {f}")
-        return h // f, w // f
 
 
 @dataclass(frozen=True)
@@ -289,8 +283,57 @@ _TINY_COMMON = dict(
 )
 
 
-PRESETS = {
-    "paper": ModelConfig.paper,
-    "tiny": ModelConfig.tiny,
-    "teacher_tiny": ModelConfig.teacher_tiny,
+@dataclass(frozen=True)
+class Preset:
+    """A model size: the policy's configuration and, where it can be trained here, the video
+    model it distils from (Stage 0b / 1). ``train --preset NAME`` and ``PipelineConfig.preset``
+    read it through ``get_preset``."""
+
+    name: str
+    model: Callable[..., ModelConfig]
+    teacher: Callable[..., ModelConfig] | None = None
+    about: str = ""
+
+    def config(self, **overrides) -> ModelConfig:
+        return self.model(**overrides)
+
+    def teacher_config(self, **overrides) -> ModelConfig:
+        if self.teacher is None:
+            raise ValueError(f"the {self.name!r} preset has no teacher to train here: {self.about}")
+        return self.teacher(**overrides)
+
+    @property
+    def trainable(self) -> bool:
+        return self.teacher is not None
+
+
+PRESETS: dict[str, Preset] = {
+    p.name: p
+    for p in (
+        Preset(
+            "tiny",
+            ModelConfig.tiny,
+            ModelConfig.teacher_tiny,
+            "trains on a 2-core CPU: 64x64 images, a 4-layer d-192 video expert distilled from "
+            "an 8-layer d-256 teacher, a 4-layer d-64 action expert",
+        ),
+        Preset(
+            "paper",
+            ModelConfig.paper,
+            None,
+            "the paper's configuration, for shapes, parameter counts and latency; its VAE is "
+            "Wan2.2's and its teacher Wan2.2 5B, neither of which is available here",
+        ),
+    )
 }
+DEFAULT_PRESET = "tiny"
+
+
+def get_preset(name: str = DEFAULT_PRESET) -> Preset:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; presets: {list(PRESETS)}")
+    return PRESETS[name]
+
+
+def trainable_presets() -> list[str]:
+    return [n for n, p in PRESETS.items() if p.trainable]

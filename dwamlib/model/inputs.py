@@ -207,11 +207,14 @@ class ObservationEncoder:
             t(acceleration_valid, torch.bool),
         )
 
-    def observation(self, image: np.ndarray, state: np.ndarray, motion, instruction: str):
-        """``WAMInputs`` (batch 1) of one query: the head image (H, W, 3) uint8, the state (8,),
-        a ``MotionObservation`` and the instruction."""
+    def query_condition(self, image: np.ndarray, motion) -> torch.Tensor:
+        """The condition latents (1, C, Fc, h, w) of one query: the head image (H, W, 3) uint8
+        and a ``MotionObservation``."""
         past = None if motion.past_rgb is None else motion.past_rgb[None]
-        cond = self.condition(image[None], motion.flow_rgb[None], past)
+        return self.condition(image[None], motion.flow_rgb[None], past)
+
+    def query_inputs(self, cond, state: np.ndarray, motion, instruction: str) -> WAMInputs:
+        """``inputs`` of one query from its condition latents, state (8,), motion, instruction."""
         return self.inputs(
             cond,
             [instruction],
@@ -220,3 +223,9 @@ class ObservationEncoder:
             motion.interval_valid[None],
             motion.acceleration_valid[None],
         )
+
+    def observation(self, image: np.ndarray, state: np.ndarray, motion, instruction: str):
+        """``WAMInputs`` (batch 1) of one query: the head image (H, W, 3) uint8, the state (8,),
+        a ``MotionObservation`` and the instruction."""
+        cond = self.query_condition(image, motion)
+        return self.query_inputs(cond, state, motion, instruction)

@@ -20,7 +20,8 @@ class MotionConfig:
 
     ``statistics_over`` chooses where the descriptor statistics and the rendering scale are
     computed: ``"valid"`` over the reliable pixels only (the paper's Omega_k), ``"field"`` over
-    the whole filtered field with rejected pixels counted as zeros (the authors' public release).
+    the whole filtered field with rejected pixels counted as zeros (the authors' public release,
+    whose rendering also truncates hue and value to integer levels where dwamlib rounds).
     """
 
     # history sampling (paper: n_k = t - (K - k) * Delta)

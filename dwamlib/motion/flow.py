@@ -185,7 +185,9 @@ def render_flow(masked: MaskedFlow, cfg: MotionConfig = _DEFAULT) -> np.ndarray:
 
     Hue is the flow direction in OpenCV's HSV convention (degrees / 2, 0..179), saturation 255,
     value ``255 min(|U| / q, 1)``; rejected pixels are black, and the whole map is black when
-    q < 1e-6 or the interval is invalid.
+    q < 1e-6 or the interval is invalid. Hue and value are rounded to the nearest level; with
+    ``statistics_over="field"`` (the authors' release) they are truncated as the release does
+    (``astype(uint8)``), so that mode renders the release's frames bit for bit.
     """
     h, w = masked.flow.shape[:2]
     out = np.zeros((h, w, 3), np.uint8)
@@ -196,9 +198,10 @@ def render_flow(masked: MaskedFlow, cfg: MotionConfig = _DEFAULT) -> np.ndarray:
     fy = np.ascontiguousarray(masked.flow[..., 1])
     mag, ang = cv2.cartToPolar(fx, fy, angleInDegrees=True)
     hsv = np.empty((h, w, 3), np.uint8)
-    hsv[..., 0] = np.round(ang / 2.0).astype(np.int32) % 180
+    to_level = np.floor if cfg.statistics_over == "field" else np.round  # release: truncation
+    hsv[..., 0] = to_level(ang / 2.0).astype(np.int32) % 180
     hsv[..., 1] = 255
-    hsv[..., 2] = np.round(255.0 * np.clip(mag / q, 0.0, 1.0)).astype(np.uint8)
+    hsv[..., 2] = to_level(255.0 * np.clip(mag / q, 0.0, 1.0)).astype(np.uint8)
     hsv[~masked.valid] = 0
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
 

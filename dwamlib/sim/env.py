@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -56,6 +56,21 @@ FAILURE_REASONS = (
 
 
 CLOCKS = ("frozen", "realtime")
+# the entries of MovingTargetEnv.privileged_state(), in order
+PRIVILEGED_FIELDS = (
+    "target_x",
+    "target_y",
+    "target_z",
+    "target_vx",
+    "target_vy",
+    "target_vz",
+    "target_yaw_sin",
+    "target_yaw_cos",
+    "carrier_yaw_rate",
+    "grip_x",
+    "grip_y",
+    "grip_z",
+)
 
 
 def check_clock(clock: str) -> str:
@@ -90,7 +105,6 @@ class StepInfo:
     clipped_position: int = 0  # joints clipped to position limits this step
     clipped_velocity: int = 0  # joints clipped to velocity limits this step
     object_hits: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 class MovingTargetEnv:
@@ -285,6 +299,23 @@ class MovingTargetEnv:
     def target_velocity(self) -> np.ndarray:
         return self.data.qvel[self._tv : self._tv + 3].copy()
 
+    def privileged_state(self) -> np.ndarray:
+        """What no policy may see, as one vector (PRIVILEGED_FIELDS): the target's position and
+        velocity (m, m/s, world frame), its yaw as (sin, cos), the yaw rate of what carries it
+        (rad/s: the carrier's turn plus a turntable's spin) and the grip point's position (m).
+        Recorded with every demonstration step; the reference policies of ``dwamlib.baselines``
+        read it (a ceiling, not a method)."""
+        s = self._carrier_state(self.time)
+        yaw = self.target_yaw()
+        return np.concatenate(
+            [
+                self.target_position(),
+                self.target_velocity(),
+                [math.sin(yaw), math.cos(yaw), s.yaw_rate + s.spin_rate],
+                self.ee_position(),
+            ]
+        ).astype(np.float32)
+
     def predict_target(self, dt: float) -> tuple[np.ndarray, float]:
         """Where the target will be in ``dt`` seconds if it stays put on its carrier.
 
@@ -444,7 +475,6 @@ class MovingTargetEnv:
             clipped_position=clipped_pos,
             clipped_velocity=clipped_vel,
             object_hits=self._hits,
-            extra=dict(lift=lift, time=self.time, ee=self.ee_position(), target=tp),
         )
 
     def _classify_failure(self) -> str:

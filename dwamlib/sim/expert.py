@@ -144,3 +144,36 @@ class ScriptedExpert:
                 self.phase = "approach"
             return self._command(self._p, self._yaw, 1.0)
         raise AssertionError(self.phase)
+
+
+def expert_history(
+    task: str,
+    seed: int,
+    steps: int,
+    history=None,
+    *,
+    camera: str = "head",
+    **env_kw,
+) -> tuple[Observation, object]:
+    """The scripted expert run for ``steps`` control steps on (task, seed), every ``camera``
+    frame pushed into ``history`` (a ``dwamlib.motion.MotionHistory``; default a fresh one):
+    the state a policy would query from mid-episode. Returns (the last observation, the
+    history), the last frame pushed too. ``env_kw`` go to ``make_env``."""
+    from dwamlib.motion import MotionHistory
+    from dwamlib.sim.env import make_env
+
+    history = history if history is not None else MotionHistory()
+    env = make_env(task, seed=seed, cameras=(camera,), **env_kw)
+    try:
+        obs = env.reset()
+        expert = ScriptedExpert(env)
+        expert.reset()
+        for _ in range(steps):
+            history.push(obs.images[camera], obs.time)
+            obs, info = env.step(expert.act(obs))
+            if info.done:
+                break
+        history.push(obs.images[camera], obs.time)
+    finally:
+        env.close()
+    return obs, history

@@ -22,14 +22,14 @@ def _with(tcfg, args):
 
 def train_command(args) -> None:
     from dwamlib.dataset import DemoDataset
-    from dwamlib.model.config import ModelConfig
     from dwamlib.train import stages
     from dwamlib.train.data import LatentBatcher
-    from dwamlib.train.pipeline import PipelineConfig, run_pipeline
+    from dwamlib.train.pipeline import PipelineConfig, run_pipeline, trainable_preset
     from dwamlib.train.trainer import init_distributed
 
     init_distributed()
-    pcfg = PipelineConfig.quick() if args.quick else PipelineConfig()
+    pcfg = replace(PipelineConfig.quick() if args.quick else PipelineConfig(), preset=args.preset)
+    preset = trainable_preset(args.preset)
     if args.pipeline:
         summary = run_pipeline(args.data, args.out, pcfg)
         for v, p in summary["policies"].items():
@@ -49,7 +49,7 @@ def train_command(args) -> None:
     atomic_write_json(out / "command.json", {k: v for k, v in vars(args).items()})
     ds = DemoDataset(args.data, "train")
     if args.stage == "vae":
-        stages.train_vae(ds, out, _with(pcfg.vae, args))
+        stages.train_vae(ds, out, _with(pcfg.vae, args), preset.config())
         return
 
     def need(flag, what):
@@ -59,9 +59,9 @@ def train_command(args) -> None:
 
     vae = stages.load_vae(need("vae", "the Stage-0a run folder"))
     k = ds.motion_cfg.history_count
-    batcher = LatentBatcher(ds, vae, ModelConfig.tiny(history_count=k))
+    batcher = LatentBatcher(ds, vae, preset.config(history_count=k))
     if args.stage == "teacher":
-        stages.train_teacher(batcher, out, _with(pcfg.teacher, args))
+        stages.train_teacher(batcher, out, _with(pcfg.teacher, args), preset.teacher_config())
     elif args.stage == "1":
         teacher = stages.load_video_expert(need("teacher", "the Stage-0b run folder"), "teacher.")
         stages.distill(
@@ -70,7 +70,7 @@ def train_command(args) -> None:
     elif args.stage == "2":
         video = stages.load_video_expert(need("init", "the Stage-1 run folder"), "video.")
         model = stages.build_policy_model(
-            ModelConfig.tiny(variant=args.variant, history_count=k), video.state_dict(), None
+            batcher.cfg.with_variant(args.variant), video.state_dict(), None
         )
         stages.train_policy(
             batcher, out, _with(pcfg.stage2, args), variant=args.variant, stage=2, model=model

@@ -118,7 +118,7 @@ class LatentBatcher:
             raise ValueError(
                 f"{dataset.root} has K = {dataset.motion_cfg.history_count} history intervals, "
                 f"the model K = {model_cfg.history_count}: build the model with "
-                f"ModelConfig.tiny(history_count={dataset.motion_cfg.history_count})"
+                f"get_preset(...).config(history_count={dataset.motion_cfg.history_count})"
             )
         self.stream = ItemStream(WindowSampler(dataset.lengths(), windows_per_episode, seed=seed))
         states, actions = [], []

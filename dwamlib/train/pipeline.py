@@ -27,7 +27,13 @@ from pathlib import Path
 
 from dwamlib.dataset import DemoDataset, derive_motion
 from dwamlib.model.checkpoint import load_checkpoint
-from dwamlib.model.config import VARIANTS, ModelConfig
+from dwamlib.model.config import (
+    DEFAULT_PRESET,
+    VARIANTS,
+    ModelConfig,
+    get_preset,
+    trainable_presets,
+)
 from dwamlib.model.dynamicwam import DynamicWAM
 from dwamlib.motion import DescriptorStats, MotionConfig
 from dwamlib.train import stages
@@ -71,6 +77,7 @@ class PipelineConfig:
     pca_components: int = 32
     reconstruction_windows: int = 32
     variants: tuple[str, ...] = VARIANT_ORDER
+    preset: str = DEFAULT_PRESET  # the model size (dwamlib.model.config.PRESETS)
 
     @classmethod
     def quick(cls) -> PipelineConfig:
@@ -93,6 +100,17 @@ class PipelineConfig:
         )
 
 
+def trainable_preset(name: str):
+    """The preset ``name``, refused by name where it cannot be trained here."""
+    preset = get_preset(name)
+    if not preset.trainable:
+        raise ValueError(
+            f"the {name!r} preset cannot be trained here ({preset.about}); trainable presets: "
+            f"{trainable_presets()}"
+        )
+    return preset
+
+
 def run_pipeline(
     data: str | Path, out: str | Path, cfg: PipelineConfig | None = None, progress: bool = True
 ) -> dict:
@@ -103,19 +121,23 @@ def run_pipeline(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "pipeline_config.json", asdict(cfg))
+    preset = trainable_preset(cfg.preset)
     train = DemoDataset(data, "train")
     val = DemoDataset(data, "validation")
     # Stage 0a
     if (out / "vae" / "final").exists():
         vae = stages.load_vae(out / "vae")
     else:
-        vae = stages.train_vae(train, out / "vae", cfg.vae)
-    batcher = LatentBatcher(train, vae, ModelConfig.tiny(), seed=cfg.stage2.seed)
+        vae = stages.train_vae(train, out / "vae", cfg.vae, preset.config())
+    k = train.motion_cfg.history_count
+    batcher = LatentBatcher(train, vae, preset.config(history_count=k), seed=cfg.stage2.seed)
     # Stage 0b
     if (out / "teacher" / "final").exists():
         teacher = stages.load_video_expert(out / "teacher", "teacher.")
     else:
-        teacher = stages.train_teacher(batcher, out / "teacher", cfg.teacher)
+        teacher = stages.train_teacher(
+            batcher, out / "teacher", cfg.teacher, preset.teacher_config()
+        )
     # Stage 1
     if (out / "distill" / "final").exists():
         student_video = stages.load_video_expert(out / "distill", "video.")
@@ -130,7 +152,7 @@ def run_pipeline(
         ).expert
     recon_path = out / "distill" / "reconstruction.json"
     if not recon_path.exists():
-        vb = LatentBatcher(val, vae, ModelConfig.tiny(), text=batcher.text) if len(val) else None
+        vb = LatentBatcher(val, vae, batcher.cfg, text=batcher.text) if len(val) else None
         src = vb or batcher
         items = src.stream.global_items(0, min(cfg.reconstruction_windows, src.stream.per_epoch))
         metrics = stages.reconstruction_metrics(student_video, src, items)
@@ -163,11 +185,8 @@ def train_variant(
     s2, s3 = out / f"{variant}_s2", out / f"{variant}_s3"
     if (s3 / "policy" / "meta.json").exists():
         return _load_model(s3 / "policy")
-    k = batcher.ds.motion_cfg.history_count
     model = stages.build_policy_model(
-        ModelConfig.tiny(variant=variant, history_count=k),
-        student_video.state_dict(),
-        init_action,
+        batcher.cfg.with_variant(variant), student_video.state_dict(), init_action
     )
     if (s2 / "policy" / "meta.json").exists():
         model = _load_model(s2 / "policy")
@@ -248,7 +267,11 @@ def run_motion_sweep(
             ds = DemoDataset(demos, "train")
             k = mcfg.history_count
             batcher = LatentBatcher(
-                ds, vae, ModelConfig.tiny(history_count=k), text=text, seed=cfg.stage2.seed
+                ds,
+                vae,
+                trainable_preset(cfg.preset).config(history_count=k),
+                text=text,
+                seed=cfg.stage2.seed,
             )
             text = batcher.text
             if progress:

@@ -26,7 +26,7 @@ import torch
 
 from dwamlib.dataset import BatchConfig, DemoDataset, WindowSampler, make_batch
 from dwamlib.model.checkpoint import load_checkpoint, load_state_strict, save_checkpoint
-from dwamlib.model.config import ModelConfig, VAEConfig
+from dwamlib.model.config import ModelConfig, VAEConfig, get_preset
 from dwamlib.model.dynamicwam import (
     DynamicWAM,
     VideoExpert,
@@ -80,13 +80,16 @@ def train_vae(
     dataset: DemoDataset,
     run: str | Path,
     cfg: TrainConfig,
-    vae_cfg: VAEConfig = VAEConfig(),
+    model_cfg: ModelConfig | None = None,
     resume: bool = True,
 ) -> CausalVideoVAE:
+    """Stage 0a: the VAE of ``model_cfg`` (default: the default preset's) on the dataset's
+    condition and future clips."""
     run = Path(run)
     torch.manual_seed(cfg.seed)
+    model_cfg = model_cfg or get_preset().config()
+    vae_cfg = model_cfg.vae
     vae = CausalVideoVAE(vae_cfg)
-    model_cfg = ModelConfig.tiny(vae=vae_cfg)
     stream = ItemStream(WindowSampler(dataset.lengths(), 10, seed=cfg.seed))
     bcfg = BatchConfig(chunk=1, future_frames=4, future_stride=4)
 
@@ -150,7 +153,7 @@ def train_teacher(
     resume: bool = True,
 ) -> VideoExpert:
     run = Path(run)
-    teacher_cfg = teacher_cfg or ModelConfig.teacher_tiny()
+    teacher_cfg = teacher_cfg or get_preset().teacher_config()
     torch.manual_seed(cfg.seed)
     teacher = VideoExpert(teacher_cfg)
 
@@ -256,7 +259,7 @@ def distill(
     resume: bool = True,
 ) -> Student:
     run = Path(run)
-    student_cfg = student_cfg or ModelConfig.tiny()
+    student_cfg = student_cfg or batcher.cfg
     torch.manual_seed(cfg.seed)
     student = Student(student_cfg, teacher.cfg, components)
     explained = fit_pca(student, teacher, batcher, pca_windows, cfg.seed)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from dwamlib.dataset import CollectConfig, DemoDataset, collect
-from dwamlib.model.config import ModelConfig
+from dwamlib.model.config import get_preset
 from dwamlib.train import stages
 from dwamlib.train.data import LatentBatcher
 from dwamlib.train.trainer import TrainConfig
@@ -40,4 +40,4 @@ def small_setup(root: str | Path, quick: bool, tasks: list[str] | None = None):
                 steps=steps, batch_size=8, lr=2e-3, warmup=5, ckpt_every=steps, progress=not quick
             ),
         )
-    return ds, vae, LatentBatcher(ds, vae, ModelConfig.tiny())
+    return ds, vae, LatentBatcher(ds, vae, get_preset().config())

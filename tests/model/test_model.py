@@ -245,3 +245,24 @@ def test_paper_configuration_runs_in_bf16_on_a_gpu():
     with torch.no_grad():
         a = model.predict(x)
     assert a.shape == (2, 16, 8)
+
+
+def test_presets_are_read_through_the_registry():
+    from dwamlib.model.config import DEFAULT_PRESET, PRESETS, get_preset, trainable_presets
+    from dwamlib.train.pipeline import PipelineConfig, trainable_preset
+
+    assert PipelineConfig().preset == DEFAULT_PRESET in trainable_presets()
+    for name in trainable_presets():  # a teacher shares its student's latent space and text
+        p = get_preset(name)
+        s, t = p.config(), p.teacher_config()
+        assert (s.latent_channels, s.latent_grid, s.text_dim) == (
+            t.latent_channels,
+            t.latent_grid,
+            t.text_dim,
+        )
+        assert t.video_dim > s.video_dim
+    assert get_preset("paper").config() == ModelConfig.paper() and "paper" in PRESETS
+    with pytest.raises(ValueError, match="cannot be trained here"):
+        trainable_preset("paper")
+    with pytest.raises(ValueError, match="unknown preset 'huge'"):
+        get_preset("huge")

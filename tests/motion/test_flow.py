@@ -184,3 +184,24 @@ def test_bad_frames_raise(bad, err):
 def test_mismatched_frames_raise():
     with pytest.raises(ValueError, match="differ in shape"):
         masked_flow(np.zeros((8, 8, 3), np.uint8), np.zeros((9, 8, 3), np.uint8), CFG)
+
+
+def test_rendering_pinned_bit_for_bit_in_both_modes():
+    """One field, rendered by the paper's convention (hue and value rounded) and the release's
+    (``statistics_over="field"``: truncated, ``astype(uint8)``), against HSV levels written out
+    by hand: angles 45.9, 100.2, 271.1 and 0 degrees, |U| / q = 0.9, 0.75, 0.402 and 0.1."""
+    angles = np.deg2rad([45.9, 100.2, 271.1, 0.0])
+    mags = np.array([0.9, 0.75, 0.402, 0.1]) * 2.0  # q = 2 px (a fixed rendering scale)
+    flow = np.stack([mags * np.cos(angles), mags * np.sin(angles)], -1).astype(np.float32)
+    flow = np.concatenate([flow, np.zeros((1, 2), np.float32)])[None]  # + one rejected pixel
+    valid = np.array([[True, True, True, True, False]])
+    m = MaskedFlow(flow, valid, 0.8, True)
+    # hue = deg / 2, value = 255 |U| / q:
+    # (22.95, 229.5), (50.1, 191.25), (135.55, 102.51), (0, 25.5)
+    paper_hsv = [[23, 255, 230], [50, 255, 191], [136, 255, 103], [0, 255, 26], [0, 0, 0]]
+    release_hsv = [[22, 255, 229], [50, 255, 191], [135, 255, 102], [0, 255, 25], [0, 0, 0]]
+    for mode, hsv in (("valid", paper_hsv), ("field", release_hsv)):
+        got = render_flow(m, MotionConfig(render_scale=2.0, statistics_over=mode))
+        want = cv2.cvtColor(np.asarray([hsv], np.uint8), cv2.COLOR_HSV2RGB)
+        np.testing.assert_array_equal(got, want, err_msg=mode)
+    assert not np.array_equal(paper_hsv, release_hsv)  # the two conventions really differ here

@@ -61,6 +61,14 @@ def inputs(runs: Path) -> dict:
     return {"policies": found}
 
 
+def static_and_full(runs: Path) -> dict:
+    """The inputs of the experiments that compare the static and the full variant."""
+    from dwamlib.train.pipeline import policy_dirs
+
+    pol = policy_dirs(runs)
+    return {"policies": {"static": pol["static"], "full": pol["full"]}}
+
+
 def run(protocol: Protocol, policies: dict[str, Path]) -> dict:
     return run_sync(policies, protocol)
 

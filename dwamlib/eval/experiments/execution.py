@@ -43,7 +43,7 @@ def guided_cost_of(policy_folder: str | Path, keep: str | Path | None = None) ->
     import torch
 
     from dwamlib.deploy.core import measure_guided_cost
-    from dwamlib.policy import Policy
+    from dwamlib.eval.rollout import load_any_policy
 
     path = None if keep is None else Path(keep)
     if path is not None and path.exists():
@@ -53,7 +53,7 @@ def guided_cost_of(policy_folder: str | Path, keep: str | Path | None = None) ->
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        ratio = measure_guided_cost(Policy.load(policy_folder), repeats=5)
+        ratio = measure_guided_cost(load_any_policy(policy_folder), repeats=5)
     finally:
         torch.set_num_threads(threads)
     if path is not None:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dwamlib.eval.experiments.ablation import strip
+from dwamlib.eval.experiments.ablation import static_and_full, strip
 from dwamlib.eval.experiments.execution import guided_cost_of
 from dwamlib.eval.protocol import Protocol
 from dwamlib.eval.rollout import EvalConfig, evaluate, summarise
@@ -22,10 +22,7 @@ EXECUTIONS = ("sync", "rtc")
 
 
 def inputs(runs: Path) -> dict:
-    from dwamlib.train.pipeline import policy_dirs
-
-    pol = policy_dirs(runs)
-    return {"policies": {"static": pol["static"], "full": pol["full"]}}
+    return static_and_full(runs)
 
 
 def run(protocol: Protocol, policies: dict[str, Path]) -> dict:

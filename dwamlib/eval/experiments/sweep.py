@@ -92,6 +92,6 @@ def figure(result: dict):
         ax.set_xticks(x, names)
         ax.set_title(group, fontsize=10)
     axes[0].legend(fontsize=8)
-    fig.suptitle("full variant per motion setting (synchronous clock)", fontsize=10)
+    fig.suptitle("full variant per motion setting (synchronous protocol)", fontsize=10)
     fig.tight_layout()
     return fig

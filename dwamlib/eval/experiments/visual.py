@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dwamlib.eval.experiments.ablation import strip
+from dwamlib.eval.experiments.ablation import static_and_full, strip
 from dwamlib.eval.protocol import Protocol
 from dwamlib.eval.rollout import EvalConfig, evaluate, summarise
 from dwamlib.eval.tables import Column, name, number
@@ -23,10 +23,7 @@ LEVEL1 = tuple(t for t, spec in TASKS.items() if spec.level == 1)
 
 
 def inputs(runs: Path) -> dict:
-    from dwamlib.train.pipeline import policy_dirs
-
-    pol = policy_dirs(runs)
-    return {"policies": {"static": pol["static"], "full": pol["full"]}}
+    return static_and_full(runs)
 
 
 def run(protocol: Protocol, policies: dict[str, Path]) -> dict:
