@@ -55,7 +55,7 @@ def record_episode(task: str, seed: int, cfg: CollectConfig = CollectConfig()) -
     obs = env.reset(seed)
     expert.reset()
     images = {c: [] for c in cfg.cameras}
-    state, action, times, qpos = [], [], [], []
+    state, action, times, qpos, privileged = [], [], [], [], []
     while True:
         a = expert.act(obs)
         for c in cfg.cameras:
@@ -64,6 +64,7 @@ def record_episode(task: str, seed: int, cfg: CollectConfig = CollectConfig()) -
         action.append(a)
         times.append(obs.time)
         qpos.append(env.data.qpos.copy())
+        privileged.append(env.privileged_state())
         obs, info = env.step(a)
         if info.done:
             break
@@ -90,6 +91,7 @@ def record_episode(task: str, seed: int, cfg: CollectConfig = CollectConfig()) -
         np.asarray(times),
         np.stack(qpos),
         meta,
+        np.stack(privileged),
     )
 
 

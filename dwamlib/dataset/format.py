@@ -14,6 +14,9 @@ An episode file is a numpy ``.npz`` (no pickle) with, for T control steps at 20 
     action           (T, 8) float32       the command sent at that step
     time             (T,) float64         physical simulator time in seconds
     qpos             (T, nq) float64      the full simulator state, for 3D replay
+    privileged       (T, 12) float32      the true target state (``MovingTargetEnv.
+                                          privileged_state``), for the reference policies;
+                                          absent in episodes recorded before it existed
     meta             JSON string          task, level, seed, instruction, success, failure reason,
                                           manipulation score, the episode parameters
 
@@ -46,6 +49,7 @@ class Episode:
     time: np.ndarray
     qpos: np.ndarray
     meta: dict = field(default_factory=dict)
+    privileged: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.time)
@@ -78,6 +82,10 @@ class Episode:
                 )
         if self.qpos.shape[0] != t:
             raise ValueError(f"episode qpos has {self.qpos.shape[0]} rows, expected {t}")
+        if self.privileged is not None and self.privileged.shape[0] != t:
+            raise ValueError(
+                f"episode privileged has {self.privileged.shape[0]} rows, expected {t}"
+            )
         for name, arr in (("state", self.state), ("action", self.action), ("time", self.time)):
             bad = ~np.isfinite(np.asarray(arr, dtype=np.float64))
             if bad.any():
@@ -116,6 +124,8 @@ def save_episode(path: str | os.PathLike, ep: Episode) -> Path:
         meta=np.array(json.dumps(ep.meta, sort_keys=True)),
         format_version=np.array(FORMAT_VERSION),
     )
+    if ep.privileged is not None:
+        arrays["privileged"] = ep.privileged.astype(np.float32)
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
     return atomic_write_bytes(path, buf.getvalue())
@@ -133,7 +143,13 @@ def load_episode(path: str | os.PathLike) -> Episode:
                 )
             images = {k[len("image_") :]: z[k] for k in z.files if k.startswith("image_")}
             ep = Episode(
-                images, z["state"], z["action"], z["time"], z["qpos"], json.loads(str(z["meta"]))
+                images,
+                z["state"],
+                z["action"],
+                z["time"],
+                z["qpos"],
+                json.loads(str(z["meta"])),
+                z["privileged"] if "privileged" in z.files else None,
             )
     except FileNotFoundError:
         raise FileNotFoundError(f"episode file not found: {path}") from None

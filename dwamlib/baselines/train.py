@@ -1,0 +1,87 @@
+"""Training the reference policies: chunked behaviour cloning with the project's ``Trainer``.
+
+The loss is the mean squared error of the normalised 16-step chunk over its valid steps (the
+same chunk, the same normalisation and the same data as DynamicWAM's action target); the
+trainer gives AdamW, warmup and cosine decay, checkpoints and exact resumption. The image
+reference augments with a random shift of up to ``shift`` pixels (DrQ), the same for both frames
+of a sample.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dwamlib.baselines.data import load_steps
+from dwamlib.baselines.nets import random_shift
+from dwamlib.baselines.policy import ReferenceNet, ReferencePolicy, frames_tensor
+from dwamlib.baselines.registry import get_reference
+from dwamlib.model.inputs import Normalizer
+from dwamlib.train.trainer import TrainConfig, Trainer
+
+
+def default_train_config(name: str, quick: bool = False) -> TrainConfig:
+    """The recipe of each reference (quick: a few steps that check everything runs)."""
+    image = get_reference(name).inputs == "image"
+    if quick:
+        return TrainConfig(steps=12, batch_size=16, lr=1e-3, warmup=2, ckpt_every=12)
+    if image:
+        return TrainConfig(steps=6000, batch_size=64, lr=1e-3, warmup=200, ckpt_every=500)
+    return TrainConfig(steps=4000, batch_size=256, lr=1e-3, warmup=100, ckpt_every=1000)
+
+
+def train_reference(
+    name: str,
+    data: str | Path,
+    run: str | Path,
+    cfg: TrainConfig | None = None,
+    *,
+    shift: int = 4,
+    quick: bool = False,
+    resume: bool = True,
+) -> ReferencePolicy:
+    """Train reference ``name`` on the dataset ``data`` into ``run``; the policy is saved to
+    ``run/policy`` (the evaluator's input). Resumes from ``run``'s last checkpoint."""
+    rcfg = get_reference(name)
+    cfg = cfg or default_train_config(name, quick)
+    run = Path(run)
+    steps = load_steps(data, "train", rcfg.camera)
+    state_norm = Normalizer.fit(steps.state)
+    action_norm = Normalizer.fit(steps.action)
+    priv_norm = None
+    if rcfg.inputs == "state":
+        priv_norm = Normalizer.fit(steps.privileged[:, rcfg.privileged_index])
+    torch.manual_seed(cfg.seed)
+    net = ReferenceNet(rcfg)
+    policy = ReferencePolicy(net, state_norm, action_norm, priv_norm)
+    n = len(steps)
+
+    def loss_fn(step, micro, rank, world):
+        g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step * 31 + micro)
+        idx = torch.randint(0, n, (cfg.batch_size,), generator=g).numpy()
+        vec = torch.from_numpy(
+            policy.features(steps.state[idx], steps.task[idx], steps.privileged[idx])
+        )
+        frames = None
+        if rcfg.camera is not None:
+            pair = np.stack(
+                [steps.images[steps.earlier(idx, rcfg.frame_gap)], steps.images[idx]], 1
+            )
+            frames = random_shift(frames_tensor(pair), shift, g) if shift else frames_tensor(pair)
+        chunk, mask = steps.chunks(idx, rcfg.chunk)
+        target = torch.from_numpy(action_norm.normalise(chunk))
+        m = torch.from_numpy(mask).float()
+        err = (net(vec, frames) - target).pow(2).mean(-1)  # (B, H)
+        loss = ((err * m).sum(-1) / m.sum(-1).clamp_min(1.0)).mean()
+        return {"loss": loss}
+
+    meta = dict(stage="reference", reference=rcfg.to_dict(), data=str(data), samples=n)
+    net.train()
+    Trainer(run, cfg, {"net": net}, [{"params": list(net.parameters())}], loss_fn, meta).fit(
+        resume=resume
+    )
+    net.eval()
+    policy.save(run / "policy", {"train": {"steps": cfg.steps, "batch_size": cfg.batch_size}})
+    return ReferencePolicy.load(run / "policy")
