@@ -40,7 +40,8 @@ def _number(kind, low: float, inclusive: bool):
 POSITIVE_INT = _number(int, 0, inclusive=False)
 COUNT = _number(int, 0, inclusive=True)
 POSITIVE = _number(float, 0, inclusive=False)
-SECONDS = _number(float, 0, inclusive=True)
+NON_NEGATIVE = _number(float, 0, inclusive=True)
+SECONDS = NON_NEGATIVE
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -72,6 +73,12 @@ def _parser() -> argparse.ArgumentParser:
         "--trajectory", default=None, help="domino-1|2|3 instead of the task's carrier path"
     )
     col.add_argument("--seed-offset", type=COUNT, default=0, help="first seed")
+    col.add_argument(
+        "--start-jitter",
+        type=NON_NEGATIVE,
+        default=0.0,
+        help="std (rad) of the arm's start pose around home, per joint (default 0: home)",
+    )
 
     view = sub.add_parser("view", help="serve the viser 3D viewer on localhost")
     view.add_argument("--task", default="tt_cube")
@@ -222,6 +229,7 @@ def main(argv: list[str] | None = None) -> int:
             image_size=(args.image_size, args.image_size),
             cameras=tuple(args.cameras.split(",")),
             trajectory=args.trajectory,
+            start_jitter=args.start_jitter,
         )
         summary = collect(
             tasks, episodes, args.out, cfg=cfg, workers=args.workers, seed_offset=args.seed_offset

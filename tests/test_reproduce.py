@@ -37,6 +37,9 @@ def test_reproduce_quick_writes_the_results_and_resumes(tmp_path):
         assert b["sr"] == 100 * b["successes"] / 12
         lo, hi = b["sr_ci95"]
         assert 0 <= lo <= b["sr"] <= hi <= 100
+    refs = s["references"]  # trained on the same demonstrations, the same protocol
+    assert sorted(refs) == ["bc_image", "oracle_state", "oracle_state_no_velocity"]
+    assert all(b["trials"] == 12 for b in refs.values())
     assert sorted(s["execution"]) == ["realcore", "rtc", "rtc_paper", "sync"]
     assert s["execution"]["rtc"]["guided_cost"] > 1  # the guided rows paid for their VJP
     assert s["execution"]["sync"]["timing_offset_ms"] > s["execution"]["rtc"]["timing_offset_ms"]
@@ -59,6 +62,7 @@ def test_reproduce_quick_writes_the_results_and_resumes(tmp_path):
     assert sweep["K8"]["valid_intervals"] < sweep["base"]["valid_intervals"]
     for f in (
         "ablation.md",
+        "references.md",
         "execution.md",
         "visual_shifts.md",
         "rgb_control.md",

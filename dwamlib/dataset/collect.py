@@ -37,6 +37,20 @@ class CollectConfig:
     trajectory: str | None = None  # None: each task's own carrier path; "domino-1|2|3"
     visual_shift: str | None = None
     flow_camera: str = "head"
+    # the arm starts at HOME_Q + N(0, start_jitter) rad per joint (0: always at home); seeded by
+    # the episode's seed, so a rerun records the same start
+    start_jitter: float = 0.0
+
+
+def start_pose(seed: int, jitter: float) -> np.ndarray | None:
+    """The arm's start of episode ``seed``: HOME_Q + N(0, jitter) per joint (None at 0)."""
+    if jitter < 0 or not np.isfinite(jitter):
+        raise ValueError(f"start_jitter must be a finite std >= 0 (rad), got {jitter!r}")
+    if jitter == 0:
+        return None
+    from dwamlib.fr3 import HOME_Q
+
+    return HOME_Q + np.random.default_rng([int(seed), 4242]).normal(0.0, jitter, 7)
 
 
 def record_episode(task: str, seed: int, cfg: CollectConfig = CollectConfig()) -> Episode:
@@ -52,7 +66,8 @@ def record_episode(task: str, seed: int, cfg: CollectConfig = CollectConfig()) -
         visual_shift=cfg.visual_shift,
     )
     expert = ScriptedExpert(env)
-    obs = env.reset(seed)
+    start_q = start_pose(seed, cfg.start_jitter)
+    obs = env.reset(seed, start_q)
     expert.reset()
     images = {c: [] for c in cfg.cameras}
     state, action, times, qpos, privileged = [], [], [], [], []
@@ -81,6 +96,7 @@ def record_episode(task: str, seed: int, cfg: CollectConfig = CollectConfig()) -
         split=split_of(seed),
         params=_jsonable(env.params.description),
         motion=cfg.trajectory,  # the on-disk key of the trajectory
+        start_q=None if start_q is None else start_q.tolist(),
         visual_shift=cfg.visual_shift,
     )
     env.close()
@@ -192,7 +208,7 @@ def _settings(cfg: CollectConfig, motion_cfg: MotionConfig) -> dict:
         task_motion=cfg.trajectory,  # the on-disk key of the trajectory
         visual_shift=cfg.visual_shift,
         motion=motion_cfg.to_dict(),
-    )
+    ) | ({"start_jitter": cfg.start_jitter} if cfg.start_jitter else {})
 
 
 def _read_json(path: Path) -> dict:
@@ -315,10 +331,11 @@ def derive_motion(
 def fit_descriptor_stats(
     out: Path, entries: list[dict], motion_cfg: MotionConfig
 ) -> DescriptorStats | None:
-    """Standardisation statistics over the successful training episodes, saved beside them."""
+    """Standardisation statistics over the successful (or relabelled) training episodes, saved
+    beside them."""
     feats, ivs, avs = [], [], []
     for e in entries:
-        if e["split"] == "train" and e["success"]:
+        if e["split"] == "train" and (e["success"] or e.get("relabelled")):
             em = EpisodeMotion.load(Path(out) / "motion" / f"{e['name']}.npz", motion_cfg)
             f, iv, av = em.descriptors()
             feats.append(f)
@@ -355,6 +372,7 @@ def write_manifest(out: Path, cfg: CollectConfig, motion_cfg: MotionConfig) -> d
                 steps=m["steps"],
                 instruction=m["instruction"],
                 failure_reason=m["failure_reason"],
+                relabelled=bool(m.get("relabelled", False)),
             )
         )
     stats = fit_descriptor_stats(out, entries, motion_cfg)

@@ -77,7 +77,7 @@ class DemoDataset:
             e
             for e in entries
             if (split == "all" or e["split"] == split)
-            and (e["success"] or not successes_only)
+            and (e["success"] or e.get("relabelled", False) or not successes_only)
             and (tasks is None or e["task"] in tasks)
         ]
         stats_path = self.root / "descriptor_stats.json"

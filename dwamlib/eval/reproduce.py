@@ -24,6 +24,7 @@ from dwamlib.utils.io import atomic_write_json, atomic_write_text
 # the result files of each experiment (kept from earlier releases of results/)
 FILES = {
     "ablation": "ablation",
+    "references": "references",
     "rgb": "rgb_control",
     "execution": "execution",
     "latency": "latency",
@@ -67,6 +68,7 @@ class ReproduceConfig:
         """The trial settings of one experiment of the registry."""
         tasks, trials = {
             "ablation": (self.tasks, self.ablation_trials),
+            "references": (self.tasks, self.ablation_trials),
             "rgb": (self.tasks, self.ablation_trials),
             "execution": (self.tasks, self.execution_trials),
             "latency": (self.latency_tasks, self.latency_trials),
@@ -82,6 +84,19 @@ class ReproduceConfig:
             latency=PAPER_LATENCY,
             latencies=self.latencies,
         )
+
+
+def train_references(data: Path, runs: Path, quick: bool = False) -> dict[str, Path]:
+    """Every reference of ``dwamlib.baselines`` on ``data`` into ``runs/references/<name>``
+    (skipped where its policy exists: resumable)."""
+    from dwamlib.baselines import REFERENCES, train_reference
+    from dwamlib.eval.experiments.references import reference_dirs
+
+    out = reference_dirs(runs)
+    for name in REFERENCES:
+        if not (out[name] / "meta.json").exists():
+            train_reference(name, data, out[name].parent, quick=quick)
+    return out
 
 
 def write_result(name: str, result: dict, folder: Path) -> str:
@@ -125,6 +140,10 @@ def reproduce(
     t1 = time.time()
     run_motion_sweep(work / "demos", work / "runs", pcfg, workers=workers)
     timings["train_sweep_s"] = time.time() - t1
+    print("== 2/4 train the reference policies")
+    t1 = time.time()
+    train_references(work / "demos", work / "runs", quick=quick)
+    timings["train_references_s"] = time.time() - t1
     print("== 3/4 experiments")
     t2 = time.time()
     summary, tables = {}, {}

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from dwamlib.fr3 import CONTROL_DT, CONTROL_HZ, HOME_Q, clip_command  # noqa: F401
+from dwamlib.fr3 import CONTROL_DT, CONTROL_HZ, HOME_Q, Q_MAX, Q_MIN, clip_command  # noqa: F401
 from dwamlib.sim.robot import FINGER_MAX, GRIP_SITE, joint_ids
 from dwamlib.sim.scene import (
     CARRIER_JOINTS,
@@ -212,19 +212,24 @@ class MovingTargetEnv:
         spec = TARGET_KINDS[self.task.target]
         self.target_half_height = spec["size"][0] if spec["shape"] == "sphere" else spec["size"][2]
 
-    def reset(self, seed: int | None = None) -> Observation:
-        """Start an episode; the same seed gives the same episode."""
+    def reset(self, seed: int | None = None, start_q: np.ndarray | None = None) -> Observation:
+        """Start an episode; the same seed gives the same episode. ``start_q`` (7,) starts the
+        arm elsewhere than the home pose (clipped to the joint limits): demonstrations from
+        varied starts; evaluation always starts at home."""
         if seed is not None:
             self._seed = seed
         self.params = sample_params(self.task, self._seed, self.trajectory)
         self._build(self.params)
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
-        d.qpos[self._qadr] = HOME_Q
+        q0 = HOME_Q if start_q is None else np.clip(np.asarray(start_q, float), Q_MIN, Q_MAX)
+        if q0.shape != (7,) or not np.isfinite(q0).all():
+            raise ValueError(f"start_q must be 7 finite joint positions, got {start_q!r}")
+        d.qpos[self._qadr] = q0
         d.qpos[self._finger_q] = FINGER_MAX
-        d.ctrl[:7] = HOME_Q
+        d.ctrl[:7] = q0
         d.ctrl[7] = 255.0
-        self._command = HOME_Q.copy()
+        self._command = q0.copy()
         self._gripper = 1.0
         self.time = 0.0
         self._substep = 0

@@ -16,7 +16,6 @@ import numpy as np
 
 from dwamlib.sim.env import CONTROL_DT, MovingTargetEnv, Observation
 from dwamlib.sim.ik import DampedLeastSquaresIK, down_rotation
-from dwamlib.sim.robot import HOME_Q
 
 HOVER = 0.09  # m above the grasp point before descending
 APPROACH_SPEED = 0.45  # m/s, straight-line flight to the hover point
@@ -25,6 +24,7 @@ LEAD = 0.08  # s: the position servos lag the command by about this much
 CLOSE_STEPS = 8  # control steps with the gripper closing before lifting
 LIFT = 0.12  # m
 FINGERTIP_CLEARANCE = 0.013  # m: keep the grip point this far above the carrier's top
+RESYNC_TOLERANCE = 0.04  # m: relabelling re-plans when the arm is this far from the plan
 
 
 class ScriptedExpert:
@@ -50,7 +50,7 @@ class ScriptedExpert:
         self._yaw = 0.0
         self._z_off = HOVER
         self._count = 0
-        self._last = np.r_[HOME_Q, 1.0]
+        self._last = np.r_[self._q, 1.0]
 
     # --------------------------------------------------------------------------------------
 
@@ -91,6 +91,22 @@ class ScriptedExpert:
         self._q = q
         self._last = np.r_[q, gripper]
         return self._last
+
+    def resync(self, tolerance: float = RESYNC_TOLERANCE) -> None:
+        """Re-plan from where the arm really is, for labelling states another policy reached
+        (on-policy relabelling): the planned grip point jumps to the real one when they are more
+        than ``tolerance`` m apart, and a target already held means lifting it."""
+        env = self.env
+        ee = env.ee_position()
+        rot = env.data.site_xmat[env._grip].reshape(3, 3)
+        yaw = math.atan2(rot[1, 0], rot[0, 0])  # down_rotation's yaw of the real hand
+        off_yaw = abs(math.remainder(yaw - self._yaw, 2 * math.pi)) > 0.3
+        if np.linalg.norm(self._p - ee) > tolerance or off_yaw:
+            self._q = env.state()[:7].astype(float)
+            self._p = ee
+            self._yaw = self._yaw + math.remainder(yaw - self._yaw, 2 * math.pi)
+        if env.grasped() and self.phase in ("approach", "descend", "retreat"):
+            self.phase, self._count, self._lift_from = "lift", 0, ee.copy()
 
     def act(self, observation: Observation | None = None) -> np.ndarray:
         """The next (8,) action: 7 joint targets + gripper (1 = open)."""

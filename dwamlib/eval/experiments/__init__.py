@@ -10,6 +10,7 @@ Each experiment is a module with
     figure(result)              a matplotlib ``Figure`` (optional)
 
     ablation    the two motion paths: static, flow_only, kinematic_only, full, synchronous protocol
+    references  oracle_state, oracle_state_no_velocity, bc_image on the same protocol
     execution   synchronous vs RealCore vs RTC under the realtime clock at the paper's latency
     latency     success against injected latency, static and full, synchronous and RTC
     visual      in-distribution vs background, object colour and lighting shifts
@@ -24,7 +25,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from types import ModuleType
 
-from dwamlib.eval.experiments import ablation, execution, latency, rgb, sweep, visual
+from dwamlib.eval.experiments import (
+    ablation,
+    execution,
+    latency,
+    references,
+    rgb,
+    sweep,
+    visual,
+)
 from dwamlib.model.config import VARIANTS
 
 
@@ -56,6 +65,7 @@ EXPERIMENTS: dict[str, Experiment] = {
     e.name: e
     for e in (
         Experiment("ablation", ablation, "the two motion paths (synchronous protocol)"),
+        Experiment("references", references, "reference policies on the ablation's protocol"),
         Experiment("rgb", rgb, "RGB-history control"),
         Experiment("execution", execution, "execution ablation (realtime clock)"),
         Experiment("latency", latency, "success against injected latency"),

@@ -1,0 +1,186 @@
+"""On-policy relabelling (DAgger): the learned policy drives, the privileged expert labels.
+
+A learned policy trained on one stereotyped attempt per episode drifts into states the
+demonstrations never show (the measured signature: perception accurate on demonstrated states,
+4-6 cm off once the policy's own actions leave them). Relabelling records those states: the
+policy runs its chunks as in evaluation (``execute`` actions per query), while the scripted expert
+re-plans from wherever the arm is (``ScriptedExpert.resync``) and its command at every step is
+stored as that step's action. With ``expert_share`` the expert's own command is executed
+instead at that share of steps (DAgger's beta). Episodes are written in the demonstration format
+with ``relabelled: true`` in their metadata; ``merge_relabelled`` builds a dataset of the base
+demonstrations (linked, not copied) and the relabelled episodes, whose manifest keeps relabelled
+episodes whether or not the policy succeeded (their labels are the expert's).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from dwamlib.dataset.collect import (
+    CollectConfig,
+    _jsonable,
+    compute_motion,
+    start_pose,
+    write_manifest,
+)
+from dwamlib.dataset.format import Episode, episode_name, is_complete, save_episode, split_of
+from dwamlib.motion import MotionConfig
+
+RELABEL_SEED_OFFSET = 100_000  # relabelled episodes never share a seed with demonstrations
+
+
+def record_relabelled_episode(
+    policy_folder: str | Path,
+    task: str,
+    seed: int,
+    cfg: CollectConfig = CollectConfig(),
+    *,
+    execute: int = 16,
+    expert_share: float = 0.0,
+    max_seconds: float = 12.0,
+) -> Episode:
+    import torch
+
+    from dwamlib.eval.rollout import load_any_policy
+    from dwamlib.sim import make_env
+    from dwamlib.sim.expert import ScriptedExpert
+
+    torch.set_num_threads(1)
+    policy = load_any_policy(policy_folder)
+    env = make_env(
+        task,
+        image_size=tuple(cfg.image_size),
+        cameras=tuple(cfg.cameras),
+        trajectory=cfg.trajectory,
+        visual_shift=cfg.visual_shift,
+    )
+    expert = ScriptedExpert(env)
+    obs = env.reset(seed, start_pose(seed, cfg.start_jitter))
+    expert.reset()
+    history = policy.new_history()
+    rng = np.random.default_rng([int(seed), 77])
+    gen = torch.Generator().manual_seed(int(seed))
+    images = {c: [] for c in cfg.cameras}
+    state, label, times, qpos, privileged = [], [], [], [], []
+    plan: list[np.ndarray] = []
+    info = None
+    while env.time < max_seconds - 1e-9:
+        expert.resync()
+        a_expert = expert.act(obs)
+        for c in cfg.cameras:
+            images[c].append(obs.images[c])
+        state.append(obs.state)
+        label.append(a_expert)
+        times.append(obs.time)
+        qpos.append(env.data.qpos.copy())
+        privileged.append(env.privileged_state())
+        needs = getattr(policy, "needs_privileged", False)
+        extra = {"privileged": env.privileged_state()} if needs else {}
+        if policy.camera is not None:
+            history.push(obs.images[policy.camera], obs.time)
+        if not plan:
+            chunk = policy.query(
+                {} if policy.camera is None else {policy.camera: obs.images[policy.camera]},
+                obs.state,
+                history.observation(),
+                obs.instruction,
+                generator=gen,
+                **extra,
+            )
+            plan = list(chunk[:execute])
+        a = plan.pop(0)
+        if expert_share and rng.random() < expert_share:
+            a = a_expert
+        obs, info = env.step(a)
+        if info.done:
+            break
+    meta = dict(
+        task=task,
+        level=env.task.level,
+        seed=int(seed),
+        instruction=obs.instruction,
+        success=bool(info.success) if info else False,
+        failure_reason=info.failure_reason if info else None,
+        manipulation_score=float(env.manipulation_score()),
+        steps=len(times),
+        duration=float(env.time),
+        split=split_of(seed),
+        params=_jsonable(env.params.description),
+        motion=cfg.trajectory,
+        visual_shift=cfg.visual_shift,
+        relabelled=True,
+        policy=str(policy_folder),
+        execute=execute,
+        expert_share=expert_share,
+    )
+    env.close()
+    return Episode(
+        {c: np.stack(v) for c, v in images.items()},
+        np.stack(state),
+        np.stack(label).astype(np.float32),
+        np.asarray(times),
+        np.stack(qpos),
+        meta,
+        np.stack(privileged),
+    )
+
+
+def _work(job) -> str:
+    folder, task, seed, cfg, kw, path = job
+    save_episode(path, record_relabelled_episode(folder, task, seed, cfg, **kw))
+    return str(path)
+
+
+def merge_relabelled(
+    base: str | Path,
+    policy_folder: str | Path,
+    tasks: list[str],
+    episodes: int,
+    out: str | Path,
+    *,
+    cfg: CollectConfig = CollectConfig(),
+    seed_offset: int = RELABEL_SEED_OFFSET,
+    workers: int | None = None,
+    progress: bool = True,
+    **kw,
+) -> dict:
+    """``out`` = the demonstrations of ``base`` (linked) + ``episodes`` relabelled rollouts of
+    ``policy_folder`` per task (seeds from ``seed_offset``), with history flow and a manifest.
+    Resumable: existing complete episodes are kept."""
+    import json
+
+    base, out = Path(base).resolve(), Path(out)
+    manifest = json.loads((base / "manifest.json").read_text())
+    motion_cfg = MotionConfig.from_dict(manifest["motion"])
+    (out / "episodes").mkdir(parents=True, exist_ok=True)
+    (out / "motion").mkdir(parents=True, exist_ok=True)
+    for e in manifest["episodes"]:  # link the demonstrations and their flow
+        for sub in ("episodes", "motion"):
+            dst = out / sub / f"{e['name']}.npz"
+            if not dst.exists():
+                dst.symlink_to(base / sub / f"{e['name']}.npz")
+    jobs = []
+    for t in tasks:
+        for i in range(episodes):
+            seed = seed_offset + i
+            path = out / "episodes" / f"{episode_name(t, seed)}.npz"
+            if not is_complete(path):
+                jobs.append((str(policy_folder), t, seed, cfg, kw, path))
+    workers = max(1, min(workers or (os.cpu_count() or 1), len(jobs) or 1))
+    bar = tqdm(total=len(jobs), desc="relabel", unit="episode", disable=not progress or not jobs)
+    if workers == 1:
+        for j in jobs:
+            _work(j)
+            bar.update()
+    elif jobs:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for _ in pool.imap_unordered(_work, jobs):
+                bar.update()
+    bar.close()
+    compute_motion(out, cfg.flow_camera, motion_cfg, workers=workers, progress=progress)
+    return write_manifest(out, cfg, motion_cfg) | {"relabelled": len(jobs)}

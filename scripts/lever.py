@@ -1,0 +1,115 @@
+"""One lever of the competent-policy study: train a DynamicWAM variant on a dataset, then
+evaluate any policies on the study's fixed small protocol.
+
+    python scripts/lever.py train --data runs/levers/demos200 --init data/policies/full \\
+        --out runs/levers/L1 --stage 3 --steps 3000
+    python scripts/lever.py eval --policy L1=runs/levers/L1/policy --policy \\
+        shipped=data/policies/full --out runs/levers/eval
+
+The protocol (README "Competent policies: the lever log"): the 12 tasks x 5 seeds
+(10000..10004), held-out instructions, the synchronous protocol (frozen clock, 16 actions per
+query), episodes capped at 8 s (every success of the shipped policies came within 3 s); the same
+for every row. Trials are kept in ``--out/levers.jsonl`` (a rerun resumes) and every result is
+appended to ``--log`` as one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+LEVER_TRIALS, LEVER_SECONDS = 5, 8.0
+
+
+def train(args) -> None:
+    import torch
+
+    from dwamlib.dataset import DemoDataset
+    from dwamlib.policy import Policy
+    from dwamlib.train import stages
+    from dwamlib.train.data import LatentBatcher
+    from dwamlib.train.trainer import TrainConfig
+
+    torch.set_num_threads(args.threads)
+    init = Policy.load(args.init)
+    ds = DemoDataset(args.data, "train")
+    cfg = init.cfg.with_variant(args.variant)
+    batcher = LatentBatcher(ds, init.vae, cfg, seed=args.seed)
+    model = init.model
+    if args.fresh_action:
+        model = stages.build_policy_model(cfg, init.model.video.state_dict(), None)
+    tcfg = TrainConfig(
+        steps=args.steps,
+        batch_size=args.batch,
+        lr=args.lr,
+        warmup=max(1, args.steps // 20),
+        ckpt_every=max(1, args.steps // 4),
+        seed=args.seed,
+    )
+    t0 = time.time()
+    stages.train_policy(
+        batcher,
+        args.out,
+        tcfg,
+        variant=args.variant,
+        stage=args.stage,
+        model=model,
+        lambda_anneal_steps=max(1, args.steps // 8),
+    )
+    print(f"trained {args.out} in {(time.time() - t0) / 60:.1f} min")
+
+
+def evaluate(args) -> None:
+    from dwamlib.eval import Protocol, success_table
+    from dwamlib.eval.experiments.ablation import run_sync, strip
+
+    pols = dict(p.split("=", 1) for p in args.policy)
+    protocol = Protocol(
+        Path(args.out),
+        trials=args.trials,
+        max_seconds=args.max_seconds,
+        workers=args.workers,
+    )
+    blocks = run_sync({n: Path(p) for n, p in pols.items()}, protocol, "levers.jsonl", "levers")
+    print(success_table(blocks, "policy"))
+    log = Path(args.log)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("a") as f:
+        for n, b in blocks.items():
+            row = {"policy": n, "folder": pols[n], "note": args.note, **strip(b)}
+            row["levels"] = {k: strip(v) for k, v in b["levels"].items()}
+            row["protocol"] = {"trials": args.trials, "max_seconds": args.max_seconds}
+            f.write(json.dumps(row) + "\n")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train")
+    t.add_argument("--data", required=True)
+    t.add_argument("--init", required=True, help="a policy folder to start from")
+    t.add_argument("--out", required=True)
+    t.add_argument("--variant", default="full")
+    t.add_argument("--stage", type=int, choices=[2, 3], default=3)
+    t.add_argument("--steps", type=int, default=3000)
+    t.add_argument("--batch", type=int, default=16)
+    t.add_argument("--lr", type=float, default=5e-4)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--threads", type=int, default=2)
+    t.add_argument("--fresh-action", action="store_true", help="a new action expert")
+    e = sub.add_parser("eval")
+    e.add_argument("--policy", action="append", required=True, help="name=folder")
+    e.add_argument("--out", required=True)
+    e.add_argument("--trials", type=int, default=LEVER_TRIALS)
+    e.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
+    e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--log", default="results/levers.jsonl")
+    e.add_argument("--note", default="")
+    args = p.parse_args()
+    train(args) if args.cmd == "train" else evaluate(args)
+
+
+if __name__ == "__main__":
+    main()
