@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from dwamlib.eval import EVAL_SEED_OFFSET, EvalConfig, evaluate, success_table, summarise
@@ -66,3 +67,21 @@ def test_bad_inputs_are_named(folder):
         evaluate({"a": "/nonexistent"}, ["line_cube"], 1)
     with pytest.raises(ValueError, match="clock"):
         EvalConfig(clock="fast")
+
+
+def test_diagnostics_run_and_noise_costs_precision(tmp_path):
+    """Quick mode of the ambiguous-pair test and the noise sweep on an untrained policy."""
+    from dwamlib.eval.diagnostics import along_track, noise_sensitivity
+    from dwamlib.policy import Policy
+
+    folder = Policy.untrained(seed=0).save(tmp_path / "policy")
+    at = along_track(folder, ["line_cube"], pairs=2, times=(0.4, 0.8))
+    assert set(at) == {"0.4", "0.8"}
+    e = np.asarray(at["0.8"]["errors"])
+    # the untrained policy stays near home: the pair's targets move in opposite directions
+    # past the same gripper, so its along-track errors have opposite signs
+    assert e.shape == (2, 2) and at["0.8"]["opposite"] == 1.0
+    ns = noise_sensitivity(
+        folder, (0.0, 0.05), ["line_cube"], 1, tmp_path / "noise.jsonl", workers=1, max_seconds=1.0
+    )
+    assert set(ns) == {"0.0", "0.05"} and all(b["trials"] == 1 for b in ns.values())

@@ -326,6 +326,7 @@ def simulate_execution(
     max_seconds: float | None = None,
     generator=None,
     on_tick: Callable | None = None,
+    action_noise: float = 0.0,
 ) -> tuple[dict, Trace]:
     """One episode with the world advancing on the simulator's clock while the policy thinks.
 
@@ -334,7 +335,9 @@ def simulate_execution(
     pays for its vector-Jacobian product. None uses each query's measured wall time. The delay d
     of every query is known exactly from the start. Under ``env.clock == "frozen"`` the world does
     not move while the robot holds, so with ``execution="sync"`` and ``latency=0`` this is
-    DOMINO's synchronous protocol. Returns (outcome and metrics, trace).
+    DOMINO's synchronous protocol. ``action_noise`` (rad) adds N(0, action_noise) to every
+    executed joint target (seeded by ``seed``): how precise a policy must be. ``on_tick(k,
+    executor, trace)`` is called after every tick. Returns (outcome and metrics, trace).
     """
     check_execution(execution)
     if latency is not None and not (math.isfinite(latency) and latency >= 0):
@@ -354,6 +357,9 @@ def simulate_execution(
     q_cmd, info = np.asarray(obs.state[:7], np.float64), None
     pending, k = None, 0
     limit = max_seconds if max_seconds is not None else float("inf")
+    if not (math.isfinite(action_noise) and action_noise >= 0):
+        raise ValueError(f"action_noise must be a finite std >= 0 (rad), got {action_noise!r}")
+    noise = np.random.default_rng([0 if seed is None else int(seed), 5])
     privileged = getattr(policy, "needs_privileged", False)  # the reference policies' ceiling
     while not env.done and k * CONTROL_DT < limit:
         image = None if policy.camera is None else env.render(policy.camera)
@@ -380,6 +386,8 @@ def simulate_execution(
             _deliver(ex, trace, chunk, s, k, lat, kind)
             pending = None
         a, cid, idx = ex.pop()
+        if a is not None and action_noise:
+            a = np.concatenate([a[:7] + noise.normal(0.0, action_noise, 7), a[7:]])
         safe = None if a is None else safety.filter(a, q_cmd)
         if safe is None:
             info = env.advance(CONTROL_DT) or info  # nothing moves under the frozen clock

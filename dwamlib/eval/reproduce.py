@@ -21,17 +21,6 @@ from dwamlib.eval.protocol import LATENCIES, PAPER_LATENCY, Protocol
 from dwamlib.sim.tasks import TASKS
 from dwamlib.utils.io import atomic_write_json, atomic_write_text
 
-# the result files of each experiment (kept from earlier releases of results/)
-FILES = {
-    "ablation": "ablation",
-    "references": "references",
-    "rgb": "rgb_control",
-    "execution": "execution",
-    "latency": "latency",
-    "visual": "visual_shifts",
-    "sweep": "sweep",
-}
-
 
 @dataclass
 class ReproduceConfig:
@@ -64,21 +53,18 @@ class ReproduceConfig:
             max_seconds=6.0,
         )
 
+    @property
+    def level1_tasks(self) -> tuple[str, ...]:
+        return LEVEL1
+
     def protocol(self, experiment: str, out: Path, workers: int | None = None) -> Protocol:
-        """The trial settings of one experiment of the registry."""
-        tasks, trials = {
-            "ablation": (self.tasks, self.ablation_trials),
-            "references": (self.tasks, self.ablation_trials),
-            "rgb": (self.tasks, self.ablation_trials),
-            "execution": (self.tasks, self.execution_trials),
-            "latency": (self.latency_tasks, self.latency_trials),
-            "visual": (LEVEL1, self.visual_trials),
-            "sweep": (self.sweep_tasks, self.sweep_trials),
-        }[experiment]
+        """The trial settings of one experiment of the registry (its ``trials`` and ``tasks``
+        fields of this config)."""
+        exp = get_experiment(experiment)
         return Protocol(
             out,
-            tasks=tasks,
-            trials=trials,
+            tasks=getattr(self, exp.tasks),
+            trials=getattr(self, exp.trials),
             workers=workers,
             max_seconds=self.max_seconds,
             latency=PAPER_LATENCY,
@@ -103,10 +89,10 @@ def write_result(name: str, result: dict, folder: Path) -> str:
     """The experiment's table (.md) and figure (.png) in ``folder``; returns the table."""
     exp = get_experiment(name)
     table = exp.table(result)
-    atomic_write_text(folder / f"{FILES[name]}.md", table + "\n")
+    atomic_write_text(folder / f"{exp.file}.md", table + "\n")
     fig = exp.figure(result)
     if fig is not None:
-        fig.savefig(folder / f"{FILES[name]}.png", dpi=120)
+        fig.savefig(folder / f"{exp.file}.png", dpi=120)
     return table
 
 

@@ -40,6 +40,7 @@ class EvalConfig:
     num_steps: int | None = None  # denoising steps (None: the model's 10)
     # a guided query's latency / an unguided one's (None: measured in each worker process)
     guided_cost: float | None = None
+    action_noise: float = 0.0  # rad: N(0, .) added to every executed joint target
 
     def __post_init__(self):
         from dwamlib.rtc import EXECUTIONS
@@ -50,13 +51,18 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.execution must be one of {list(EXECUTIONS)}")
         if self.latency is not None and not (np.isfinite(self.latency) and self.latency >= 0):
             raise ValueError(f"EvalConfig.latency must be >= 0 s, got {self.latency!r}")
+        if not (np.isfinite(self.action_noise) and self.action_noise >= 0):
+            raise ValueError(f"EvalConfig.action_noise must be >= 0 rad, got {self.action_noise!r}")
         if self.guided_cost is not None and not (
             np.isfinite(self.guided_cost) and self.guided_cost > 0
         ):
             raise ValueError(f"EvalConfig.guided_cost must be > 0, got {self.guided_cost!r}")
 
     def key(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
+        d = asdict(self)
+        if not d["action_noise"]:  # added later: absent at its default, so older trials match
+            del d["action_noise"]
+        return json.dumps(d, sort_keys=True)
 
 
 def load_any_policy(folder: str | Path):
@@ -104,6 +110,7 @@ def run_trial(job: tuple) -> dict:
         seed=seed,
         max_seconds=cfg.max_seconds,
         generator=torch.Generator().manual_seed(seed),
+        action_noise=cfg.action_noise,
     )
     env.close()
     out.update(name=name, task=task, level=TASKS[task].level, seed=seed, config=cfg.key())

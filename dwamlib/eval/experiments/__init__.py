@@ -39,9 +39,16 @@ from dwamlib.model.config import VARIANTS
 
 @dataclass(frozen=True)
 class Experiment:
+    """An experiment of the registry. ``file``: the stem of its table and figure in
+    ``results/``; ``trials`` and ``tasks``: the fields of ``ReproduceConfig`` that set its
+    protocol in ``reproduce``."""
+
     name: str
     module: ModuleType
     title: str
+    file: str
+    trials: str = "ablation_trials"
+    tasks: str = "tasks"
 
     def inputs(self, runs) -> dict:
         return self.module.inputs(runs)
@@ -64,13 +71,30 @@ class Experiment:
 EXPERIMENTS: dict[str, Experiment] = {
     e.name: e
     for e in (
-        Experiment("ablation", ablation, "the two motion paths (synchronous protocol)"),
-        Experiment("references", references, "reference policies on the ablation's protocol"),
-        Experiment("rgb", rgb, "RGB-history control"),
-        Experiment("execution", execution, "execution ablation (realtime clock)"),
-        Experiment("latency", latency, "success against injected latency"),
-        Experiment("visual", visual, "visual shifts"),
-        Experiment("sweep", sweep, "motion-setting sweep"),
+        Experiment("ablation", ablation, "the two motion paths (synchronous protocol)", "ablation"),
+        Experiment(
+            "references", references, "reference policies, the ablation's protocol", "references"
+        ),
+        Experiment("rgb", rgb, "RGB-history control", "rgb_control"),
+        Experiment(
+            "execution",
+            execution,
+            "execution ablation (realtime clock)",
+            "execution",
+            "execution_trials",
+        ),
+        Experiment(
+            "latency",
+            latency,
+            "success against injected latency",
+            "latency",
+            "latency_trials",
+            "latency_tasks",
+        ),
+        Experiment(
+            "visual", visual, "visual shifts", "visual_shifts", "visual_trials", "level1_tasks"
+        ),
+        Experiment("sweep", sweep, "motion-setting sweep", "sweep", "sweep_trials", "sweep_tasks"),
     )
 }
 

@@ -1,0 +1,121 @@
+"""Two diagnostics of what a policy's precision and motion awareness are worth.
+
+``along_track``: the ambiguous-pair test. Seeds 2k and 2k + 1 show the same first frame with the
+target moving in opposite directions. At a few times of each episode (synchronous protocol) the
+gripper's offset from the target is projected on the target's direction of motion: the
+along-track error. A policy that uses motion lags or leads the target by a similar amount
+whichever way it moves (the pair's errors agree); one that heads for the same place either way is
+ahead in one episode and behind in the other (its errors are anti-correlated, opposite in sign).
+
+``noise_sensitivity``: success against N(0, sigma) rad added to every executed joint target
+(``EvalConfig.action_noise``): how precise must a policy be to grasp a moving target?
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from dwamlib.eval.rollout import EVAL_SEED_OFFSET, EvalConfig, evaluate, summarise
+from dwamlib.fr3 import CONTROL_DT
+
+
+def _episode_offsets(policy, task: str, seed: int, ticks: list[int]) -> dict[int, float]:
+    import torch
+
+    from dwamlib.deploy.core import simulate_execution
+    from dwamlib.sim import make_env
+
+    env = make_env(
+        task,
+        seed=seed,
+        clock="frozen",
+        cameras=() if policy.camera is None else (policy.camera,),
+        instructions="held_out",
+    )
+    out: dict[int, float] = {}
+
+    def on_tick(k, ex, trace):
+        if k + 1 in ticks:  # the state after tick k's action: time (k + 1) dt
+            v = env.target_velocity()
+            speed = float(np.linalg.norm(v[:2]))
+            if speed > 1e-3:
+                off = env.ee_position() - env.target_position()
+                out[k + 1] = float(off[:2] @ (v[:2] / speed))
+
+    simulate_execution(
+        policy,
+        env,
+        execution="sync",
+        latency=0.0,
+        seed=seed,
+        max_seconds=(max(ticks) + 1) * CONTROL_DT,
+        generator=torch.Generator().manual_seed(seed),
+        on_tick=on_tick,
+    )
+    env.close()
+    return out
+
+
+def along_track(
+    policy_folder: str | Path,
+    tasks: list[str],
+    pairs: int = 5,
+    times: tuple[float, ...] = (0.8, 1.6),
+) -> dict:
+    """{time (s): {"errors": [[e_2k, e_2k+1], ...] (m), "r": Pearson r, "opposite": share of
+    pairs with opposite signs}} over ``pairs`` seed pairs per task (evaluation seeds)."""
+    from dwamlib.eval.rollout import load_any_policy
+
+    policy = load_any_policy(policy_folder)
+    ticks = [int(round(t / CONTROL_DT)) for t in times]
+    errs = {k: [] for k in ticks}
+    for task in tasks:
+        for p in range(pairs):
+            a = _episode_offsets(policy, task, EVAL_SEED_OFFSET + 2 * p, ticks)
+            b = _episode_offsets(policy, task, EVAL_SEED_OFFSET + 2 * p + 1, ticks)
+            for k in ticks:
+                if k in a and k in b:
+                    errs[k].append([a[k], b[k]])
+    out = {}
+    for t, k in zip(times, ticks, strict=True):
+        e = np.asarray(errs[k]).reshape(-1, 2)
+        r = float(np.corrcoef(e[:, 0], e[:, 1])[0, 1]) if len(e) > 2 else float("nan")
+        out[str(t)] = {
+            "errors": e.tolist(),
+            "r": r,
+            "opposite": float(np.mean(np.sign(e[:, 0]) != np.sign(e[:, 1]))) if len(e) else None,
+            "mean_abs_cm": float(100 * np.abs(e).mean()) if len(e) else None,
+        }
+    return out
+
+
+def noise_sensitivity(
+    policy_folder: str | Path,
+    sigmas: tuple[float, ...],
+    tasks: list[str],
+    trials: int,
+    out: str | Path,
+    *,
+    name: str = "policy",
+    workers: int | None = None,
+    max_seconds: float | None = None,
+) -> dict:
+    """{sigma (rad, str): success block} under the synchronous protocol; trials kept in
+    ``out`` (resumable)."""
+    result = {}
+    for s in sigmas:
+        tag = f"{name}/noise/{s}"
+        rows = evaluate(
+            {tag: policy_folder},
+            list(tasks),
+            trials,
+            EvalConfig(action_noise=float(s), max_seconds=max_seconds),
+            out=Path(out),
+            workers=workers,
+            desc=f"noise {s}",
+        )
+        b = summarise(rows)[tag]
+        result[str(s)] = {k: b[k] for k in ("successes", "trials", "sr", "sr_ci95", "ms")}
+    return result
