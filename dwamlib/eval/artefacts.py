@@ -2,9 +2,12 @@
 
 ``ship(runs, data)`` copies the VAE, the teacher and the four Stage-3 policies of a pipeline run
 (``<runs>/vae/final``, ``<runs>/teacher/final``, ``<runs>/<variant>_s3/policy``) to
-``data/vae``, ``data/teacher``, ``data/policies/<variant>`` with float16 weights, writes the
-descriptor statistics to ``data/descriptor_stats.json`` and a ``data/manifest.json`` with each
-file's SHA-256 and size, the producing command and the date. The budget is 60 MB in all.
+``data/vae``, ``data/teacher``, ``data/policies/<variant>`` with float16 weights (and the
+reference policies of ``<runs>/references/<name>/policy`` to ``data/references/<name>`` where
+they exist), writes the descriptor statistics to ``data/descriptor_stats.json`` and a
+``data/manifest.json`` with each file's SHA-256 and size, the producing command and the date;
+``add_artefacts`` adds checkpoints to an existing ``data/`` and refreshes its manifest. The
+budget is 60 MB in all.
 """
 
 from __future__ import annotations
@@ -28,10 +31,31 @@ def ship(runs: str | Path, data: str | Path = "data", command: str = "") -> dict
     for name, src in sources.items():
         if not (src / "weights.safetensors").exists():
             raise FileNotFoundError(f"{name}: {src} has no weights.safetensors (run the pipeline)")
+    refs = runs / "references"
+    if refs.is_dir():
+        for folder in sorted(refs.glob("*/policy")):
+            if (folder / "weights.safetensors").exists():
+                sources[f"references/{folder.parent.name}"] = folder
     for name, src in sources.items():
         convert_checkpoint(src, data / name)
     _, meta = load_checkpoint(data / "policies" / "full")
     atomic_write_json(data / "descriptor_stats.json", meta["descriptor_stats"])
+    return write_manifest(data, command or "python -m dwamlib reproduce", str(runs))
+
+
+def add_artefacts(data: str | Path, sources: dict[str, str | Path], command: str) -> dict:
+    """Add float16 copies of checkpoints (``{name under data/: checkpoint folder}``) to an
+    existing ``data/`` and refresh its manifest (within the budget)."""
+    data = Path(data)
+    old = json.loads((data / "manifest.json").read_text())
+    for name, src in sources.items():
+        convert_checkpoint(src, data / name)
+    note = f"{old.get('produced_by', '')}; then {command}"
+    return write_manifest(data, note, old.get("source_runs", ""))
+
+
+def write_manifest(data: Path, command: str, source_runs: str) -> dict:
+    """Hash every file of ``data`` into ``data/manifest.json``; refuses to exceed the budget."""
     files = {}
     for f in sorted(data.rglob("*")):
         if f.is_file() and f.name != "manifest.json":
@@ -44,8 +68,8 @@ def ship(runs: str | Path, data: str | Path = "data", command: str = "") -> dict
     if total > BUDGET_BYTES:
         raise ValueError(f"the artefacts take {total / 2**20:.1f} MB, over the 60 MB budget")
     manifest = {
-        "produced_by": command or "python -m dwamlib reproduce",
-        "source_runs": str(runs),
+        "produced_by": command,
+        "source_runs": source_runs,
         "date": time.strftime("%Y-%m-%d"),
         "stored_dtype": "float16",
         "total_bytes": total,
