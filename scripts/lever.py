@@ -84,6 +84,37 @@ def evaluate(args) -> None:
             f.write(json.dumps(row) + "\n")
 
 
+def table(args) -> None:
+    """The newest row of every policy in ``--log`` as a markdown table (``--out`` .md)."""
+    from dwamlib.eval.tables import MS, SR, TRIALS, Column, name
+    from dwamlib.eval.tables import table as md_table
+    from dwamlib.utils.io import atomic_write_text
+
+    rows = {}
+    for line in Path(args.log).read_text().splitlines():
+        r = json.loads(line)
+        rows[r["policy"]] = r
+    text = md_table(rows, [name("policy"), SR, TRIALS, MS, Column("what", lambda _, b: b["note"])])
+    if args.out:
+        atomic_write_text(Path(args.out), text + "\n")
+    if args.summary:  # the lever rows and the references beside the other experiments
+        from dwamlib.baselines import REFERENCES
+        from dwamlib.utils.io import atomic_write_json
+
+        path = Path(args.summary)
+        summary = json.loads(path.read_text())
+        keep = ("successes", "trials", "sr", "sr_ci95", "ms", "note")
+        summary["levers"] = {n: {k: r[k] for k in keep} for n, r in rows.items()}
+        summary["references"] = {n: {k: rows[n][k] for k in keep} for n in REFERENCES if n in rows}
+        summary["meta"]["levers_protocol"] = (
+            f"12 tasks x {LEVER_TRIALS} seeds (10000..), held-out instructions, frozen clock, "
+            f"sync execution, {LEVER_SECONDS:g} s episode cap; references trained on 200 "
+            "demonstrations per task (runs/levers/demos200)"
+        )
+        atomic_write_json(path, summary)
+    print(text)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -107,8 +138,12 @@ def main() -> None:
     e.add_argument("--workers", type=int, default=2)
     e.add_argument("--log", default="results/levers.jsonl")
     e.add_argument("--note", default="")
+    tb = sub.add_parser("table")
+    tb.add_argument("--log", default="results/levers.jsonl")
+    tb.add_argument("--out", default="results/levers.md")
+    tb.add_argument("--summary", default="", help="also write the rows into this summary.json")
     args = p.parse_args()
-    train(args) if args.cmd == "train" else evaluate(args)
+    {"train": train, "eval": evaluate, "table": table}[args.cmd](args)
 
 
 if __name__ == "__main__":

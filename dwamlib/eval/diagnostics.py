@@ -66,9 +66,19 @@ def along_track(
 ) -> dict:
     """{time (s): {"errors": [[e_2k, e_2k+1], ...] (m), "r": Pearson r, "opposite": share of
     pairs with opposite signs}} over ``pairs`` seed pairs per task (evaluation seeds)."""
+    import torch
+
     from dwamlib.eval.rollout import load_any_policy
 
-    policy = load_any_policy(policy_folder)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the evaluator's trials: a small model beside the renderer
+    try:
+        return _along_track(load_any_policy(policy_folder), tasks, pairs, times)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _along_track(policy, tasks, pairs, times) -> dict:
     ticks = [int(round(t / CONTROL_DT)) for t in times]
     errs = {k: [] for k in ticks}
     for task in tasks:
