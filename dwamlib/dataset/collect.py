@@ -53,62 +53,93 @@ def start_pose(seed: int, jitter: float) -> np.ndarray | None:
     return HOME_Q + np.random.default_rng([int(seed), 4242]).normal(0.0, jitter, 7)
 
 
+class EpisodeRecorder:
+    """The steps of one episode in the demonstration format: the observation before each action
+    (camera frames, state, time, full simulator state, privileged target state) and the action
+    stored for it. ``record_episode`` stores what the expert did; on-policy relabelling
+    (``dwamlib.dataset.relabel``) stores what the expert would have done."""
+
+    def __init__(self, task: str, seed: int, cfg: CollectConfig):
+        from dwamlib.sim import make_env
+
+        self.task, self.seed, self.cfg = task, int(seed), cfg
+        self.env = make_env(
+            task,
+            image_size=tuple(cfg.image_size),
+            cameras=tuple(cfg.cameras),
+            trajectory=cfg.trajectory,
+            visual_shift=cfg.visual_shift,
+        )
+        self.start_q = start_pose(seed, cfg.start_jitter)
+        self.steps: dict[str, list] = {
+            k: [] for k in ("state", "action", "time", "qpos", "privileged")
+        }
+        self.images: dict[str, list] = {c: [] for c in cfg.cameras}
+
+    def reset(self):
+        return self.env.reset(self.seed, self.start_q)
+
+    def record(self, obs, action: np.ndarray) -> None:
+        env = self.env
+        for c in self.cfg.cameras:
+            self.images[c].append(obs.images[c])
+        for k, v in (
+            ("state", obs.state),
+            ("action", action),
+            ("time", obs.time),
+            ("qpos", env.data.qpos.copy()),
+            ("privileged", env.privileged_state()),
+        ):
+            self.steps[k].append(v)
+
+    def episode(self, obs, info, **meta) -> Episode:
+        """The recorded episode (``obs``, ``info``: the last observation and step); closes the
+        simulator. ``meta`` adds to the standard metadata."""
+        env, s = self.env, self.steps
+        meta = dict(
+            task=self.task,
+            level=env.task.level,
+            seed=self.seed,
+            instruction=obs.instruction,
+            success=bool(info.success) if info else False,
+            failure_reason=info.failure_reason if info else None,
+            manipulation_score=float(env.manipulation_score()),
+            steps=len(s["time"]),
+            duration=float(env.time),
+            split=split_of(self.seed),
+            params=_jsonable(env.params.description),
+            motion=self.cfg.trajectory,  # the on-disk key of the trajectory
+            start_q=None if self.start_q is None else self.start_q.tolist(),
+            visual_shift=self.cfg.visual_shift,
+            **meta,
+        )
+        env.close()
+        return Episode(
+            {c: np.stack(v) for c, v in self.images.items()},
+            np.stack(s["state"]),
+            np.stack(s["action"]).astype(np.float32),
+            np.asarray(s["time"]),
+            np.stack(s["qpos"]),
+            meta,
+            np.stack(s["privileged"]),
+        )
+
+
 def record_episode(task: str, seed: int, cfg: CollectConfig = CollectConfig()) -> Episode:
     """Run the scripted expert on (task, seed) and return the recorded episode."""
-    from dwamlib.sim import make_env
     from dwamlib.sim.expert import ScriptedExpert
 
-    env = make_env(
-        task,
-        image_size=tuple(cfg.image_size),
-        cameras=tuple(cfg.cameras),
-        trajectory=cfg.trajectory,
-        visual_shift=cfg.visual_shift,
-    )
-    expert = ScriptedExpert(env)
-    start_q = start_pose(seed, cfg.start_jitter)
-    obs = env.reset(seed, start_q)
+    rec = EpisodeRecorder(task, seed, cfg)
+    expert = ScriptedExpert(rec.env)
+    obs = rec.reset()
     expert.reset()
-    images = {c: [] for c in cfg.cameras}
-    state, action, times, qpos, privileged = [], [], [], [], []
     while True:
         a = expert.act(obs)
-        for c in cfg.cameras:
-            images[c].append(obs.images[c])
-        state.append(obs.state)
-        action.append(a)
-        times.append(obs.time)
-        qpos.append(env.data.qpos.copy())
-        privileged.append(env.privileged_state())
-        obs, info = env.step(a)
+        rec.record(obs, a)
+        obs, info = rec.env.step(a)
         if info.done:
             break
-    meta = dict(
-        task=task,
-        level=env.task.level,
-        seed=int(seed),
-        instruction=obs.instruction,
-        success=bool(info.success),
-        failure_reason=info.failure_reason,
-        manipulation_score=float(info.manipulation_score),
-        steps=len(times),
-        duration=float(env.time),
-        split=split_of(seed),
-        params=_jsonable(env.params.description),
-        motion=cfg.trajectory,  # the on-disk key of the trajectory
-        start_q=None if start_q is None else start_q.tolist(),
-        visual_shift=cfg.visual_shift,
-    )
-    env.close()
-    return Episode(
-        {c: np.stack(v) for c, v in images.items()},
-        np.stack(state),
-        np.stack(action).astype(np.float32),
-        np.asarray(times),
-        np.stack(qpos),
-        meta,
-        np.stack(privileged),
-    )
+    return rec.episode(obs, info)
 
 
 def _jsonable(d: dict) -> dict:

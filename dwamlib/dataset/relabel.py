@@ -21,14 +21,8 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from dwamlib.dataset.collect import (
-    CollectConfig,
-    _jsonable,
-    compute_motion,
-    start_pose,
-    write_manifest,
-)
-from dwamlib.dataset.format import Episode, episode_name, is_complete, save_episode, split_of
+from dwamlib.dataset.collect import CollectConfig, EpisodeRecorder, compute_motion, write_manifest
+from dwamlib.dataset.format import Episode, episode_name, is_complete, save_episode
 from dwamlib.motion import MotionConfig
 
 RELABEL_SEED_OFFSET = 100_000  # relabelled episodes never share a seed with demonstrations
@@ -47,39 +41,25 @@ def record_relabelled_episode(
     import torch
 
     from dwamlib.eval.rollout import load_any_policy
-    from dwamlib.sim import make_env
     from dwamlib.sim.expert import ScriptedExpert
 
     torch.set_num_threads(1)
     policy = load_any_policy(policy_folder)
-    env = make_env(
-        task,
-        image_size=tuple(cfg.image_size),
-        cameras=tuple(cfg.cameras),
-        trajectory=cfg.trajectory,
-        visual_shift=cfg.visual_shift,
-    )
+    rec = EpisodeRecorder(task, seed, cfg)
+    env = rec.env
     expert = ScriptedExpert(env)
-    obs = env.reset(seed, start_pose(seed, cfg.start_jitter))
+    obs = rec.reset()
     expert.reset()
     history = policy.new_history()
+    needs = getattr(policy, "needs_privileged", False)
     rng = np.random.default_rng([int(seed), 77])
     gen = torch.Generator().manual_seed(int(seed))
-    images = {c: [] for c in cfg.cameras}
-    state, label, times, qpos, privileged = [], [], [], [], []
     plan: list[np.ndarray] = []
     info = None
     while env.time < max_seconds - 1e-9:
         expert.resync()
         a_expert = expert.act(obs)
-        for c in cfg.cameras:
-            images[c].append(obs.images[c])
-        state.append(obs.state)
-        label.append(a_expert)
-        times.append(obs.time)
-        qpos.append(env.data.qpos.copy())
-        privileged.append(env.privileged_state())
-        needs = getattr(policy, "needs_privileged", False)
+        rec.record(obs, a_expert)  # the label: what the expert would do here
         extra = {"privileged": env.privileged_state()} if needs else {}
         if policy.camera is not None:
             history.push(obs.images[policy.camera], obs.time)
@@ -99,34 +79,13 @@ def record_relabelled_episode(
         obs, info = env.step(a)
         if info.done:
             break
-    meta = dict(
-        task=task,
-        level=env.task.level,
-        seed=int(seed),
-        instruction=obs.instruction,
-        success=bool(info.success) if info else False,
-        failure_reason=info.failure_reason if info else None,
-        manipulation_score=float(env.manipulation_score()),
-        steps=len(times),
-        duration=float(env.time),
-        split=split_of(seed),
-        params=_jsonable(env.params.description),
-        motion=cfg.trajectory,
-        visual_shift=cfg.visual_shift,
+    return rec.episode(
+        obs,
+        info,
         relabelled=True,
         policy=str(policy_folder),
         execute=execute,
         expert_share=expert_share,
-    )
-    env.close()
-    return Episode(
-        {c: np.stack(v) for c, v in images.items()},
-        np.stack(state),
-        np.stack(label).astype(np.float32),
-        np.asarray(times),
-        np.stack(qpos),
-        meta,
-        np.stack(privileged),
     )
 
 
