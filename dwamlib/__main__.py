@@ -113,6 +113,12 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--variant", default="full", help="static|flow_only|kinematic_only|full|rgb_history"
     )
+    tr.add_argument(
+        "--views",
+        default="head",
+        help="the camera layout, head view first: head | head,wrist | head,side | "
+        "head,wrist,side (the others tiled below the head at half size; default %(default)s)",
+    )
     tr.add_argument("--steps", type=POSITIVE_INT, default=None, help="override the stage's steps")
     tr.add_argument("--batch-size", type=POSITIVE_INT, default=None)
     tr.add_argument("--vae", default=None, help="the Stage-0a run folder (stages after it)")

@@ -93,7 +93,12 @@ class Policy:
                 f"K = {model.cfg.history_count}"
             )
         self.text = text_encoder or TextEncoder(max_tokens=model.cfg.text_tokens)
-        self.camera = camera
+        if camera != self.cfg.views[0]:
+            raise ValueError(
+                f"the motion history's camera {camera!r} must be the head view of the model's "
+                f"layout {self.cfg.views} (the history flow is rendered from the head camera)"
+            )
+        self.camera = camera  # the head camera: its frames feed the motion history
         self.meta = meta or {}
         self.source: str | None = None  # the folder it was loaded from (None: built in memory)
         # the one observation -> model-input path, shared with the training batches
@@ -154,6 +159,11 @@ class Policy:
             return f"an UNTRAINED {self.cfg.variant} policy (no checkpoint found): no skill"
         return f"{self.cfg.variant} policy (in memory)"
 
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        """The cameras a query reads (``ModelConfig.views``; the head camera first)."""
+        return self.cfg.views
+
     def new_history(self) -> MotionHistory:
         return MotionHistory(self.motion_cfg, keep_rgb=self.cfg.history_kind == "rgb")
 
@@ -172,11 +182,12 @@ class Policy:
 
     def _encode(self, images, state, motion: MotionObservation, instruction: str, t0: float):
         """The checked observation through the encoder: (WAMInputs, the part timestamps)."""
-        if self.camera not in images:
-            raise KeyError(f"the policy needs the {self.camera!r} camera, got {list(images)}")
-        _check_observation(images[self.camera], state, self.camera)
+        for c in self.cameras:
+            if c not in images:
+                raise KeyError(f"the policy needs the {c!r} camera, got {list(images)}")
+            _check_observation(images[c], state, c)
         t1 = time.perf_counter()
-        cond = self.encoder.query_condition(images[self.camera], motion)
+        cond = self.encoder.query_condition(images, motion)
         t2 = time.perf_counter()
         x = self.encoder.query_inputs(cond, state, motion, instruction)
         return x, (t0, t1, t2, time.perf_counter())
@@ -239,7 +250,7 @@ class Policy:
         x, t = self._encode(images, state, motion, instruction, time.perf_counter())
         pred = sample(self.model, x, num_steps, generator=generator)
         self._record_timing(t)
-        first = self.encoder.frame_latent(images[self.camera])  # O_t alone (causal VAE)
+        first = self.encoder.frame_latent(images)  # O_t alone (causal VAE)
         frames = self.vae.decode(torch.cat([first, pred.video], dim=2))[0, 1:].clamp(0, 1)
         return Imagined(
             self.action_norm.denormalise(pred.actions[0].numpy()),

@@ -139,6 +139,7 @@ class ReferencePolicy:
         self.state_norm, self.action_norm = state_norm, action_norm
         self.privileged_norm = privileged_norm
         self.camera = self.cfg.camera
+        self.cameras = () if self.camera is None else (self.camera,)
         self.needs_privileged = self.cfg.inputs == "state"
         self.guided_sampling = False  # no sampler to guide: RTC joins its chunk naively
         self.meta = meta or {}

@@ -27,8 +27,8 @@ def default_train_config(name: str, quick: bool = False) -> TrainConfig:
     image = get_reference(name).inputs == "image"
     if quick:
         return TrainConfig(steps=12, batch_size=16, lr=1e-3, warmup=2, ckpt_every=12)
-    if image:
-        return TrainConfig(steps=6000, batch_size=64, lr=1e-3, warmup=200, ckpt_every=500)
+    if image:  # the shipped bc_image row (8 min on 2 cores with 200 demos per task)
+        return TrainConfig(steps=3000, batch_size=64, lr=1e-3, warmup=200, ckpt_every=500)
     return TrainConfig(steps=4000, batch_size=256, lr=1e-3, warmup=100, ckpt_every=1000)
 
 

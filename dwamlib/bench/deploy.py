@@ -83,7 +83,7 @@ def run(quick: bool = False, tasks: tuple[str, ...] | None = None, seeds: int = 
         gaps, jerks = [], []
         for task in tasks:
             for i in range(seeds):
-                env = make_env(task, seed=10_000 + i, clock="realtime", cameras=(policy.camera,))
+                env = make_env(task, seed=10_000 + i, clock="realtime", cameras=policy.cameras)
                 out, _ = simulate_execution(
                     policy,
                     env,
@@ -127,7 +127,7 @@ def run(quick: bool = False, tasks: tuple[str, ...] | None = None, seeds: int = 
     for rep in range(1 if quick else 3):
         before = _alone(policy, 5 if quick else 20)
         robot = MujocoRobot(
-            make_env(tasks[0], seed=10_000 + rep, clock="realtime", cameras=(policy.camera,))
+            make_env(tasks[0], seed=10_000 + rep, clock="realtime", cameras=policy.cameras)
         )
         core = RealCore(
             policy, robot, robot.instruction, execution="realcore", seed=rep, threads=threads

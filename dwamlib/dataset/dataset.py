@@ -25,9 +25,9 @@ from dwamlib.motion import DescriptorStats, EpisodeMotion, MotionConfig, past_fr
 @dataclass(frozen=True)
 class BatchConfig:
     chunk: int = 16  # H: actions per chunk
-    future_frames: int = 4  # future frames of the flow camera for the video target
+    future_frames: int = 4  # future frames of the cameras for the video target
     future_stride: int = 4  # policy steps between future frames
-    cameras: tuple[str, ...] = ("head",)  # current images handed to the model
+    cameras: tuple[str, ...] = ("head",)  # the views handed to the model (ModelConfig.views)
 
     def __post_init__(self) -> None:
         for name in ("chunk", "future_stride"):
@@ -180,7 +180,7 @@ def make_batch(
         state (B, 8) float32
         actions (B, H, 8) float32          the chunk a_t..a_{t+H-1}, the last action repeated
         action_mask (B, H) bool            False where the chunk ran past the episode's end
-        future (B, F, H, W, 3) uint8       flow-camera frames at t + stride, ..., t + F stride
+        future (B, F, V, H, W, 3) uint8    the cameras' frames at t + stride, ..., t + F stride
         instruction, task: lists of str; episode, step: (B,) int64
     """
     out: dict[str, list] = {
@@ -220,7 +220,7 @@ def make_batch(
         out["actions"].append(ep.action[np.minimum(idx, n - 1)])
         out["action_mask"].append(idx < n)
         fut = np.minimum(t + cfg.future_stride * np.arange(1, cfg.future_frames + 1), n - 1)
-        out["future"].append(ep.images[dataset.flow_camera][fut])
+        out["future"].append(np.stack([ep.images[c][fut] for c in cfg.cameras], axis=1))
         out["instruction"].append(ep.instruction)
         out["task"].append(ep.task)
         out["episode"].append(i)

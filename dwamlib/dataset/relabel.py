@@ -40,6 +40,7 @@ def record_relabelled_episode(
 ) -> Episode:
     import torch
 
+    from dwamlib.deploy.core import sim_observation
     from dwamlib.eval.rollout import load_any_policy
     from dwamlib.sim.expert import ScriptedExpert
 
@@ -51,7 +52,6 @@ def record_relabelled_episode(
     obs = rec.reset()
     expert.reset()
     history = policy.new_history()
-    needs = getattr(policy, "needs_privileged", False)
     rng = np.random.default_rng([int(seed), 77])
     gen = torch.Generator().manual_seed(int(seed))
     plan: list[np.ndarray] = []
@@ -60,12 +60,12 @@ def record_relabelled_episode(
         expert.resync()
         a_expert = expert.act(obs)
         rec.record(obs, a_expert)  # the label: what the expert would do here
-        extra = {"privileged": env.privileged_state()} if needs else {}
         if policy.camera is not None:
             history.push(obs.images[policy.camera], obs.time)
         if not plan:
+            images, extra = sim_observation(policy, obs.images.__getitem__, env)
             chunk = policy.query(
-                {} if policy.camera is None else {policy.camera: obs.images[policy.camera]},
+                images,
                 obs.state,
                 history.observation(),
                 obs.instruction,

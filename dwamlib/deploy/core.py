@@ -269,6 +269,15 @@ def execution_metrics(trace: Trace) -> dict:
 _GUIDED_COST: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
+def sim_observation(policy, frame, env) -> tuple[dict[str, np.ndarray], dict]:
+    """What a query of ``policy`` is handed in a simulator ``env``: the frames of its cameras
+    (``frame(camera)``: the frame already rendered or a fresh render) and, for a reference policy
+    that declares ``needs_privileged``, the simulator's true target state as ``privileged=``."""
+    images = {c: frame(c) for c in policy.cameras}
+    privileged = getattr(policy, "needs_privileged", False)  # the reference policies' ceiling
+    return images, ({"privileged": env.privileged_state()} if privileged else {})
+
+
 def _probe_observation(policy):
     """A black frame, the home state and a two-frame history: enough to time a query (latency
     does not depend on the values)."""
@@ -278,7 +287,7 @@ def _probe_observation(policy):
     for t in range(2):
         hist.push(image, t * CONTROL_DT)
     return (
-        {policy.camera: image},
+        {c: image for c in policy.cameras},
         np.asarray(policy.state_norm.mean, np.float64),
         hist.observation(),
     )
@@ -360,7 +369,6 @@ def simulate_execution(
     if not (math.isfinite(action_noise) and action_noise >= 0):
         raise ValueError(f"action_noise must be a finite std >= 0 (rad), got {action_noise!r}")
     noise = np.random.default_rng([0 if seed is None else int(seed), 5])
-    privileged = getattr(policy, "needs_privileged", False)  # the reference policies' ceiling
     while not env.done and k * CONTROL_DT < limit:
         image = None if policy.camera is None else env.render(policy.camera)
         history.push(image, k * CONTROL_DT)
@@ -369,9 +377,11 @@ def simulate_execution(
             t0 = time.perf_counter()
             motion = history.observation()
             trace.flow = getattr(motion, "flow_rgb", None)
-            extra = {"privileged": env.privileged_state()} if privileged else {}
+            images, extra = sim_observation(
+                policy, lambda c, im=image: im if c == policy.camera else env.render(c), env
+            )
             chunk = policy.query(
-                {} if image is None else {policy.camera: image},
+                images,
                 env.state(),
                 motion,
                 obs.instruction,
@@ -498,7 +508,12 @@ class RealCore:
         self.inference: InferenceProcess | None = None
 
     def _observe(self, images, state, motion) -> tuple:
-        return {self.policy.camera: images[self.policy.camera]}, np.asarray(state), motion
+        missing = [c for c in self.policy.cameras if c not in images]
+        if missing:
+            raise KeyError(
+                f"the robot's images lack the policy's cameras {missing} (got {list(images)})"
+            )
+        return {c: images[c] for c in self.policy.cameras}, np.asarray(state), motion
 
     def warm_up(self, proc: InferenceProcess, timeout: float = 120.0) -> dict[str, float]:
         """Untimed then timed queries of each kind the loop will make, on the first observation;

@@ -31,7 +31,7 @@ def _episode_offsets(policy, task: str, seed: int, ticks: list[int]) -> dict[int
         task,
         seed=seed,
         clock="frozen",
-        cameras=() if policy.camera is None else (policy.camera,),
+        cameras=policy.cameras,
         instructions="held_out",
     )
     out: dict[int, float] = {}

@@ -96,7 +96,7 @@ def run_trial(job: tuple) -> dict:
         task,
         seed=seed,
         clock=cfg.clock,
-        cameras=() if policy.camera is None else (policy.camera,),
+        cameras=policy.cameras,
         visual_shift=cfg.visual_shift,
         instructions=cfg.instructions,
     )

@@ -13,6 +13,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 
+# views tiled below the head view, side by side at half its size (the release: two wrists)
+MAX_TILES = 2
+
 VARIANTS = ("static", "flow_only", "kinematic_only", "full")
 # a control the paper does not run: the past RGB frames at the history endpoints in place of the
 # flow renderings, same geometry, no kinematic tokens (compare with flow_only)
@@ -75,6 +78,10 @@ class ModelConfig:
     sampling_steps: int = 10
     cached_video_steps: int = 2  # full video forwards at action steps {0, 1}
     variant: str = "full"
+    # the camera layout of the observation (the release's multi-view composite, DESIGN section
+    # 4 "Observation layout"): the first view is the head camera, whose frames also feed the
+    # history flow; the others are tiled below it at half its size; ("head",): one view
+    views: tuple[str, ...] = ("head",)
     vae: VAEConfig = VAEConfig(
         latent_channels=48, image_size=(192, 160), spatial_downsamples=3, base_channels=96
     )
@@ -140,9 +147,32 @@ class ModelConfig:
             "future_latent_frames",
             "condition and future latent frames must be >= 1",
         )
+        need(
+            isinstance(self.views, tuple)
+            and 1 <= len(self.views) <= 1 + MAX_TILES
+            and len(set(self.views)) == len(self.views)
+            and all(isinstance(v, str) and v for v in self.views),
+            "views",
+            f"must be 1 to {1 + MAX_TILES} distinct camera names, the head camera first",
+        )
+        if len(self.views) > 1:
+            hh, hw = self.vae.image_size
+            need(
+                hh % 2 == 0 and hw % 2 == 0,
+                "views",
+                f"the other views are tiled at half the head's {hh}x{hw}: it must be even",
+            )
         pt, ph, pw = self.patch
         h, w = self.latent_grid
         need(h % ph == 0 and w % pw == 0, "latent_grid", f"must be divisible by patch {self.patch}")
+        fh, fw = self.frame_size
+        f = self.vae.spatial_factor
+        need(
+            fh % f == 0 and fw % f == 0 and (h, w) == (fh // f, fw // f),
+            "latent_grid",
+            f"the {fh}x{fw} frame of views {self.views} encodes to a "
+            f"{fh // f}x{fw // f} latent grid (VAE factor {f})",
+        )
         need(pt == 1, "patch", "the temporal patch must be 1")
         if self.uses_flow:
             want = self.vae.latent_frames(self.condition_frames)
@@ -174,6 +204,17 @@ class ModelConfig:
     @property
     def uses_kinematic_tokens(self) -> bool:
         return self.variant in ("kinematic_only", "full")
+
+    @property
+    def frame_size(self) -> tuple[int, int]:
+        """(H, W) of the frames the VAE encodes: the head view at ``vae.image_size`` alone, or
+        with the other views in a row of half-size tiles below it (``compose_views``)."""
+        h, w = self.vae.image_size
+        return (h + h // 2, w) if len(self.views) > 1 else (h, w)
+
+    def with_views(self, views: tuple[str, ...]) -> ModelConfig:
+        """The same model on another camera layout (its latent grid follows the frame size)."""
+        return replace(self, **_fit_views(self.vae, tuple(views)))
 
     @property
     def tokens_per_latent_frame(self) -> int:
@@ -221,7 +262,7 @@ class ModelConfig:
             v = dict(d["vae"])
             v["image_size"] = tuple(v["image_size"])
             d["vae"] = VAEConfig(**v)
-        for k in ("patch", "latent_grid"):
+        for k in ("patch", "latent_grid", "views"):
             if k in d:
                 d[k] = tuple(d[k])
         return cls(**d)
@@ -260,7 +301,17 @@ def _fit_condition(base: dict, overrides: dict) -> dict:
         out["condition_latent_frames"] = vae.latent_frames(
             _condition_frames(out["history_count"], vae)
         )
+    if "views" in overrides and "latent_grid" not in overrides:
+        vae = out.get("vae", ModelConfig.__dataclass_fields__["vae"].default)
+        out.update(_fit_views(vae, tuple(overrides["views"])))
     return out
+
+
+def _fit_views(vae: VAEConfig, views: tuple[str, ...]) -> dict:
+    """``views`` and the latent grid of their composite frame."""
+    h, w = vae.image_size
+    fh = h + h // 2 if len(views) > 1 else h
+    return dict(views=views, latent_grid=(fh // vae.spatial_factor, w // vae.spatial_factor))
 
 
 def _condition_frames(history_count: int, vae: VAEConfig) -> int:

@@ -1,7 +1,8 @@
 """From observations (or dataset batches) to the model's inputs: one path for training and serving.
 
 ``ObservationEncoder`` is the one place where an observation becomes ``WAMInputs``: the current
-head image and the history-flow renderings become the condition video and its frozen-VAE latents,
+frame (the head view, or the multi-view composite of ``ModelConfig.views``) and the history-flow
+renderings become the condition video and its frozen-VAE latents,
 the instruction its text tokens, the state and the kinematic descriptors their normalised forms.
 The policy's queries (``dwamlib.policy``) and the training batches (``dwamlib.train.data``) both
 call it, so what a model is trained on is what it is served (a test feeds one episode window
@@ -101,21 +102,60 @@ def _resize(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return out.reshape(*frames.shape[:-3], size[0], size[1], 3)
 
 
+def compose_views(views: np.ndarray, cfg: ModelConfig) -> np.ndarray:
+    """The observation frame of ``cfg.views``: (..., V, H, W, 3) uint8 -> (..., H', W', 3).
+
+    One view is resized to ``cfg.vae.image_size``. Several follow the release's multi-view
+    composite: the head view on top at that size, the others below it side by side at half its
+    height and width (the head exactly twice a tile's size), the row centred and black where no
+    tile fills it. The frame is ``cfg.frame_size``.
+    """
+    views = np.asarray(views)
+    if views.ndim < 4 or views.shape[-4] != len(cfg.views) or views.shape[-1] != 3:
+        raise ValueError(
+            f"views must be (..., V={len(cfg.views)}, H, W, 3) for {cfg.views}, got {views.shape}"
+        )
+    h, w = cfg.vae.image_size
+    head = _resize(views[..., 0, :, :, :], (h, w))
+    if len(cfg.views) == 1:
+        return head
+    th, tw = h // 2, w // 2
+    out = np.zeros((*views.shape[:-4], h + th, w, 3), np.uint8)
+    out[..., :h, :, :] = head
+    n = len(cfg.views) - 1
+    left = (w - n * tw) // 2
+    for i in range(n):
+        x0 = left + i * tw
+        out[..., h:, x0 : x0 + tw, :] = _resize(views[..., 1 + i, :, :, :], (th, tw))
+    return out
+
+
+def _current_views(current: np.ndarray, cfg: ModelConfig) -> np.ndarray:
+    """(B, V, H, W, 3) current views; a single-view model also takes (B, H, W, 3)."""
+    current = np.asarray(current)
+    if current.ndim == 4 and len(cfg.views) == 1:
+        current = current[:, None]
+    return current
+
+
 def condition_video(
     current: np.ndarray,
     flow_rgb: np.ndarray | None,
     cfg: ModelConfig,
     past_rgb: np.ndarray | None = None,
 ) -> torch.Tensor:
-    """The condition video (B, T, 3, H', W') in [0, 1] at the VAE's image size.
+    """The condition video (B, T, 3, H', W') in [0, 1] at ``cfg.frame_size``.
 
-    current (B, H, W, 3) uint8; flow_rgb (B, K, h, w, 3) uint8, the history-flow renderings;
-    past_rgb (B, K, H, W, 3) uint8, the head frames at the intervals' start points (only the
-    ``rgb_history`` control reads them). T = pad + K + 1, where ``cfg.condition_pad`` black frames
-    lead so that the VAE sees 1 + 4k frames; T = 1 for ``static``.
+    current (B, V, H, W, 3) uint8, the current frames of ``cfg.views`` (a single-view model also
+    takes (B, H, W, 3)), composed by ``compose_views``; flow_rgb (B, K, h, w, 3) uint8, the
+    history-flow renderings of the head camera, resized to the frame (the release resizes them to
+    the composite's size); past_rgb (B, K, H, W, 3) uint8, the head frames at the intervals'
+    start points (only the ``rgb_history`` control reads them). T = pad + K + 1, where
+    ``cfg.condition_pad`` black frames lead so that the VAE sees 1 + 4k frames; T = 1 for
+    ``static``.
     """
-    size = cfg.vae.image_size
-    cur = _resize(np.asarray(current), size)[:, None]
+    size = cfg.frame_size
+    cur = compose_views(_current_views(current, cfg), cfg)[:, None]
     kind = cfg.history_kind
     if kind == "none":
         return _to_tensor(cur)
@@ -140,13 +180,15 @@ def _to_tensor(frames: np.ndarray) -> torch.Tensor:
 
 
 def future_video(current: np.ndarray, future: np.ndarray, cfg: ModelConfig) -> torch.Tensor:
-    """[O_t, future frames] for the VAE (B, 1 + F, 3, H, W); its latents after the first are the
-    video target (the causal VAE encodes the first frame alone)."""
-    size = cfg.vae.image_size
-    frames = np.concatenate(
-        [_resize(np.asarray(current), size)[:, None], _resize(np.asarray(future), size)], axis=1
-    )
-    return _to_tensor(frames)
+    """[O_t, future frames] for the VAE (B, 1 + F, 3, H', W'); its latents after the first are
+    the video target (the causal VAE encodes the first frame alone). current (B, V, H, W, 3),
+    future (B, F, V, H, W, 3) uint8, both composed by ``compose_views`` (a single-view model also
+    takes (B, H, W, 3) and (B, F, H, W, 3))."""
+    future = np.asarray(future)
+    if future.ndim == 5 and len(cfg.views) == 1:
+        future = future[:, :, None]
+    cur = compose_views(_current_views(current, cfg), cfg)[:, None]
+    return _to_tensor(np.concatenate([cur, compose_views(future, cfg)], axis=1))
 
 
 class ObservationEncoder:
@@ -172,11 +214,31 @@ class ObservationEncoder:
         """Condition latents (B, C, Fc, h, w) of ``condition_video`` (arguments as there)."""
         return self.vae.encode(condition_video(current, flow_rgb, self.cfg, past_rgb))
 
+    def views(self, images) -> np.ndarray:
+        """The current frames of ``cfg.views`` from a camera -> (H, W, 3) dict: (1, V, H, W, 3).
+        A single-view model also takes the head frame (H, W, 3) itself."""
+        if not isinstance(images, dict):
+            if len(self.cfg.views) > 1:
+                raise TypeError(
+                    f"the layout {list(self.cfg.views)} needs a camera -> frame dict, got one array"
+                )
+            return np.asarray(images)[None, None]
+        missing = [c for c in self.cfg.views if c not in images]
+        if missing:
+            raise KeyError(
+                f"the policy reads the cameras {list(self.cfg.views)}, missing {missing} "
+                f"(got {list(images)})"
+            )
+        sizes = {np.shape(images[c]) for c in self.cfg.views}
+        if len(sizes) > 1:
+            raise ValueError(f"the views {list(self.cfg.views)} differ in size: {sorted(sizes)}")
+        return np.stack([np.asarray(images[c]) for c in self.cfg.views])[None]
+
     @torch.no_grad()
-    def frame_latent(self, image: np.ndarray) -> torch.Tensor:
-        """One frame (H, W, 3) uint8 alone through the causal VAE: (1, C, 1, h, w), the first
-        latent of ``future_video`` (the decoder's anchor for imagined frames)."""
-        frames = _resize(np.asarray(image)[None], self.cfg.vae.image_size)[:, None]
+    def frame_latent(self, images) -> torch.Tensor:
+        """The current frame alone through the causal VAE: (1, C, 1, h, w), the first latent of
+        ``future_video`` (the decoder's anchor for imagined frames)."""
+        frames = compose_views(self.views(images), self.cfg)[:, None]
         return self.vae.encode(_to_tensor(frames))
 
     def inputs(
@@ -207,11 +269,11 @@ class ObservationEncoder:
             t(acceleration_valid, torch.bool),
         )
 
-    def query_condition(self, image: np.ndarray, motion) -> torch.Tensor:
-        """The condition latents (1, C, Fc, h, w) of one query: the head image (H, W, 3) uint8
-        and a ``MotionObservation``."""
+    def query_condition(self, images, motion) -> torch.Tensor:
+        """The condition latents (1, C, Fc, h, w) of one query: the current frames (camera ->
+        (H, W, 3) uint8, at least ``cfg.views``; see ``views``) and a ``MotionObservation``."""
         past = None if motion.past_rgb is None else motion.past_rgb[None]
-        return self.condition(image[None], motion.flow_rgb[None], past)
+        return self.condition(self.views(images), motion.flow_rgb[None], past)
 
     def query_inputs(self, cond, state: np.ndarray, motion, instruction: str) -> WAMInputs:
         """``inputs`` of one query from its condition latents, state (8,), motion, instruction."""
@@ -224,8 +286,8 @@ class ObservationEncoder:
             motion.acceleration_valid[None],
         )
 
-    def observation(self, image: np.ndarray, state: np.ndarray, motion, instruction: str):
-        """``WAMInputs`` (batch 1) of one query: the head image (H, W, 3) uint8, the state (8,),
-        a ``MotionObservation`` and the instruction."""
-        cond = self.query_condition(image, motion)
+    def observation(self, images, state: np.ndarray, motion, instruction: str):
+        """``WAMInputs`` (batch 1) of one query: the current frames (see ``views``), the state
+        (8,), a ``MotionObservation`` and the instruction."""
+        cond = self.query_condition(images, motion)
         return self.query_inputs(cond, state, motion, instruction)

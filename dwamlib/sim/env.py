@@ -133,6 +133,8 @@ class MovingTargetEnv:
             raise ValueError(f"instructions must be 'train' or 'held_out', got {instructions!r}")
         if len(image_size) != 2 or not all(isinstance(s, int) and s >= 8 for s in image_size):
             raise ValueError(f"image_size must be (height, width) >= 8, got {image_size!r}")
+        # asking for the wrist camera mounts it (on the FR3 hand; it has no mass)
+        wrist_camera = bool(wrist_camera) or "wrist" in cameras
         cams = ("head", "side") + (("wrist",) if wrist_camera else ())
         for c in cameras:
             if c not in cams:

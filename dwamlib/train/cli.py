@@ -28,7 +28,11 @@ def train_command(args) -> None:
     from dwamlib.train.trainer import init_distributed
 
     init_distributed()
-    pcfg = replace(PipelineConfig.quick() if args.quick else PipelineConfig(), preset=args.preset)
+    pcfg = replace(
+        PipelineConfig.quick() if args.quick else PipelineConfig(),
+        preset=args.preset,
+        views=tuple(args.views.split(",")),
+    )
     preset = trainable_preset(args.preset)
     if args.pipeline:
         summary = run_pipeline(args.data, args.out, pcfg)
@@ -49,7 +53,7 @@ def train_command(args) -> None:
     atomic_write_json(out / "command.json", {k: v for k, v in vars(args).items()})
     ds = DemoDataset(args.data, "train")
     if args.stage == "vae":
-        stages.train_vae(ds, out, _with(pcfg.vae, args), preset.config())
+        stages.train_vae(ds, out, _with(pcfg.vae, args), preset.config(views=pcfg.views))
         return
 
     def need(flag, what):
@@ -59,9 +63,11 @@ def train_command(args) -> None:
 
     vae = stages.load_vae(need("vae", "the Stage-0a run folder"))
     k = ds.motion_cfg.history_count
-    batcher = LatentBatcher(ds, vae, preset.config(history_count=k))
+    batcher = LatentBatcher(ds, vae, preset.config(history_count=k, views=pcfg.views))
     if args.stage == "teacher":
-        stages.train_teacher(batcher, out, _with(pcfg.teacher, args), preset.teacher_config())
+        stages.train_teacher(
+            batcher, out, _with(pcfg.teacher, args), preset.teacher_config(views=pcfg.views)
+        )
     elif args.stage == "1":
         teacher = stages.load_video_expert(need("teacher", "the Stage-0b run folder"), "teacher.")
         stages.distill(

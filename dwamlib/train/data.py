@@ -15,6 +15,7 @@ from dwamlib.dataset import BatchConfig, DemoDataset, WindowSampler, make_batch
 from dwamlib.model.config import ModelConfig
 from dwamlib.model.inputs import Normalizer, ObservationEncoder, future_video
 from dwamlib.model.text import TextEncoder
+from dwamlib.policy import Policy
 
 
 class ItemStream:
@@ -94,6 +95,24 @@ class LatentStore:
         return sum(b.nbytes for blocks in self._blocks.values() for b in blocks)
 
 
+def check_views(dataset: DemoDataset, cfg: ModelConfig) -> None:
+    """Refuse a camera layout the dataset cannot feed: a view it did not record, or a head view
+    other than the camera its history flow was rendered from."""
+    recorded = list(dataset.manifest.get("cameras", []))
+    missing = [c for c in cfg.views if c not in recorded]
+    if missing:
+        cams = ",".join(dict.fromkeys(recorded + missing))
+        raise ValueError(
+            f"{dataset.root} recorded the cameras {recorded}; the layout {list(cfg.views)} also "
+            f"needs {missing} (collect with `--cameras {cams}`)"
+        )
+    if cfg.views[0] != dataset.flow_camera:
+        raise ValueError(
+            f"the layout's head view {cfg.views[0]!r} is not {dataset.root}'s flow camera "
+            f"{dataset.flow_camera!r}: the history flow is rendered from the head view"
+        )
+
+
 class LatentBatcher:
     """Model inputs for windows of a dataset (condition latents per variant, future latents)."""
 
@@ -110,8 +129,9 @@ class LatentBatcher:
         self.ds, self.vae, self.cfg = dataset, vae, model_cfg
         self.text = text or TextEncoder(max_tokens=model_cfg.text_tokens)
         self.batch_cfg = batch_cfg or BatchConfig(
-            chunk=model_cfg.chunk, future_frames=4, future_stride=4
+            chunk=model_cfg.chunk, future_frames=4, future_stride=4, cameras=model_cfg.views
         )
+        check_views(dataset, model_cfg)
         if dataset.descriptor_stats is None:
             raise ValueError(f"{dataset.root} has no descriptor statistics")
         if dataset.motion_cfg.history_count != model_cfg.history_count:
@@ -137,6 +157,20 @@ class LatentBatcher:
             cfg, self.vae, self.text, self.ds.descriptor_stats, self.state_norm
         )
 
+    def policy(self, model):
+        """``model`` as a ``Policy`` served with this batcher's VAE, text encoder, statistics,
+        normalisation and motion configuration: the policy a training run saves."""
+        return Policy(
+            model,
+            self.vae,
+            descriptor_stats=self.ds.descriptor_stats,
+            state_norm=self.state_norm,
+            action_norm=self.action_norm,
+            motion_cfg=self.ds.motion_cfg,
+            text_encoder=self.text,
+            camera=self.ds.flow_camera,
+        )
+
     def _vae_encode(self, video: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
             return self.vae.encode(video)
@@ -158,7 +192,7 @@ class LatentBatcher:
                 self._cached(
                     ("cond", kind, e, t),
                     lambda j=j: enc.condition(
-                        b["images"][j : j + 1, 0],
+                        b["images"][j : j + 1],
                         b["flow_rgb"][j : j + 1],
                         b["past_rgb"][j : j + 1],
                     )[0],
@@ -171,7 +205,7 @@ class LatentBatcher:
                 self._cached(
                     ("future", e, t),
                     lambda j=j: self._vae_encode(
-                        future_video(b["images"][j : j + 1, 0], b["future"][j : j + 1], cfg)
+                        future_video(b["images"][j : j + 1], b["future"][j : j + 1], cfg)
                     )[0],
                 )[:, 1:]
                 for j, (e, t) in enumerate(items)

@@ -78,6 +78,8 @@ class PipelineConfig:
     reconstruction_windows: int = 32
     variants: tuple[str, ...] = VARIANT_ORDER
     preset: str = DEFAULT_PRESET  # the model size (dwamlib.model.config.PRESETS)
+    # the camera layout (ModelConfig.views): the head view, then the views tiled below it
+    views: tuple[str, ...] = ("head",)
 
     @classmethod
     def quick(cls) -> PipelineConfig:
@@ -128,15 +130,17 @@ def run_pipeline(
     if (out / "vae" / "final").exists():
         vae = stages.load_vae(out / "vae")
     else:
-        vae = stages.train_vae(train, out / "vae", cfg.vae, preset.config())
+        vae = stages.train_vae(train, out / "vae", cfg.vae, preset.config(views=cfg.views))
     k = train.motion_cfg.history_count
-    batcher = LatentBatcher(train, vae, preset.config(history_count=k), seed=cfg.stage2.seed)
+    batcher = LatentBatcher(
+        train, vae, preset.config(history_count=k, views=cfg.views), seed=cfg.stage2.seed
+    )
     # Stage 0b
     if (out / "teacher" / "final").exists():
         teacher = stages.load_video_expert(out / "teacher", "teacher.")
     else:
         teacher = stages.train_teacher(
-            batcher, out / "teacher", cfg.teacher, preset.teacher_config()
+            batcher, out / "teacher", cfg.teacher, preset.teacher_config(views=cfg.views)
         )
     # Stage 1
     if (out / "distill" / "final").exists():
@@ -269,7 +273,7 @@ def run_motion_sweep(
             batcher = LatentBatcher(
                 ds,
                 vae,
-                trainable_preset(cfg.preset).config(history_count=k),
+                trainable_preset(cfg.preset).config(history_count=k, views=cfg.views),
                 text=text,
                 seed=cfg.stage2.seed,
             )

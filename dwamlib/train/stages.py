@@ -36,8 +36,7 @@ from dwamlib.model.dynamicwam import (
 from dwamlib.model.flow_matching import add_noise, shift_sigma, sigma_schedule, velocity_target
 from dwamlib.model.inputs import condition_video, future_video
 from dwamlib.model.vae import CausalVideoVAE, vae_loss
-from dwamlib.policy import Policy
-from dwamlib.train.data import ItemStream, LatentBatcher, local_slice
+from dwamlib.train.data import ItemStream, LatentBatcher, check_views, local_slice
 from dwamlib.train.distill import (
     HIDDEN_PAIRS,
     MOTION_PAIRS,
@@ -91,11 +90,12 @@ def train_vae(
     vae_cfg = model_cfg.vae
     vae = CausalVideoVAE(vae_cfg)
     stream = ItemStream(WindowSampler(dataset.lengths(), 10, seed=cfg.seed))
-    bcfg = BatchConfig(chunk=1, future_frames=4, future_stride=4)
+    check_views(dataset, model_cfg)
+    bcfg = BatchConfig(chunk=1, future_frames=4, future_stride=4, cameras=model_cfg.views)
 
     def clips(items):
         b = make_batch(dataset, items, bcfg)
-        cur = b["images"][:, 0]
+        cur = b["images"]
         return torch.cat(
             [
                 condition_video(cur, b["flow_rgb"], model_cfg),
@@ -352,7 +352,7 @@ def reconstruction_metrics(
         z = z + (sig[i + 1] - sig[i]) * u
     latent_rmse = float((z - fut).pow(2).mean().sqrt())
     b = make_batch(batcher.ds, items, batcher.batch_cfg)
-    video = future_video(b["images"][:, 0], b["future"], batcher.cfg)
+    video = future_video(b["images"], b["future"], batcher.cfg)
     first = batcher.vae.encode(video)[:, :, :1]
     pred = batcher.vae.decode(torch.cat([first, z], dim=2))[:, 1:].clamp(0, 1)
     mse = float((pred - video[:, 1:]).pow(2).mean())
@@ -406,6 +406,11 @@ def train_policy(
         raise ValueError(f"stage must be 2 or 3, got {stage}")
     run = Path(run)
     mcfg = model.cfg
+    if mcfg.views != batcher.cfg.views:
+        raise ValueError(
+            f"the model reads the views {mcfg.views}, the batches {batcher.cfg.views}: build it "
+            "with cfg.with_views(...) (the weights do not depend on the layout)"
+        )
     video_params = list(model.video.parameters())
     for p in video_params:
         p.requires_grad_(stage == 3)
@@ -435,16 +440,7 @@ def train_policy(
     )
     trainer = Trainer(run, cfg, {"model": model}, groups, loss_fn, meta)
     trainer.fit(resume=resume)
-    policy = Policy(
-        model,
-        batcher.vae,
-        descriptor_stats=batcher.ds.descriptor_stats,
-        state_norm=batcher.state_norm,
-        action_norm=batcher.action_norm,
-        motion_cfg=batcher.ds.motion_cfg,
-        text_encoder=batcher.text,
-        camera=batcher.ds.flow_camera,
-    )
+    policy = batcher.policy(model)
     policy.save(
         run / "policy",
         {

@@ -21,7 +21,7 @@ from dwamlib.model.flow_matching import add_noise
 @torch.no_grad()
 def kinematic_attention(
     policy,
-    image: np.ndarray,
+    images,
     state: np.ndarray,
     motion,
     instruction: str,
@@ -31,13 +31,14 @@ def kinematic_attention(
     seed: int = 0,
 ) -> np.ndarray:
     """Attention of the kinematic tokens onto the condition tokens, (Fc, h', w') summing to 1
-    over all condition tokens. ``layers`` default: the late half of the action expert."""
+    over all condition tokens. ``images``: the head frame (H, W, 3) uint8, or a camera -> frame
+    dict (a multi-view policy). ``layers`` default: the late half of the action expert."""
     cfg = policy.cfg
     if not cfg.uses_kinematic_tokens:
         raise ValueError(
             f"the {cfg.variant} variant has no kinematic tokens: use full or kinematic_only"
         )
-    x = policy.encoder.observation(image, state, motion, instruction)
+    x = policy.encoder.observation(images, state, motion, instruction)
     g = torch.Generator().manual_seed(seed)
     s = torch.tensor([sigma])
     shape = (1, cfg.latent_channels, cfg.future_latent_frames, *cfg.latent_grid)

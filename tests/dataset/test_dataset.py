@@ -116,7 +116,10 @@ def test_batches_carry_the_model_inputs(dataset_dir):
     np.testing.assert_array_equal(b["actions"][1, :3], ep.action[n - 3 :])
     np.testing.assert_array_equal(b["actions"][1, 3:], np.repeat(ep.action[-1:], 13, 0))
     assert b["action_mask"][1].sum() == 3 and b["action_mask"][0].all()
-    np.testing.assert_array_equal(b["future"][0, 0], ep.images["head"][4])
+    assert b["future"].shape == (3, 4, 2, 32, 32, 3)  # (B, F, V, H, W, 3): every view's future
+    np.testing.assert_array_equal(b["future"][0, 0, 0], ep.images["head"][4])
+    ep1, _ = ds[1]
+    np.testing.assert_array_equal(b["future"][2, 1, 1], ep1.images["side"][min(28, len(ep1) - 1)])
     assert not b["interval_valid"][0].any()  # step 0: nothing before the episode
     # the stored history equals recomputing it from the frames
     offline = motion_observation(ep.images["head"], ep.time, n - 3, MotionConfig())

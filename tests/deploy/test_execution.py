@@ -121,7 +121,7 @@ class _Recording:
 
     def __init__(self, policy, nan_on=None):
         self.policy, self.nan_on, self.calls, self.prefixes = policy, nan_on, 0, []
-        self.camera, self.cfg = policy.camera, policy.cfg
+        self.camera, self.cameras, self.cfg = policy.camera, policy.cameras, policy.cfg
 
     def new_history(self):
         return self.policy.new_history()

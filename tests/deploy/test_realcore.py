@@ -48,7 +48,8 @@ class _Slow:
 
     def __init__(self, policy, slow_call=3, seconds=2.0, fail=False):
         self.policy, self.slow_call, self.seconds, self.fail = policy, slow_call, seconds, fail
-        self.camera, self.cfg, self.calls = policy.camera, policy.cfg, 0
+        self.camera, self.cameras, self.cfg = policy.camera, policy.cameras, policy.cfg
+        self.calls = 0
 
     def new_history(self):
         return self.policy.new_history()

@@ -27,7 +27,7 @@ def pipeline_run(demo_root, text_cache, tmp_path_factory):
 
 
 def one_query(policy: Policy) -> tuple[np.ndarray, object]:
-    env = make_env("line_cube", cameras=(policy.camera,))
+    env = make_env("line_cube", cameras=policy.cameras)
     obs, hist = env.reset(10_000), policy.new_history()
     for _ in range(12):
         hist.push(obs.images[policy.camera], obs.time)
