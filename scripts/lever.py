@@ -27,6 +27,7 @@ def train(args) -> None:
     import torch
 
     from dwamlib.dataset import DemoDataset
+    from dwamlib.model import DynamicWAM
     from dwamlib.policy import Policy
     from dwamlib.train import stages
     from dwamlib.train.data import LatentBatcher
@@ -36,8 +37,20 @@ def train(args) -> None:
     init = Policy.load(args.init)
     ds = DemoDataset(args.data, "train")
     cfg = init.cfg.with_variant(args.variant)
-    batcher = LatentBatcher(ds, init.vae, cfg, seed=args.seed)
     model = init.model
+    if args.views is not None:  # another camera layout: the weights carry over (3D RoPE)
+        cfg = cfg.with_views(tuple(args.views.split(",")))
+        moved = DynamicWAM(cfg)
+        moved.load_state_dict(model.state_dict(), strict=True)
+        model = moved
+    batcher = LatentBatcher(
+        ds,
+        init.vae,
+        cfg,
+        seed=args.seed,
+        windows_per_episode=args.windows,
+        resample_windows=not args.fixed_windows,
+    )
     if args.fresh_action:
         model = stages.build_policy_model(cfg, init.model.video.state_dict(), None)
     tcfg = TrainConfig(
@@ -130,6 +143,13 @@ def main() -> None:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=2)
     t.add_argument("--fresh-action", action="store_true", help="a new action expert")
+    t.add_argument("--views", default=None, help="another camera layout, e.g. head,wrist")
+    t.add_argument("--windows", type=int, default=10, help="windows per episode and epoch")
+    t.add_argument(
+        "--fixed-windows",
+        action="store_true",
+        help="the same windows every epoch: the latent cache is complete after one epoch",
+    )
     e = sub.add_parser("eval")
     e.add_argument("--policy", action="append", required=True, help="name=folder")
     e.add_argument("--out", required=True)

@@ -128,7 +128,10 @@ class WindowSampler:
     """Per epoch, ``windows_per_episode`` distinct chunk boundaries from every episode.
 
     Iterating yields (episode index, step) pairs in a shuffled order; with ``world_size`` > 1 each
-    rank gets a disjoint, equally long share of the epoch.
+    rank gets a disjoint, equally long share of the epoch. ``resample=False`` draws the windows
+    once and only reshuffles them every epoch: a run then sees ``windows_per_episode`` windows of
+    each episode in all, so a cache of their latents stays bounded (and, after the first epoch,
+    complete) however long the run is.
     """
 
     def __init__(
@@ -139,19 +142,24 @@ class WindowSampler:
         seed: int = 0,
         rank: int = 0,
         world_size: int = 1,
+        resample: bool = True,
     ):
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} is outside world_size {world_size}")
         self.lengths = np.asarray(lengths, int)
         self.k, self.seed, self.rank, self.world_size = windows_per_episode, seed, rank, world_size
+        self.resample = resample
         self.epoch = 0  # the epoch that iterating the sampler yields
 
     def epoch_items(self, epoch: int | None = None) -> list[tuple[int, int]]:
-        rng = np.random.default_rng([self.seed, self.epoch if epoch is None else epoch])
+        epoch = self.epoch if epoch is None else epoch
+        rng = np.random.default_rng([self.seed, epoch if self.resample else 0])
         items = []
         for i, n in enumerate(self.lengths):
             steps = rng.choice(n, size=min(self.k, n), replace=False)
             items.extend((i, int(s)) for s in steps)
+        if not self.resample:  # the same windows, a new order
+            rng = np.random.default_rng([self.seed, epoch, 1])
         order = rng.permutation(len(items))
         items = [items[j] for j in order]
         per_rank = len(items) // self.world_size

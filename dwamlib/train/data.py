@@ -125,6 +125,7 @@ class LatentBatcher:
         batch_cfg: BatchConfig | None = None,
         seed: int = 0,
         windows_per_episode: int = 10,
+        resample_windows: bool = True,
     ):
         self.ds, self.vae, self.cfg = dataset, vae, model_cfg
         self.text = text or TextEncoder(max_tokens=model_cfg.text_tokens)
@@ -140,7 +141,13 @@ class LatentBatcher:
                 f"the model K = {model_cfg.history_count}: build the model with "
                 f"get_preset(...).config(history_count={dataset.motion_cfg.history_count})"
             )
-        self.stream = ItemStream(WindowSampler(dataset.lengths(), windows_per_episode, seed=seed))
+        # resample_windows=False: the same windows every epoch, so the latent cache is bounded
+        # (windows_per_episode per episode) and, after the first epoch, every step is cached
+        self.stream = ItemStream(
+            WindowSampler(
+                dataset.lengths(), windows_per_episode, seed=seed, resample=resample_windows
+            )
+        )
         states, actions = [], []
         for i in range(len(dataset)):
             ep, _ = dataset[i]

@@ -103,6 +103,16 @@ def test_window_sampler_draws_without_replacement_and_shards():
         WindowSampler(lengths, rank=2, world_size=2)
 
 
+def test_fixed_windows_keep_the_set_and_change_the_order():
+    lengths = np.array([30, 50, 7])
+    fixed = WindowSampler(lengths, 10, seed=1, resample=False)
+    e0, e1 = fixed.epoch_items(0), fixed.epoch_items(1)
+    assert set(e0) == set(e1) and e0 != e1  # bounded: the same 27 windows, reshuffled
+    assert len(set().union(*(fixed.epoch_items(e) for e in range(5)))) == 27
+    free = WindowSampler(lengths, 10, seed=1)
+    assert len(set().union(*(free.epoch_items(e) for e in range(5)))) > 27
+
+
 def test_batches_carry_the_model_inputs(dataset_dir):
     ds = DemoDataset(dataset_dir)
     assert len(ds) == 6 and ds.descriptor_stats is not None

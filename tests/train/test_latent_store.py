@@ -32,3 +32,24 @@ def test_store_rejects_duplicates_and_bad_block():
         store.put("a", torch.ones(3))
     with pytest.raises(ValueError, match="block"):
         LatentStore(block=0)
+
+
+def test_fixed_windows_bound_the_cache_of_a_long_run(batcher):
+    """resample_windows=False: after one epoch every window is cached and the store stops
+    growing; resampled windows keep adding new ones."""
+    from dwamlib.train.data import LatentBatcher
+
+    fixed = LatentBatcher(
+        batcher.ds, batcher.vae, batcher.cfg, windows_per_episode=2, resample_windows=False
+    )
+    per_epoch = fixed.stream.per_epoch
+    assert per_epoch == 2 * len(batcher.ds)
+    sizes = []
+    for step in range(3 * per_epoch // 4):
+        fixed.step_inputs(step, 4, variant="static")
+        sizes.append(len(fixed.latents))
+    assert sizes[-1] == sizes[per_epoch // 4 - 1] == 2 * per_epoch  # condition + future per window
+    free = LatentBatcher(batcher.ds, batcher.vae, batcher.cfg, windows_per_episode=2)
+    for step in range(3 * per_epoch // 4):
+        free.step_inputs(step, 4, variant="static")
+    assert len(free.latents) > sizes[-1]
