@@ -5,6 +5,7 @@ evaluate any policies on the study's fixed small protocol.
         --out runs/levers/L1 --stage 3 --steps 3000
     python scripts/lever.py eval --policy L1=runs/levers/L1/policy --policy \\
         shipped=data/policies/full --out runs/levers/eval
+    python scripts/lever.py fit --policy L1=runs/levers/L1/policy --data runs/levers/demos200
 
 The protocol (README "Competent policies: the lever log"): the 12 tasks x 5 seeds
 (10000..10004), held-out instructions, the synchronous protocol (frozen clock, 16 actions per
@@ -97,6 +98,26 @@ def evaluate(args) -> None:
             f.write(json.dumps(row) + "\n")
 
 
+def fit(args) -> None:
+    """Open-loop error on training and validation windows: does the policy under- or overfit?"""
+    import torch
+
+    from dwamlib.eval.diagnostics import open_loop_error
+    from dwamlib.policy import Policy
+    from dwamlib.utils.io import atomic_write_json
+
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    results = json.loads(out.read_text()) if out.exists() else {}
+    for spec in args.policy:
+        n, folder = spec.split("=", 1)
+        policy = Policy.load(folder)
+        rows = {s: open_loop_error(policy, args.data, s, args.windows) for s in args.splits}
+        results[n] = {"folder": folder, "data": args.data, **rows}
+        print(n, json.dumps(rows), flush=True)
+        atomic_write_json(out, results)
+
+
 def table(args) -> None:
     """The newest row of every policy in ``--log`` as a markdown table (``--out`` .md)."""
     from dwamlib.eval.tables import MS, SR, TRIALS, Column, name
@@ -159,11 +180,18 @@ def main() -> None:
     e.add_argument("--log", default="results/levers.jsonl")
     e.add_argument("--note", default="")
     tb = sub.add_parser("table")
+    f = sub.add_parser("fit", help="open-loop error on training and validation windows")
+    f.add_argument("--policy", action="append", required=True, help="name=folder")
+    f.add_argument("--data", required=True)
+    f.add_argument("--splits", nargs="+", default=["train", "validation"])
+    f.add_argument("--windows", type=int, default=192)
+    f.add_argument("--threads", type=int, default=2)
+    f.add_argument("--out", default="results/open_loop.json")
     tb.add_argument("--log", default="results/levers.jsonl")
     tb.add_argument("--out", default="results/levers.md")
     tb.add_argument("--summary", default="", help="also write the rows into this summary.json")
     args = p.parse_args()
-    {"train": train, "eval": evaluate, "table": table}[args.cmd](args)
+    {"train": train, "eval": evaluate, "table": table, "fit": fit}[args.cmd](args)
 
 
 if __name__ == "__main__":

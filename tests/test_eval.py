@@ -85,3 +85,31 @@ def test_diagnostics_run_and_noise_costs_precision(tmp_path):
         folder, (0.0, 0.05), ["line_cube"], 1, tmp_path / "noise.jsonl", workers=1, max_seconds=1.0
     )
     assert set(ns) == {"0.0", "0.05"} and all(b["trials"] == 1 for b in ns.values())
+
+
+def test_open_loop_error_is_the_distance_to_the_demonstrated_chunks(tmp_path):
+    """An untrained policy's chunks stay within ~0.02 rad of home (its action normalisation), so
+    its open-loop error is, within that, the demonstrations' mean distance from home."""
+    from dwamlib.dataset import BatchConfig, CollectConfig, DemoDataset, collect, make_batch
+    from dwamlib.eval.diagnostics import open_loop_error
+    from dwamlib.fr3 import HOME_Q
+
+    collect(
+        ["line_cube"],
+        2,
+        tmp_path / "d",
+        cfg=CollectConfig(image_size=(64, 64)),
+        workers=1,
+        progress=False,
+    )
+    policy = Policy.untrained(seed=0)
+    out = open_loop_error(policy, tmp_path / "d", "train", windows=8, seed=3)
+    assert out["windows"] == 8 and out["split"] == "train"
+    ds = DemoDataset(tmp_path / "d", "train")
+    rng = np.random.default_rng([3, 11])
+    eps = rng.integers(0, len(ds), 8)
+    items = [(int(e), int(rng.integers(0, ds.lengths()[e]))) for e in eps]
+    b = make_batch(ds, items, BatchConfig(chunk=16))
+    far = np.abs(b["actions"][..., :7] - HOME_Q).mean(-1)[b["action_mask"]].mean()
+    assert far > 0.1  # the demonstrations leave home: the test can tell
+    assert abs(out["mae_rad"] - far) < 0.03

@@ -9,6 +9,11 @@ ahead in one episode and behind in the other (its errors are anti-correlated, op
 
 ``noise_sensitivity``: success against N(0, sigma) rad added to every executed joint target
 (``EvalConfig.action_noise``): how precise must a policy be to grasp a moving target?
+
+``open_loop_error``: how far a DynamicWAM policy's sampled chunks lie from the demonstrations'
+on windows of a dataset split (no simulator): equal on training and unseen windows means the
+policy underfits (more steps, capacity or better inputs help, more data of the same kind does
+not); lower on training windows means it overfits.
 """
 
 from __future__ import annotations
@@ -19,6 +24,48 @@ import numpy as np
 
 from dwamlib.eval.rollout import EVAL_SEED_OFFSET, EvalConfig, evaluate, summarise
 from dwamlib.fr3 import CONTROL_DT
+
+
+def open_loop_error(
+    policy, data, split: str = "train", windows: int = 96, seed: int = 0, batch: int = 16
+) -> dict:
+    """Mean absolute joint error (rad) of ``policy``'s sampled chunks against the demonstrated
+    chunks at ``windows`` random boundaries of ``data``'s ``split`` (seeded; the policy's own
+    VAE, layout and normalisation): over every valid step of the chunk and over its first 4
+    (what a 4-action protocol would execute). Joint 7 (the gripper) is left out."""
+    import torch
+
+    from dwamlib.dataset import DemoDataset
+    from dwamlib.model.sampling import predict
+    from dwamlib.train.data import LatentBatcher
+
+    ds = DemoDataset(data, split)
+    if len(ds) == 0:
+        raise ValueError(f"{data} has no successful {split} episodes")
+    batcher = LatentBatcher.for_policy(ds, policy)
+    rng = np.random.default_rng([seed, 11])
+    lengths = ds.lengths()
+    eps = rng.integers(0, len(ds), windows)
+    items = [(int(e), int(rng.integers(0, lengths[e]))) for e in eps]
+    err_all, err_first, n_all, n_first = 0.0, 0.0, 0, 0
+    for i in range(0, len(items), batch):
+        x, _, actions, mask = batcher.inputs(items[i : i + batch])
+        g = torch.Generator().manual_seed(seed * 7919 + i)
+        a = predict(policy.model, x, None, True, generator=g)
+        pred = policy.action_norm.denormalise(a.numpy())[..., :7]
+        true = policy.action_norm.denormalise(actions.numpy())[..., :7]
+        e, m = np.abs(pred - true).mean(-1), mask.numpy()
+        err_all, n_all = err_all + float(e[m].sum()), n_all + int(m.sum())
+        err_first, n_first = (
+            err_first + float(e[:, :4][m[:, :4]].sum()),
+            n_first + int(m[:, :4].sum()),
+        )
+    return {
+        "split": split,
+        "windows": len(items),
+        "mae_rad": err_all / n_all,
+        "mae_first4_rad": err_first / n_first,
+    }
 
 
 def _episode_offsets(policy, task: str, seed: int, ticks: list[int]) -> dict[int, float]:

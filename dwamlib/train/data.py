@@ -155,14 +155,23 @@ class LatentBatcher:
             actions.append(ep.action)
         self.state_norm = Normalizer.fit(np.concatenate(states))
         self.action_norm = Normalizer.fit(np.concatenate(actions))
+        self.descriptor_stats = dataset.descriptor_stats
         self.latents = LatentStore()
+
+    @classmethod
+    def for_policy(cls, dataset: DemoDataset, policy: Policy, **kw) -> LatentBatcher:
+        """Batches of ``dataset`` as a trained ``policy`` reads them: its frozen VAE, text
+        encoder, layout, descriptor statistics and state/action normalisation (not the ones
+        this dataset would give), e.g. to measure it on windows it never saw."""
+        b = cls(dataset, policy.vae, policy.cfg, text=policy.text, **kw)
+        b.state_norm, b.action_norm = policy.state_norm, policy.action_norm
+        b.descriptor_stats = policy.descriptor_stats
+        return b
 
     def encoder(self, variant: str | None = None) -> ObservationEncoder:
         """The observation encoder of the policy this batcher trains (for ``variant``)."""
         cfg = self.cfg if variant is None else self.cfg.with_variant(variant)
-        return ObservationEncoder(
-            cfg, self.vae, self.text, self.ds.descriptor_stats, self.state_norm
-        )
+        return ObservationEncoder(cfg, self.vae, self.text, self.descriptor_stats, self.state_norm)
 
     def policy(self, model):
         """``model`` as a ``Policy`` served with this batcher's VAE, text encoder, statistics,
@@ -170,7 +179,7 @@ class LatentBatcher:
         return Policy(
             model,
             self.vae,
-            descriptor_stats=self.ds.descriptor_stats,
+            descriptor_stats=self.descriptor_stats,
             state_norm=self.state_norm,
             action_norm=self.action_norm,
             motion_cfg=self.ds.motion_cfg,
