@@ -51,7 +51,9 @@ def train(args) -> None:
         seed=args.seed,
         windows_per_episode=args.windows,
         resample_windows=not args.fixed_windows,
+        cache_dir=args.cache_dir or None,
     )
+    cached = len(batcher.latents)
     if args.fresh_action:
         model = stages.build_policy_model(cfg, init.model.video.state_dict(), None)
     tcfg = TrainConfig(
@@ -72,6 +74,8 @@ def train(args) -> None:
         model=model,
         lambda_anneal_steps=max(1, args.steps // 8),
     )
+    if args.cache_dir and len(batcher.latents) > cached:
+        print(f"latent cache: {len(batcher.latents)} entries in {batcher.save_cache()}")
     print(f"trained {args.out} in {(time.time() - t0) / 60:.1f} min")
 
 
@@ -170,6 +174,12 @@ def main() -> None:
         "--fixed-windows",
         action="store_true",
         help="the same windows every epoch: the latent cache is complete after one epoch",
+    )
+    t.add_argument(
+        "--cache-dir",
+        default="runs/levers/latent_cache",
+        help="where the encoded windows are kept for later runs on the same data and VAE "
+        "('' for none)",
     )
     e = sub.add_parser("eval")
     e.add_argument("--policy", action="append", required=True, help="name=folder")

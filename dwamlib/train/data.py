@@ -8,6 +8,10 @@ encoded (the VAE is frozen, so they never change) in a ``LatentStore``.
 
 from __future__ import annotations
 
+import hashlib
+import json
+from pathlib import Path
+
 import numpy as np
 import torch
 
@@ -16,6 +20,8 @@ from dwamlib.model.config import ModelConfig
 from dwamlib.model.inputs import Normalizer, ObservationEncoder, future_video
 from dwamlib.model.text import TextEncoder
 from dwamlib.policy import Policy
+from dwamlib.train.state import state_digest
+from dwamlib.utils.io import atomic_write_bytes
 
 
 class ItemStream:
@@ -94,6 +100,42 @@ class LatentStore:
         """Bytes allocated by the blocks (used and free slots)."""
         return sum(b.nbytes for blocks in self._blocks.values() for b in blocks)
 
+    def save(self, path: str | Path, meta: dict | None = None) -> Path:
+        """Every stored latent in one safetensors file (written atomically), its keys and
+        ``meta`` in the header."""
+        from safetensors.torch import save
+
+        tensors, index = {}, []
+        for g, (shape, blocks) in enumerate(self._blocks.items()):
+            n = self._used[shape]
+            tensors[f"group{g}"] = torch.cat(blocks)[:n].contiguous()
+            index.append([])
+        slots = {shape: g for g, shape in enumerate(self._blocks)}
+        for key, (shape, n) in self._index.items():
+            index[slots[shape]].append([list(key), n])
+        header = {"index": json.dumps(index), "meta": json.dumps(meta or {})}
+        return atomic_write_bytes(path, save(tensors, metadata=header))
+
+    @classmethod
+    def load(cls, path: str | Path, block: int = 1024) -> tuple[LatentStore, dict]:
+        """The store ``save`` wrote and its ``meta``."""
+        from safetensors import safe_open
+
+        store = cls(block)
+        with safe_open(str(path), framework="pt") as f:
+            header = f.metadata() or {}
+            if "index" not in header:
+                raise ValueError(f"{path} is not a latent cache (no index in its header)")
+            for g, entries in enumerate(json.loads(header["index"])):
+                group = f.get_tensor(f"group{g}")
+                for key, n in entries:
+                    store.put(_key(key), group[n])
+        return store, json.loads(header.get("meta", "{}"))
+
+
+def _key(key: list) -> tuple:
+    return tuple(k if isinstance(k, str) else int(k) for k in key)
+
 
 def check_views(dataset: DemoDataset, cfg: ModelConfig) -> None:
     """Refuse a camera layout the dataset cannot feed: a view it did not record, or a head view
@@ -126,6 +168,7 @@ class LatentBatcher:
         seed: int = 0,
         windows_per_episode: int = 10,
         resample_windows: bool = True,
+        cache_dir: str | Path | None = None,
     ):
         self.ds, self.vae, self.cfg = dataset, vae, model_cfg
         self.text = text or TextEncoder(max_tokens=model_cfg.text_tokens)
@@ -157,6 +200,9 @@ class LatentBatcher:
         self.action_norm = Normalizer.fit(np.concatenate(actions))
         self.descriptor_stats = dataset.descriptor_stats
         self.latents = LatentStore()
+        self.cache_path = None if cache_dir is None else Path(cache_dir) / self._cache_name()
+        if self.cache_path is not None and self.cache_path.exists():
+            self.latents, _ = LatentStore.load(self.cache_path)
 
     @classmethod
     def for_policy(cls, dataset: DemoDataset, policy: Policy, **kw) -> LatentBatcher:
@@ -172,6 +218,30 @@ class LatentBatcher:
         """The observation encoder of the policy this batcher trains (for ``variant``)."""
         cfg = self.cfg if variant is None else self.cfg.with_variant(variant)
         return ObservationEncoder(cfg, self.vae, self.text, self.descriptor_stats, self.state_norm)
+
+    def _cache_name(self) -> str:
+        """What the cached latents depend on: the data, the frozen VAE, the layout and the
+        frame geometry, the history and the future clip."""
+        c = self.cfg
+        what = [
+            self.ds.fingerprint(),
+            state_digest(self.vae),
+            list(c.views),
+            list(c.vae.image_size),
+            c.history_count,
+            c.condition_pad,
+            self.batch_cfg.future_frames,
+            self.batch_cfg.future_stride,
+        ]
+        return f"latents-{hashlib.sha256(json.dumps(what).encode()).hexdigest()[:16]}.safetensors"
+
+    def save_cache(self) -> Path | None:
+        """Write the latents encoded so far to ``cache_dir`` (None without one): a later batcher
+        on the same data, VAE and layout starts with them and skips the frozen VAE."""
+        if self.cache_path is None:
+            return None
+        self.cache_path.parent.mkdir(parents=True, exist_ok=True)
+        return self.latents.save(self.cache_path, {"windows": len(self.latents)})
 
     def policy(self, model):
         """``model`` as a ``Policy`` served with this batcher's VAE, text encoder, statistics,

@@ -53,3 +53,44 @@ def test_fixed_windows_bound_the_cache_of_a_long_run(batcher):
     for step in range(3 * per_epoch // 4):
         free.step_inputs(step, 4, variant="static")
     assert len(free.latents) > sizes[-1]
+
+
+def test_store_round_trips_through_a_file(tmp_path):
+    store = LatentStore(block=2)
+    want = {}
+    for i in range(5):
+        key = ("cond", "flow", i, 3 * i) if i % 2 else ("future", i, i)
+        z = torch.randn(4, 1 + i % 2, 2, 2)
+        store.put(key, z)
+        want[key] = z
+    path = store.save(tmp_path / "c.safetensors", {"windows": 5})
+    back, meta = LatentStore.load(path)
+    assert meta == {"windows": 5} and len(back) == 5
+    for key, z in want.items():
+        assert torch.equal(back.get(key), z)
+    (tmp_path / "bad.safetensors").write_bytes(b"not a cache")
+    with pytest.raises(Exception):
+        LatentStore.load(tmp_path / "bad.safetensors")
+
+
+def test_a_saved_cache_skips_the_vae_and_gives_the_same_batches(batcher, tmp_path, monkeypatch):
+    from dwamlib.train.data import LatentBatcher
+
+    first = LatentBatcher(batcher.ds, batcher.vae, batcher.cfg, cache_dir=tmp_path)
+    x1, f1, a1, _ = first.step_inputs(0, 4)
+    path = first.save_cache()
+    assert path.exists() and path.parent == tmp_path
+
+    def no_vae(*a, **kw):
+        raise AssertionError("the frozen VAE ran although its latents were cached")
+
+    second = LatentBatcher(batcher.ds, batcher.vae, batcher.cfg, cache_dir=tmp_path)
+    monkeypatch.setattr(second.vae, "encode", no_vae)
+    x2, f2, a2, _ = second.step_inputs(0, 4)
+    assert torch.equal(x1.cond_latents, x2.cond_latents) and torch.equal(f1, f2)
+    assert torch.equal(a1, a2)
+    # another layout is another cache: it does not read these latents
+    other = LatentBatcher(
+        batcher.ds, batcher.vae, batcher.cfg.with_views(("head", "side")), cache_dir=tmp_path
+    )
+    assert len(other.latents) == 0 and other.cache_path != path
