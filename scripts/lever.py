@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 LEVER_TRIALS, LEVER_SECONDS = 5, 8.0
@@ -29,6 +30,7 @@ def train(args) -> None:
 
     from dwamlib.dataset import DemoDataset
     from dwamlib.model import DynamicWAM
+    from dwamlib.model.config import AUX_TARGET_FIELDS
     from dwamlib.policy import Policy
     from dwamlib.train import stages
     from dwamlib.train.data import LatentBatcher
@@ -41,8 +43,13 @@ def train(args) -> None:
     model = init.model
     if args.views is not None:  # another camera layout: the weights carry over (3D RoPE)
         cfg = cfg.with_views(tuple(args.views.split(",")))
+    if args.aux_target:  # the auxiliary target head, new; everything else carries over
+        cfg = replace(cfg, aux_target_size=len(AUX_TARGET_FIELDS))
+    if cfg != init.cfg.with_variant(args.variant):
         moved = DynamicWAM(cfg)
-        moved.load_state_dict(model.state_dict(), strict=True)
+        missing, unexpected = moved.load_state_dict(model.state_dict(), strict=False)
+        if unexpected or any(not k.startswith("action.aux_head.") for k in missing):
+            raise SystemExit(f"{args.init} does not fit {cfg}: {missing} {unexpected}")
         model = moved
     batcher = LatentBatcher(
         ds,
@@ -73,6 +80,7 @@ def train(args) -> None:
         stage=args.stage,
         model=model,
         lambda_anneal_steps=max(1, args.steps // 8),
+        lambda_aux=args.lambda_aux,
     )
     if args.cache_dir and len(batcher.latents) > cached:
         print(f"latent cache: {len(batcher.latents)} entries in {batcher.save_cache()}")
@@ -170,6 +178,8 @@ def main() -> None:
     t.add_argument("--fresh-action", action="store_true", help="a new action expert")
     t.add_argument("--views", default=None, help="another camera layout, e.g. head,wrist")
     t.add_argument("--windows", type=int, default=10, help="windows per episode and epoch")
+    t.add_argument("--aux-target", action="store_true", help="add the auxiliary target-state head")
+    t.add_argument("--lambda-aux", type=float, default=0.1, help="its loss weight")
     t.add_argument(
         "--fixed-windows",
         action="store_true",

@@ -13,6 +13,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 
+# what the auxiliary target head regresses (from the recorded privileged state): the target
+# relative to the grip point (m) and the target's velocity (m/s)
+AUX_TARGET_FIELDS = ("dx", "dy", "dz", "vx", "vy", "vz")
+
 # views tiled below the head view, side by side at half its size (the release: two wrists)
 MAX_TILES = 2
 
@@ -82,6 +86,9 @@ class ModelConfig:
     # 4 "Observation layout"): the first view is the head camera, whose frames also feed the
     # history flow; the others are tiled below it at half its size; ("head",): one view
     views: tuple[str, ...] = ("head",)
+    # a training-only head on the state token that regresses the target's state relative to the
+    # grip point (AUX_TARGET_FIELDS; a lever of issue 15, not in the paper); 0: no head
+    aux_target_size: int = 0
     vae: VAEConfig = VAEConfig(
         latent_channels=48, image_size=(192, 160), spatial_downsamples=3, base_channels=96
     )
@@ -130,6 +137,11 @@ class ModelConfig:
             f"{self.heads * self.head_dim}",
         )
         need(self.history_count >= 1, "history_count", "must be >= 1")
+        need(
+            self.aux_target_size in (0, len(AUX_TARGET_FIELDS)),
+            "aux_target_size",
+            f"must be 0 (no auxiliary head) or {len(AUX_TARGET_FIELDS)} ({AUX_TARGET_FIELDS})",
+        )
         need(self.registers >= 0, "registers", "must be >= 0")
         need(
             self.variant in VARIANTS + CONTROL_VARIANTS,

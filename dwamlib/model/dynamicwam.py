@@ -35,6 +35,7 @@ class WAMOutput:
     u_action: torch.Tensor  # (B, H, A)
     video_kv: list | None = None  # per layer (k, v) of the video stream, each (B, nh, Lv, hd)
     qk: list | None = None  # per layer (q of the action stream, k of the video stream)
+    aux: torch.Tensor | None = None  # (B, aux_target_size): the auxiliary target head, if any
 
 
 @dataclass
@@ -178,6 +179,9 @@ class ActionExpert(nn.Module):
         self.head = nn.Linear(d, cfg.action_size)
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
+        # training only (a deviation from the paper, issue 15): the target's state relative to
+        # the grip point regressed from the state token's last hidden state
+        self.aux_head = nn.Linear(d, cfg.aux_target_size) if cfg.aux_target_size else None
 
     def context(self, x: WAMInputs) -> ActionContext:
         """The tokens that do not change while the actions are denoised (state, kinematic,
@@ -279,7 +283,10 @@ class DynamicWAM(nn.Module):
         u_v = None
         if run_video:
             u_v = self.video.decode(xv[:, v.n_cond :], v.e[:, v.n_cond :], v.future_frames)
-        return WAMOutput(u_v, u_a, kv if return_kv else None, qk if return_qk else None)
+        aux = None
+        if self.action.aux_head is not None:
+            aux = self.action.aux_head(self.action.head_norm(xa[:, 0]))  # (B, aux_target_size)
+        return WAMOutput(u_v, u_a, kv if return_kv else None, qk if return_qk else None, aux)
 
     # ----------------------------------------------------------------------------------------
     def loss(
@@ -291,12 +298,20 @@ class DynamicWAM(nn.Module):
         lambda_v: float = 1.0,
         generator: torch.Generator | None = None,
         noise: tuple[torch.Tensor, ...] | None = None,
+        aux_target: torch.Tensor | None = None,
+        lambda_aux: float = 0.0,
     ) -> dict[str, torch.Tensor]:
         """Joint flow-matching loss L_a + lambda_v L_v with independent noise levels.
 
         ``noise`` = (s_v (B,), s_a (B,), eps_v, eps_a), e.g. a slice of ``draw_noise`` for the
-        global batch; by default it is drawn from ``generator``.
+        global batch; by default it is drawn from ``generator``. With ``aux_target`` (B,
+        aux_target_size), standardised, the auxiliary head's mean squared error is added with
+        weight ``lambda_aux`` (``ModelConfig.aux_target_size`` > 0 only).
         """
+        if aux_target is not None and self.action.aux_head is None:
+            raise ValueError(
+                "aux_target given, but the model has no auxiliary head (aux_target_size 0)"
+            )
         if noise is None:
             noise = draw_noise(self.cfg, actions.shape[0], generator)
         dev = actions.device
@@ -313,7 +328,11 @@ class DynamicWAM(nn.Module):
         else:
             l_a = err_a.mean()
         l_v = (out.u_video - velocity_target(future_latents, eps_v)).pow(2).mean()
-        return {"loss": l_a + lambda_v * l_v, "action": l_a, "video": l_v}
+        parts = {"loss": l_a + lambda_v * l_v, "action": l_a, "video": l_v}
+        if aux_target is not None:
+            parts["aux"] = (out.aux - aux_target.to(out.aux)).pow(2).mean()
+            parts["loss"] = parts["loss"] + lambda_aux * parts["aux"]
+        return parts
 
     # sampling lives in dwamlib.model.sampling; these are its entry points
     def action_field(self, x: WAMInputs, num_steps: int | None = None, cache: bool = True, **kw):

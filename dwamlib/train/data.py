@@ -122,7 +122,11 @@ class LatentStore:
         from safetensors import safe_open
 
         store = cls(block)
-        with safe_open(str(path), framework="pt") as f:
+        try:
+            f = safe_open(str(path), framework="pt")
+        except Exception as e:  # safetensors raises its own error types for a damaged file
+            raise ValueError(f"{path} is not a readable latent cache: {e}") from e
+        with f:
             header = f.metadata() or {}
             if "index" not in header:
                 raise ValueError(f"{path} is not a latent cache (no index in its header)")
@@ -135,6 +139,18 @@ class LatentStore:
 
 def _key(key: list) -> tuple:
     return tuple(k if isinstance(k, str) else int(k) for k in key)
+
+
+def aux_target(ep) -> np.ndarray:
+    """(T, 6) the target relative to the grip point (m) and its velocity (m/s) of an episode,
+    from ``MovingTargetEnv.privileged_state`` (``AUX_TARGET_FIELDS``)."""
+    if ep.privileged is None:
+        raise ValueError(
+            f"the {ep.task} episode (seed {ep.seed}) was recorded without the privileged state the "
+            "auxiliary target head learns from: collect the dataset again with this dwamlib"
+        )
+    p = np.asarray(ep.privileged, np.float32)
+    return np.concatenate([p[:, 0:3] - p[:, 9:12], p[:, 3:6]], axis=1)
 
 
 def check_views(dataset: DemoDataset, cfg: ModelConfig) -> None:
@@ -199,6 +215,7 @@ class LatentBatcher:
         self.state_norm = Normalizer.fit(np.concatenate(states))
         self.action_norm = Normalizer.fit(np.concatenate(actions))
         self.descriptor_stats = dataset.descriptor_stats
+        self.aux_norm: Normalizer | None = None  # fitted when the auxiliary head first asks
         self.latents = LatentStore()
         self.cache_path = None if cache_dir is None else Path(cache_dir) / self._cache_name()
         if self.cache_path is not None and self.cache_path.exists():
@@ -308,8 +325,22 @@ class LatentBatcher:
         actions = torch.from_numpy(self.action_norm.normalise(b["actions"]))
         return x, fut, actions, torch.from_numpy(b["action_mask"])
 
+    def step_items(self, step: int, batch: int, rank: int = 0, world: int = 1) -> list:
+        """The (episode, step) windows of this process's share of global step ``step``."""
+        return self.stream.global_items(step, batch)[local_slice(batch, rank, world)]
+
     def step_inputs(
         self, step: int, batch: int, rank: int = 0, world: int = 1, variant: str | None = None
     ):
-        items = self.stream.global_items(step, batch)[local_slice(batch, rank, world)]
-        return self.inputs(items, variant)
+        return self.inputs(self.step_items(step, batch, rank, world), variant)
+
+    def aux_targets(self, items: list[tuple[int, int]]) -> torch.Tensor:
+        """The auxiliary head's standardised targets (B, 6) at the windows' boundaries: the
+        target relative to the grip point and its velocity (``AUX_TARGET_FIELDS``), from the
+        privileged state the demonstrations recorded."""
+        if self.aux_norm is None:
+            self.aux_norm = Normalizer.fit(
+                np.concatenate([aux_target(self.ds[i][0]) for i in range(len(self.ds))])
+            )
+        rows = [aux_target(self.ds[e][0])[t] for e, t in items]
+        return torch.from_numpy(self.aux_norm.normalise(np.stack(rows)))

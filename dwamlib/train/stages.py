@@ -399,9 +399,12 @@ def train_policy(
     model: DynamicWAM,
     lambda_anneal_steps: int = 100,
     video_lr_ratio: float = 0.2,
+    lambda_aux: float = 0.1,
     resume: bool = True,
 ) -> DynamicWAM:
-    """Stage 2 (video frozen, lambda_v = 0) or Stage 3 (joint) for one variant."""
+    """Stage 2 (video frozen, lambda_v = 0) or Stage 3 (joint) for one variant. A model with an
+    auxiliary target head (``ModelConfig.aux_target_size``) also regresses the target's state
+    relative to the grip point, weighted ``lambda_aux``."""
     if stage not in (2, 3):
         raise ValueError(f"stage must be 2 or 3, got {stage}")
     run = Path(run)
@@ -420,14 +423,16 @@ def train_policy(
 
     def loss_fn(step, micro, rank, world):
         sl = local_slice(cfg.batch_size, rank, world)
-        x, fut, actions, mask = batcher.step_inputs(
-            step * cfg.grad_accum + micro, cfg.batch_size, rank, world, variant=variant
-        )
+        items = batcher.step_items(step * cfg.grad_accum + micro, cfg.batch_size, rank, world)
+        x, fut, actions, mask = batcher.inputs(items, variant)
+        aux = batcher.aux_targets(items) if mcfg.aux_target_size else None
         noise = tuple(
             n[sl] for n in draw_noise(mcfg, cfg.batch_size, step_generator(cfg.seed, step, micro))
         )
         lv = 0.0 if stage == 2 else lambda_v(step, lambda_anneal_steps)
-        out = model.loss(x, fut, actions, mask, lambda_v=lv, noise=noise)
+        out = model.loss(
+            x, fut, actions, mask, lambda_v=lv, noise=noise, aux_target=aux, lambda_aux=lambda_aux
+        )
         out["lambda_v"] = torch.tensor(lv)
         return out
 

@@ -69,7 +69,7 @@ def test_store_round_trips_through_a_file(tmp_path):
     for key, z in want.items():
         assert torch.equal(back.get(key), z)
     (tmp_path / "bad.safetensors").write_bytes(b"not a cache")
-    with pytest.raises(Exception):
+    with pytest.raises(ValueError, match="not a readable latent cache"):
         LatentStore.load(tmp_path / "bad.safetensors")
 
 

@@ -1,0 +1,62 @@
+"""The auxiliary target head (a lever of the competent-policy study, not in the paper): a
+training-only regression of the target's state relative to the grip point from the state
+token."""
+
+import numpy as np
+import pytest
+import torch
+
+from dwamlib.model import DynamicWAM
+from dwamlib.model.config import AUX_TARGET_FIELDS
+from dwamlib.train.data import LatentBatcher
+
+
+@pytest.fixture(scope="module")
+def aux_batcher(batcher):
+    cfg = batcher.cfg.__class__.from_dict({**batcher.cfg.to_dict(), "aux_target_size": 6})
+    return LatentBatcher(batcher.ds, batcher.vae, cfg)
+
+
+def test_no_head_by_default(batcher):
+    model = DynamicWAM(batcher.cfg)
+    assert model.action.aux_head is None
+    assert not any("aux_head" in k for k in model.state_dict())
+    x, fut, act, mask = batcher.inputs([(0, 5)])
+    with pytest.raises(ValueError, match="no auxiliary head"):
+        model.loss(x, fut, act, mask, aux_target=torch.zeros(1, 6))
+
+
+def test_targets_are_the_recorded_relative_state_standardised(aux_batcher):
+    ep, _ = aux_batcher.ds[1]
+    got = aux_batcher.aux_targets([(1, 7), (1, 20)])
+    p = ep.privileged
+    raw = np.stack([np.r_[p[t, 0:3] - p[t, 9:12], p[t, 3:6]] for t in (7, 20)])
+    want = (raw - aux_batcher.aux_norm.mean) / aux_batcher.aux_norm.std
+    assert got.shape == (2, len(AUX_TARGET_FIELDS))
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-5, atol=1e-5)
+    assert np.linalg.norm(raw[0, :2]) > np.linalg.norm(raw[1, :2])  # the hand closes in
+
+
+def test_the_auxiliary_loss_falls_and_the_head_travels_with_the_policy(aux_batcher, tmp_path):
+    torch.manual_seed(0)
+    model = DynamicWAM(aux_batcher.cfg)
+    items = aux_batcher.step_items(0, 8)
+    x, fut, act, mask = aux_batcher.inputs(items)
+    aux = aux_batcher.aux_targets(items)
+    opt = torch.optim.AdamW(model.action.parameters(), 3e-3)
+    g = torch.Generator().manual_seed(0)
+    losses = []
+    for _ in range(40):
+        out = model.loss(
+            x, fut, act, mask, lambda_v=0.0, generator=g, aux_target=aux, lambda_aux=1.0
+        )
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+        losses.append(float(out["aux"].detach()))
+    assert losses[-1] < 0.3 * losses[0]
+    policy = aux_batcher.policy(model)
+    policy.save(tmp_path / "p")
+    back = type(policy).load(tmp_path / "p")
+    assert back.cfg.aux_target_size == 6
+    assert torch.equal(back.model.action.aux_head.weight, model.action.aux_head.weight)
