@@ -61,6 +61,15 @@ def train(args) -> None:
         cache_dir=args.cache_dir or None,
     )
     cached = len(batcher.latents)
+    if args.warm_cache and args.fixed_windows:  # encode the fixed windows once, keep them
+        from tqdm.auto import tqdm
+
+        items = batcher.stream.global_items(0, batcher.stream.per_epoch)
+        for i in tqdm(range(0, len(items), 64), desc="latent cache", unit="batch"):
+            batcher.inputs(items[i : i + 64], args.variant)
+        if args.cache_dir and len(batcher.latents) > cached:
+            print(f"latent cache: {len(batcher.latents)} entries in {batcher.save_cache()}")
+            cached = len(batcher.latents)
     if args.fresh_action:
         model = stages.build_policy_model(cfg, init.model.video.state_dict(), None)
     tcfg = TrainConfig(
@@ -184,6 +193,11 @@ def main() -> None:
         "--fixed-windows",
         action="store_true",
         help="the same windows every epoch: the latent cache is complete after one epoch",
+    )
+    t.add_argument(
+        "--warm-cache",
+        action="store_true",
+        help="with --fixed-windows: encode every window before training and save the cache",
     )
     t.add_argument(
         "--cache-dir",
