@@ -182,9 +182,8 @@ class Policy:
 
     def _encode(self, images, state, motion: MotionObservation, instruction: str, t0: float):
         """The checked observation through the encoder: (WAMInputs, the part timestamps)."""
+        self.encoder.check_cameras(images)
         for c in self.cameras:
-            if c not in images:
-                raise KeyError(f"the policy needs the {c!r} camera, got {list(images)}")
             _check_observation(images[c], state, c)
         t1 = time.perf_counter()
         cond = self.encoder.query_condition(images, motion)

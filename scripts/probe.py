@@ -28,6 +28,7 @@ import torch
 from torch import nn
 
 from dwamlib.baselines.data import load_steps
+from dwamlib.fr3 import relative_target
 from dwamlib.model.inputs import _to_tensor, compose_views
 from dwamlib.policy import Policy
 from dwamlib.utils.io import atomic_write_json
@@ -37,10 +38,9 @@ NEAR_CM = 5.0
 
 
 def targets(steps, idx: np.ndarray) -> np.ndarray:
-    p = steps.privileged[idx]
-    rel = (p[:, 0:2] - p[:, 9:11]) * 100.0  # target - grip point, cm
-    vel = p[:, 3:5] * 100.0  # cm/s
-    return np.concatenate([rel, vel], 1).astype(np.float32)
+    """(N, 4) the target's (x, y) relative to the grip point (cm) and its (vx, vy) (cm/s)."""
+    rel = relative_target(steps.privileged[idx])  # dx dy dz vx vy vz, m and m/s
+    return (rel[:, [0, 1, 3, 4]] * 100.0).astype(np.float32)
 
 
 def sample(steps, n: int, seed: int) -> np.ndarray:
@@ -131,7 +131,7 @@ def main() -> None:
     policy = Policy.load(args.policy)
     vae, cfg = policy.vae, policy.cfg
     cams = ["head"] + ([c for c in args.views.split(",") if c != "head"] if args.views else [])
-    tr, va = load_steps(args.data, "train", "head"), load_steps(args.data, "validation", "head")
+    tr, va = load_steps(args.data, "train", cams), load_steps(args.data, "validation", cams)
     itr, iva = sample(tr, args.train, 0), sample(va, args.validation, 1)
     ytr, yva = torch.from_numpy(targets(tr, itr)), torch.from_numpy(targets(va, iva))
 
@@ -162,20 +162,14 @@ def main() -> None:
         args.steps,
     )
     if len(cams) > 1:
-        from dwamlib.baselines.data import load_steps as _ls
-
         mcfg = cfg.with_views(tuple(cams))
-        extra = {}
-        for c in cams[1:]:
-            extra[c] = (_ls(args.data, "train", c).images, _ls(args.data, "validation", c).images)
 
-        def views(steps_images, idx, which):
-            return np.stack([steps_images] + [extra[c][which][idx] for c in cams[1:]], axis=1)
+        def views(steps, idx):
+            return np.stack([steps.views[c][idx] for c in cams], axis=1)
 
-        ctr = encode(vae, mcfg, views(ntr, itr, 0))
-        cva = encode(vae, mcfg, views(nva, iva, 1))
-        btr_l = encode(vae, mcfg, views(btr, tr.earlier(itr, GAP), 0))
-        bva_l = encode(vae, mcfg, views(bva, va.earlier(iva, GAP), 1))
+        ctr, cva = encode(vae, mcfg, views(tr, itr)), encode(vae, mcfg, views(va, iva))
+        btr_l = encode(vae, mcfg, views(tr, tr.earlier(itr, GAP)))
+        bva_l = encode(vae, mcfg, views(va, va.earlier(iva, GAP)))
         results["composite"] = fit(
             "composite " + ",".join(cams),
             torch.cat([ctr, btr_l], 1),

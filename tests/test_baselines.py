@@ -10,8 +10,8 @@ from dwamlib.baselines.data import load_steps
 from dwamlib.baselines.policy import task_of_instruction
 from dwamlib.dataset import CollectConfig, collect
 from dwamlib.eval import EvalConfig, evaluate
+from dwamlib.fr3 import PRIVILEGED_FIELDS, relative_target
 from dwamlib.sim import make_env
-from dwamlib.sim.env import PRIVILEGED_FIELDS
 from dwamlib.train.trainer import TrainConfig
 
 
@@ -30,6 +30,10 @@ def test_demonstrations_record_the_privileged_state_the_env_serves(demos):
     p = env.privileged_state()
     np.testing.assert_allclose(p[:3], env.target_position(), atol=1e-6)
     assert p[7] ** 2 + p[6] ** 2 == pytest.approx(1.0, abs=1e-5)  # (sin, cos) of the yaw
+    # the layout PRIVILEGED_FIELDS names, as the auxiliary head and the probes read it
+    rel = relative_target(p)
+    np.testing.assert_allclose(rel[:3], env.target_position() - env.ee_position(), atol=1e-6)
+    np.testing.assert_allclose(rel[3:], env.target_velocity(), atol=1e-6)
     env.close()
     # the first recorded step of line_cube seed 0 is the reset state
     first = load_steps(demos).privileged[0]

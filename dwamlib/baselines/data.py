@@ -9,7 +9,8 @@ masked). Images are loaded only when a reference needs them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -28,7 +29,8 @@ class StepArrays:
     action: np.ndarray  # (N, 8) float32, the command at each step
     episode_end: np.ndarray  # (N,) int64: index one past the episode's last step
     step: np.ndarray  # (N,) int64: the step within its episode
-    images: np.ndarray | None  # (N, H, W, 3) uint8, the camera's frames
+    images: np.ndarray | None  # (N, H, W, 3) uint8, the (first) camera's frames
+    views: dict[str, np.ndarray] = field(default_factory=dict)  # every loaded camera's frames
 
     def __len__(self) -> int:
         return len(self.state)
@@ -44,13 +46,16 @@ class StepArrays:
         return idx - np.minimum(self.step[idx], gap)
 
 
-def load_steps(root, split: str = "train", camera: str | None = None) -> StepArrays:
-    """The steps of a dataset's successful ``split`` episodes; ``camera`` also loads its frames.
+def load_steps(root, split: str = "train", camera: str | Sequence[str] | None = None) -> StepArrays:
+    """The steps of a dataset's successful ``split`` episodes; ``camera`` (a name or several)
+    also loads their frames (``images``: the first camera's, ``views``: each by name).
     Refuses episodes recorded without the privileged state."""
+    cams = [camera] if isinstance(camera, str) else list(camera or ())
     ds = DemoDataset(root, split)
     if len(ds) == 0:
         raise ValueError(f"{root} has no successful {split} episodes")
-    parts = {k: [] for k in ("state", "privileged", "task", "action", "end", "step", "images")}
+    parts = {k: [] for k in ("state", "privileged", "task", "action", "end", "step")}
+    frames = {c: [] for c in cams}
     n = 0
     for e in ds.entries:
         ep = load_episode(ds.root / "episodes" / f"{e['name']}.npz")
@@ -66,12 +71,13 @@ def load_steps(root, split: str = "train", camera: str | None = None) -> StepArr
         parts["action"].append(ep.action.astype(np.float32))
         parts["end"].append(np.full(t, n + t))
         parts["step"].append(np.arange(t))
-        if camera is not None:
-            if camera not in ep.images:
-                raise ValueError(f"{e['name']} has no {camera!r} images ({list(ep.images)})")
-            parts["images"].append(ep.images[camera])
+        for c in cams:
+            if c not in ep.images:
+                raise ValueError(f"{e['name']} has no {c!r} images ({list(ep.images)})")
+            frames[c].append(ep.images[c])
         n += t
-    cat = {k: np.concatenate(v) if v else None for k, v in parts.items()}
+    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    views = {c: np.concatenate(v) for c, v in frames.items()}
     return StepArrays(
         cat["state"],
         cat["privileged"],
@@ -79,5 +85,6 @@ def load_steps(root, split: str = "train", camera: str | None = None) -> StepArr
         cat["action"],
         cat["end"].astype(np.int64),
         cat["step"].astype(np.int64),
-        cat["images"],
+        views[cams[0]] if cams else None,
+        views,
     )

@@ -21,9 +21,9 @@ import torch
 
 from dwamlib.baselines.data import TASK_NAMES
 from dwamlib.baselines.nets import ChunkMLP, KeypointEncoder
+from dwamlib.fr3 import PRIVILEGED_FIELDS
 from dwamlib.model.checkpoint import load_checkpoint, load_state_strict, save_checkpoint
 from dwamlib.model.inputs import Normalizer
-from dwamlib.sim.env import PRIVILEGED_FIELDS
 from dwamlib.sim.tasks import TASKS
 
 KIND = "dwamlib-reference"

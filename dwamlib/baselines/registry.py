@@ -14,7 +14,7 @@ bc_image                  plain image behaviour cloning: the head frames at t an
 from __future__ import annotations
 
 from dwamlib.baselines.policy import VELOCITY_FIELDS, ReferenceConfig
-from dwamlib.sim.env import PRIVILEGED_FIELDS
+from dwamlib.fr3 import PRIVILEGED_FIELDS
 
 REFERENCES: dict[str, ReferenceConfig] = {
     c.name: c

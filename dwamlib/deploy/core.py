@@ -508,11 +508,7 @@ class RealCore:
         self.inference: InferenceProcess | None = None
 
     def _observe(self, images, state, motion) -> tuple:
-        missing = [c for c in self.policy.cameras if c not in images]
-        if missing:
-            raise KeyError(
-                f"the robot's images lack the policy's cameras {missing} (got {list(images)})"
-            )
+        self.policy.encoder.check_cameras(images)
         return {c: images[c] for c in self.policy.cameras}, np.asarray(state), motion
 
     def warm_up(self, proc: InferenceProcess, timeout: float = 120.0) -> dict[str, float]:

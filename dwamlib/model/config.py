@@ -221,8 +221,7 @@ class ModelConfig:
     def frame_size(self) -> tuple[int, int]:
         """(H, W) of the frames the VAE encodes: the head view at ``vae.image_size`` alone, or
         with the other views in a row of half-size tiles below it (``compose_views``)."""
-        h, w = self.vae.image_size
-        return (h + h // 2, w) if len(self.views) > 1 else (h, w)
+        return _frame_size(self.vae, self.views)
 
     def with_views(self, views: tuple[str, ...]) -> ModelConfig:
         """The same model on another camera layout (its latent grid follows the frame size)."""
@@ -321,9 +320,15 @@ def _fit_condition(base: dict, overrides: dict) -> dict:
 
 def _fit_views(vae: VAEConfig, views: tuple[str, ...]) -> dict:
     """``views`` and the latent grid of their composite frame."""
+    fh, fw = _frame_size(vae, views)
+    return dict(views=views, latent_grid=(fh // vae.spatial_factor, fw // vae.spatial_factor))
+
+
+def _frame_size(vae: VAEConfig, views: tuple[str, ...]) -> tuple[int, int]:
+    """(H, W) of the composite of ``views``: the head at ``vae.image_size``, the others in a row
+    of half-size tiles below it (``dwamlib.model.inputs.compose_views``)."""
     h, w = vae.image_size
-    fh = h + h // 2 if len(views) > 1 else h
-    return dict(views=views, latent_grid=(fh // vae.spatial_factor, w // vae.spatial_factor))
+    return (h + h // 2, w) if len(views) > 1 else (h, w)
 
 
 def _condition_frames(history_count: int, vae: VAEConfig) -> int:

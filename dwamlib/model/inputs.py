@@ -214,6 +214,15 @@ class ObservationEncoder:
         """Condition latents (B, C, Fc, h, w) of ``condition_video`` (arguments as there)."""
         return self.vae.encode(condition_video(current, flow_rgb, self.cfg, past_rgb))
 
+    def check_cameras(self, images: dict) -> None:
+        """Refuse a camera -> frame dict that lacks a view of the layout, by name."""
+        missing = [c for c in self.cfg.views if c not in images]
+        if missing:
+            raise KeyError(
+                f"the policy reads the cameras {list(self.cfg.views)}, missing {missing} "
+                f"(got {list(images)})"
+            )
+
     def views(self, images) -> np.ndarray:
         """The current frames of ``cfg.views`` from a camera -> (H, W, 3) dict: (1, V, H, W, 3).
         A single-view model also takes the head frame (H, W, 3) itself."""
@@ -223,12 +232,7 @@ class ObservationEncoder:
                     f"the layout {list(self.cfg.views)} needs a camera -> frame dict, got one array"
                 )
             return np.asarray(images)[None, None]
-        missing = [c for c in self.cfg.views if c not in images]
-        if missing:
-            raise KeyError(
-                f"the policy reads the cameras {list(self.cfg.views)}, missing {missing} "
-                f"(got {list(images)})"
-            )
+        self.check_cameras(images)
         sizes = {np.shape(images[c]) for c in self.cfg.views}
         if len(sizes) > 1:
             raise ValueError(f"the views {list(self.cfg.views)} differ in size: {sorted(sizes)}")

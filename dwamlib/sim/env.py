@@ -25,7 +25,15 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from dwamlib.fr3 import CONTROL_DT, CONTROL_HZ, HOME_Q, Q_MAX, Q_MIN, clip_command  # noqa: F401
+from dwamlib.fr3 import (  # noqa: F401
+    CONTROL_DT,
+    CONTROL_HZ,
+    HOME_Q,
+    PRIVILEGED_FIELDS,
+    Q_MAX,
+    Q_MIN,
+    clip_command,
+)
 from dwamlib.sim.robot import FINGER_MAX, GRIP_SITE, joint_ids
 from dwamlib.sim.scene import (
     CARRIER_JOINTS,
@@ -56,21 +64,6 @@ FAILURE_REASONS = (
 
 
 CLOCKS = ("frozen", "realtime")
-# the entries of MovingTargetEnv.privileged_state(), in order
-PRIVILEGED_FIELDS = (
-    "target_x",
-    "target_y",
-    "target_z",
-    "target_vx",
-    "target_vy",
-    "target_vz",
-    "target_yaw_sin",
-    "target_yaw_cos",
-    "carrier_yaw_rate",
-    "grip_x",
-    "grip_y",
-    "grip_z",
-)
 
 
 def check_clock(clock: str) -> str:

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from dwamlib.dataset import BatchConfig, DemoDataset, WindowSampler, make_batch
+from dwamlib.fr3 import relative_target
 from dwamlib.model.config import ModelConfig
 from dwamlib.model.inputs import Normalizer, ObservationEncoder, future_video
 from dwamlib.model.text import TextEncoder
@@ -141,16 +142,16 @@ def _key(key: list) -> tuple:
     return tuple(k if isinstance(k, str) else int(k) for k in key)
 
 
-def aux_target(ep) -> np.ndarray:
-    """(T, 6) the target relative to the grip point (m) and its velocity (m/s) of an episode,
-    from ``MovingTargetEnv.privileged_state`` (``AUX_TARGET_FIELDS``)."""
-    if ep.privileged is None:
+def aux_target(entry: dict, privileged: np.ndarray | None) -> np.ndarray:
+    """(T, 6) the target relative to the grip point (m) and its velocity (m/s) of an episode
+    (its manifest ``entry``), from its recorded ``MovingTargetEnv.privileged_state``
+    (``AUX_TARGET_FIELDS``)."""
+    if privileged is None:
         raise ValueError(
-            f"the {ep.task} episode (seed {ep.seed}) was recorded without the privileged state the "
+            f"the episode {entry['name']} was recorded without the privileged state the "
             "auxiliary target head learns from: collect the dataset again with this dwamlib"
         )
-    p = np.asarray(ep.privileged, np.float32)
-    return np.concatenate([p[:, 0:3] - p[:, 9:12], p[:, 3:6]], axis=1)
+    return relative_target(privileged)
 
 
 def check_views(dataset: DemoDataset, cfg: ModelConfig) -> None:
@@ -207,15 +208,20 @@ class LatentBatcher:
                 dataset.lengths(), windows_per_episode, seed=seed, resample=resample_windows
             )
         )
-        states, actions = [], []
+        states, actions, privileged = [], [], []
         for i in range(len(dataset)):
             ep, _ = dataset[i]
             states.append(ep.state)
             actions.append(ep.action)
+            privileged.append(ep.privileged)
         self.state_norm = Normalizer.fit(np.concatenate(states))
         self.action_norm = Normalizer.fit(np.concatenate(actions))
         self.descriptor_stats = dataset.descriptor_stats
-        self.aux_norm: Normalizer | None = None  # fitted when the auxiliary head first asks
+        # the recorded target state per episode (None where an episode lacks it), kept for the
+        # auxiliary head: its targets and their normaliser come from it when it first asks
+        self._privileged = privileged
+        self._aux: list[np.ndarray] | None = None
+        self.aux_norm: Normalizer | None = None
         self.latents = LatentStore()
         self.cache_path = None if cache_dir is None else Path(cache_dir) / self._cache_name()
         if self.cache_path is not None and self.cache_path.exists():
@@ -338,9 +344,9 @@ class LatentBatcher:
         """The auxiliary head's standardised targets (B, 6) at the windows' boundaries: the
         target relative to the grip point and its velocity (``AUX_TARGET_FIELDS``), from the
         privileged state the demonstrations recorded."""
-        if self.aux_norm is None:
-            self.aux_norm = Normalizer.fit(
-                np.concatenate([aux_target(self.ds[i][0]) for i in range(len(self.ds))])
-            )
-        rows = [aux_target(self.ds[e][0])[t] for e, t in items]
+        if self._aux is None:
+            self._aux = [aux_target(self.ds.entries[i], p) for i, p in enumerate(self._privileged)]
+            if self.aux_norm is None:
+                self.aux_norm = Normalizer.fit(np.concatenate(self._aux))
+        rows = [self._aux[e][t] for e, t in items]
         return torch.from_numpy(self.aux_norm.normalise(np.stack(rows)))

@@ -40,7 +40,7 @@ def test_the_runtime_hands_a_policy_every_view_it_reads(wrist_policy):
 
     images, extra = sim_observation(wrist_policy, frame, env)
     assert list(images) == ["head", "wrist"] and rendered == ["head", "wrist"] and extra == {}
-    with pytest.raises(KeyError, match="'wrist' camera"):
+    with pytest.raises(KeyError, match=r"missing \['wrist'\]"):
         wrist_policy.query({"head": images["head"]}, env.state(), None, "pick")
     out, trace = simulate_execution(
         wrist_policy, env, execution="sync", latency=0.0, seed=1, max_seconds=1.0
