@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +21,7 @@ from dwamlib.model.checkpoint import load_checkpoint, load_state_strict, save_ch
 from dwamlib.model.config import ModelConfig
 from dwamlib.model.dynamicwam import DynamicWAM
 from dwamlib.model.inputs import Normalizer, ObservationEncoder
-from dwamlib.model.sampling import action_field, predict, sample
+from dwamlib.model.sampling import action_field, draw_action_noise, predict, sample
 from dwamlib.model.text import TextEncoder
 from dwamlib.model.vae import CausalVideoVAE
 from dwamlib.motion import DescriptorStats, MotionConfig, MotionHistory, MotionObservation
@@ -164,6 +164,19 @@ class Policy:
         """The cameras a query reads (``ModelConfig.views``; the head camera first)."""
         return self.cfg.views
 
+    SAMPLER_FIELDS = ("sampling_steps", "cached_video_steps", "action_noise_scale")
+
+    def with_sampler(self, **fields) -> Policy:
+        """This policy sampling its chunks otherwise (``SAMPLER_FIELDS`` of its ``ModelConfig``,
+        e.g. ``action_noise_scale=0.0``); the weights are untouched. Changes it in place and
+        returns it; a saved policy keeps the setting."""
+        bad = sorted(set(fields) - set(self.SAMPLER_FIELDS))
+        if bad:
+            raise ValueError(f"{bad} are not sampler settings; those are {self.SAMPLER_FIELDS}")
+        self.cfg = replace(self.cfg, **fields)  # validated by ModelConfig
+        self.model.cfg = self.encoder.cfg = self.cfg
+        return self
+
     def new_history(self) -> MotionHistory:
         return MotionHistory(self.motion_cfg, keep_rgb=self.cfg.history_kind == "rgb")
 
@@ -259,7 +272,7 @@ class Policy:
     def _rtc_sample(self, x, prefix: RTCPrefix, num_steps, cache, generator) -> torch.Tensor:
         cfg = self.cfg
         field = action_field(self.model, x, num_steps, cache, generator=generator)
-        noise = torch.randn(1, cfg.chunk, cfg.action_size, generator=generator).to(field.dtype)
+        noise = draw_action_noise(cfg, 1, generator).to(field.dtype)
         y = np.zeros((cfg.chunk, cfg.action_size), dtype=np.float32)
         n = prefix.planned
         y[:n] = self.action_norm.normalise(prefix.actions[:n])

@@ -6,6 +6,9 @@ evaluate any policies on the study's fixed small protocol.
     python scripts/lever.py eval --policy L1=runs/levers/L1/policy --policy \\
         shipped=data/policies/full --out runs/levers/eval
     python scripts/lever.py fit --policy L1=runs/levers/L1/policy --data runs/levers/demos200
+    python scripts/lever.py eval --policy L2_n05=data/levers/L2 --out runs/levers/eval \
+        --sampler action_noise_scale=0.5          # the same weights, sampled otherwise
+    python scripts/lever.py grasp --policy L2=data/levers/L2   # where the gripper first shuts
 
 The protocol (README "Competent policies: the lever log"): the 12 tasks x 5 seeds
 (10000..10004), held-out instructions, the synchronous protocol (frozen clock, 16 actions per
@@ -43,12 +46,13 @@ def train(args) -> None:
     model = init.model
     if args.views is not None:  # another camera layout: the weights carry over (3D RoPE)
         cfg = cfg.with_views(tuple(args.views.split(",")))
-    if args.aux_target:  # the auxiliary target head, new; everything else carries over
-        cfg = replace(cfg, aux_target_size=len(AUX_TARGET_FIELDS))
+    if args.aux_target:  # the auxiliary target head or token, new; everything else carries over
+        cfg = replace(cfg, aux_target_size=len(AUX_TARGET_FIELDS), aux_target_mode=args.aux_mode)
     if cfg != init.cfg.with_variant(args.variant):
         moved = DynamicWAM(cfg)
         missing, unexpected = moved.load_state_dict(model.state_dict(), strict=False)
-        if unexpected or any(not k.startswith("action.aux_head.") for k in missing):
+        new = ("action.aux_head.", "action.target_estimator.", "action.target_in.")
+        if unexpected or any(not k.startswith(new) for k in missing):
             raise SystemExit(f"{args.init} does not fit {cfg}: {missing} {unexpected}")
         model = moved
     batcher = LatentBatcher(
@@ -96,11 +100,27 @@ def train(args) -> None:
     print(f"trained {args.out} in {(time.time() - t0) / 60:.1f} min")
 
 
+def sampler_fields(specs: list[str]) -> dict:
+    """``field=value`` pairs -> sampler settings (ints stay ints)."""
+    out = {}
+    for spec in specs:
+        k, v = spec.split("=", 1)
+        out[k] = int(v) if v.lstrip("-").isdigit() else float(v)
+    return out
+
+
 def evaluate(args) -> None:
     from dwamlib.eval import Protocol, success_table
     from dwamlib.eval.experiments.ablation import run_sync, strip
 
     pols = dict(p.split("=", 1) for p in args.policy)
+    sampler, source = sampler_fields(args.sampler), dict(pols)
+    if sampler:  # the same weights, sampled otherwise
+        from dwamlib.policy import Policy
+
+        for n, folder in pols.items():
+            p = Policy.load(folder).with_sampler(**sampler)
+            pols[n] = str(p.save(Path(args.out) / "policies" / n, {"weights_from": folder}))
     protocol = Protocol(
         Path(args.out),
         trials=args.trials,
@@ -113,10 +133,31 @@ def evaluate(args) -> None:
     log.parent.mkdir(parents=True, exist_ok=True)
     with log.open("a") as f:
         for n, b in blocks.items():
-            row = {"policy": n, "folder": pols[n], "note": args.note, **strip(b)}
+            row = {"policy": n, "folder": source[n], "note": args.note, **strip(b)}
             row["levels"] = {k: strip(v) for k, v in b["levels"].items()}
             row["protocol"] = {"trials": args.trials, "max_seconds": args.max_seconds}
+            if sampler:
+                row["sampler"] = sampler
             f.write(json.dumps(row) + "\n")
+
+
+def grasp(args) -> None:
+    """When and how far from the target each policy first shuts its gripper."""
+    import torch
+
+    from dwamlib.eval.diagnostics import grasp_timing
+    from dwamlib.sim import TASKS
+    from dwamlib.utils.io import atomic_write_json
+
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    results = json.loads(out.read_text()) if out.exists() else {}
+    for spec in args.policy:
+        n, folder = spec.split("=", 1)
+        r = grasp_timing(folder, list(TASKS), seeds=args.seeds, max_seconds=args.max_seconds)
+        results[n] = {"folder": folder, **r}
+        print(n, json.dumps({k: v for k, v in r.items() if k != "trials"}), flush=True)
+        atomic_write_json(out, results)
 
 
 def fit(args) -> None:
@@ -133,6 +174,7 @@ def fit(args) -> None:
     for spec in args.policy:
         n, folder = spec.split("=", 1)
         policy = Policy.load(folder)
+        policy.with_sampler(**sampler_fields(args.sampler))
         rows = {s: open_loop_error(policy, args.data, s, args.windows) for s in args.splits}
         results[n] = {"folder": folder, "data": args.data, **rows}
         print(n, json.dumps(rows), flush=True)
@@ -190,6 +232,13 @@ def main() -> None:
     t.add_argument("--aux-target", action="store_true", help="add the auxiliary target-state head")
     t.add_argument("--lambda-aux", type=float, default=0.1, help="its loss weight")
     t.add_argument(
+        "--aux-mode",
+        choices=("head", "token"),
+        default="head",
+        help="head: regressed from the state token; token: estimated from the condition "
+        "latents and fed to the state token (ModelConfig.aux_target_mode)",
+    )
+    t.add_argument(
         "--fixed-windows",
         action="store_true",
         help="the same windows every epoch: the latent cache is complete after one epoch",
@@ -213,6 +262,17 @@ def main() -> None:
     e.add_argument("--workers", type=int, default=2)
     e.add_argument("--log", default="results/levers.jsonl")
     e.add_argument("--note", default="")
+    e.add_argument(
+        "--sampler",
+        action="append",
+        default=[],
+        help="field=value of Policy.SAMPLER_FIELDS, e.g. action_noise_scale=0.5, sampling_steps=20",
+    )
+    gr = sub.add_parser("grasp", help="when and how far from the target the gripper first shuts")
+    gr.add_argument("--policy", action="append", required=True, help="name=folder")
+    gr.add_argument("--seeds", type=int, default=2, help="evaluation seeds per task")
+    gr.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
+    gr.add_argument("--out", default="results/grasp_timing.json")
     tb = sub.add_parser("table")
     f = sub.add_parser("fit", help="open-loop error on training and validation windows")
     f.add_argument("--policy", action="append", required=True, help="name=folder")
@@ -221,11 +281,12 @@ def main() -> None:
     f.add_argument("--windows", type=int, default=192)
     f.add_argument("--threads", type=int, default=2)
     f.add_argument("--out", default="results/open_loop.json")
+    f.add_argument("--sampler", action="append", default=[], help="as for eval")
     tb.add_argument("--log", default="results/levers.jsonl")
     tb.add_argument("--out", default="results/levers.md")
     tb.add_argument("--summary", default="", help="also write the rows into this summary.json")
     args = p.parse_args()
-    {"train": train, "eval": evaluate, "table": table, "fit": fit}[args.cmd](args)
+    {"train": train, "eval": evaluate, "table": table, "fit": fit, "grasp": grasp}[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -113,3 +113,29 @@ def test_open_loop_error_is_the_distance_to_the_demonstrated_chunks(tmp_path):
     far = np.abs(b["actions"][..., :7] - HOME_Q).mean(-1)[b["action_mask"]].mean()
     assert far > 0.1  # the demonstrations leave home: the test can tell
     assert abs(out["mae_rad"] - far) < 0.03
+
+
+def test_grasp_timing_finds_a_policy_that_shuts_its_gripper_at_once(tmp_path):
+    """A policy whose every command shuts the gripper closes in the first tick, as far from the
+    target as the episode starts."""
+    from dwamlib.eval.diagnostics import grasp_timing
+    from dwamlib.fr3 import relative_target
+    from dwamlib.model.inputs import Normalizer
+    from dwamlib.policy import Policy
+    from dwamlib.sim import make_env
+
+    policy = Policy.untrained(seed=0)
+    open_ = grasp_timing(policy, ["line_cube"], seeds=1, max_seconds=0.5)
+    assert open_["closed"] == 0 and open_["median_close_s"] is None
+    mean = policy.action_norm.mean.copy()
+    mean[7] = 0.0
+    policy.action_norm = Normalizer(mean, policy.action_norm.std)
+    out = grasp_timing(policy, ["line_cube"], seeds=1, max_seconds=0.5)
+    (t,) = out["trials"]
+    env = make_env("line_cube", seed=t["seed"], cameras=())
+    env.reset(t["seed"])
+    start_cm = 100 * np.linalg.norm(relative_target(env.privileged_state())[:2])
+    env.close()
+    assert out["closed"] == 1 and t["close_s"] == pytest.approx(0.0)
+    assert t["close_cm"] == pytest.approx(start_cm, abs=1.0) and not t["success"]
+    assert t["closest_cm"] <= t["close_cm"]

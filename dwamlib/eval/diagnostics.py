@@ -14,6 +14,10 @@ ahead in one episode and behind in the other (its errors are anti-correlated, op
 on windows of a dataset split (no simulator): equal on training and unseen windows means the
 policy underfits (more steps, capacity or better inputs help, more data of the same kind does
 not); lower on training windows means it overfits.
+
+``grasp_timing``: when and how far from the target a policy first commands its gripper shut
+(synchronous protocol): a policy that closes at the demonstrations' time whatever the distance
+replays their schedule instead of looking.
 """
 
 from __future__ import annotations
@@ -176,3 +180,68 @@ def noise_sensitivity(
         b = summarise(rows)[tag]
         result[str(s)] = {k: b[k] for k in ("successes", "trials", "sr", "sr_ci95", "ms")}
     return result
+
+
+def grasp_timing(policy, tasks: list[str], seeds: int = 2, max_seconds: float = 8.0) -> dict:
+    """Per trial (``seeds`` evaluation seeds per task, synchronous protocol, held-out
+    instructions): success, the closest horizontal approach of the grip point to the target
+    (cm), the time of its first closing (``MovingTargetEnv.close_events``: s, None if it never
+    closes) and the grip point's horizontal distance to the target then (cm); with medians.
+    ``policy``: a policy or its folder."""
+    import torch
+
+    from dwamlib.deploy.core import simulate_execution
+    from dwamlib.eval.rollout import load_any_policy
+    from dwamlib.fr3 import relative_target
+    from dwamlib.sim import make_env
+
+    if isinstance(policy, (str, Path)):
+        policy = load_any_policy(policy)
+    trials = []
+    for task in tasks:
+        for i in range(seeds):
+            seed = EVAL_SEED_OFFSET + i
+            env = make_env(
+                task, seed=seed, clock="frozen", cameras=policy.cameras, instructions="held_out"
+            )
+            dist: list[float] = []  # after every tick
+
+            def on_tick(k, ex, trace, env=env, dist=dist):
+                rel = relative_target(env.privileged_state())
+                dist.append(100 * float(np.linalg.norm(rel[:2])))
+
+            res, _ = simulate_execution(
+                policy,
+                env,
+                execution="sync",
+                latency=0.0,
+                seed=seed,
+                max_seconds=max_seconds,
+                generator=torch.Generator().manual_seed(seed),
+                on_tick=on_tick,
+            )
+            first = (env.close_events or [None])[0]
+            env.close()
+            trials.append(
+                {
+                    "task": task,
+                    "seed": seed,
+                    "success": bool(res["success"]),
+                    "closest_cm": float(min(dist)),
+                    "close_s": None if first is None else float(first["time"]),
+                    "close_cm": None if first is None else 100 * first["distance"],
+                }
+            )
+    closed = [t for t in trials if t["close_s"] is not None]
+
+    def med(key, rows):
+        return float(np.median([r[key] for r in rows])) if rows else None
+
+    return {
+        "trials": trials,
+        "successes": sum(t["success"] for t in trials),
+        "closed": len(closed),
+        "median_closest_cm": med("closest_cm", trials),
+        "median_close_s": med("close_s", closed),
+        "median_close_cm": med("close_cm", closed),
+    }

@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, replace
 # what the auxiliary target head regresses (from the recorded privileged state): the target
 # relative to the grip point (m) and the target's velocity (m/s)
 AUX_TARGET_FIELDS = ("dx", "dy", "dz", "vx", "vy", "vz")
+AUX_TARGET_MODES = ("head", "token")
 
 # views tiled below the head view, side by side at half its size (the release: two wrists)
 MAX_TILES = 2
@@ -81,6 +82,10 @@ class ModelConfig:
     shift: float = 5.0
     sampling_steps: int = 10
     cached_video_steps: int = 2  # full video forwards at action steps {0, 1}
+    # the scale of the action noise a chunk is sampled from (1: the paper's N(0, I); 0: the
+    # flow's deterministic path from the origin, a sampling temperature; an inference-time lever
+    # of issue 15, not in the paper; training always draws N(0, I))
+    action_noise_scale: float = 1.0
     variant: str = "full"
     # the camera layout of the observation (the release's multi-view composite, DESIGN section
     # 4 "Observation layout"): the first view is the head camera, whose frames also feed the
@@ -89,6 +94,12 @@ class ModelConfig:
     # a training-only head on the state token that regresses the target's state relative to the
     # grip point (AUX_TARGET_FIELDS; a lever of issue 15, not in the paper); 0: no head
     aux_target_size: int = 0
+    # with the auxiliary targets: "head" regresses them from the state token's last hidden
+    # state; "token" estimates them from the condition latents with a small conv net
+    # (TargetEstimator) and adds the estimate's embedding to the state token, so the action
+    # expert reads where the target is (the estimate is trained on the auxiliary loss and by the
+    # action loss through the token; inference computes it from the latents alone)
+    aux_target_mode: str = "head"
     vae: VAEConfig = VAEConfig(
         latent_channels=48, image_size=(192, 160), spatial_downsamples=3, base_channels=96
     )
@@ -121,6 +132,11 @@ class ModelConfig:
                 "must be an integer >= 1",
             )
         need(
+            isinstance(self.action_noise_scale, (int, float)) and self.action_noise_scale >= 0,
+            "action_noise_scale",
+            "must be a number >= 0",
+        )
+        need(
             self.action_layers == self.video_layers,
             "action_layers",
             f"joint attention pairs every layer: must equal video_layers={self.video_layers}",
@@ -137,6 +153,11 @@ class ModelConfig:
             f"{self.heads * self.head_dim}",
         )
         need(self.history_count >= 1, "history_count", "must be >= 1")
+        need(
+            self.aux_target_mode in AUX_TARGET_MODES,
+            "aux_target_mode",
+            f"must be one of {AUX_TARGET_MODES}",
+        )
         need(
             self.aux_target_size in (0, len(AUX_TARGET_FIELDS)),
             "aux_target_size",

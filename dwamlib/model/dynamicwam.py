@@ -48,6 +48,37 @@ class ActionContext:
     tail: torch.Tensor
     e0: torch.Tensor
     e06: torch.Tensor
+    target: torch.Tensor | None = None  # (B, 6) the TargetEstimator's estimate, if any
+
+
+class TargetEstimator(nn.Module):
+    """Where the target is, relative to the grip point, and how it moves (``AUX_TARGET_FIELDS``,
+    standardised), estimated from the condition latents (B, C, Fc, h, w) by a small conv net:
+    the ``aux_target_mode="token"`` lever (issue 15, not in the paper). The probe of the frozen
+    VAE's latents (``scripts/probe.py``) shows the position is there to about 1 cm."""
+
+    def __init__(self, cfg: ModelConfig, width: int = 64):
+        super().__init__()
+        frames = cfg.condition_latent_frames if cfg.uses_flow else 1
+        cin = cfg.latent_channels * frames
+        h, w = cfg.latent_grid
+        self.net = nn.Sequential(
+            nn.GroupNorm(1, cin),
+            nn.Conv2d(cin, width, 3, 1, 1),
+            nn.GELU(),
+            nn.Conv2d(width, width, 3, 1, 1),
+            nn.GELU(),
+            nn.Conv2d(width, width, 3, 2, 1),
+            nn.GELU(),
+            nn.Flatten(),
+            nn.Linear(width * ((h + 1) // 2) * ((w + 1) // 2), 2 * width),
+            nn.GELU(),
+            nn.Linear(2 * width, cfg.aux_target_size),
+        )
+
+    def forward(self, cond_latents: torch.Tensor) -> torch.Tensor:
+        b, c, f, h, w = cond_latents.shape
+        return self.net(cond_latents.reshape(b, c * f, h, w))
 
 
 @dataclass
@@ -181,7 +212,15 @@ class ActionExpert(nn.Module):
         nn.init.zeros_(self.head.bias)
         # training only (a deviation from the paper, issue 15): the target's state relative to
         # the grip point regressed from the state token's last hidden state
-        self.aux_head = nn.Linear(d, cfg.aux_target_size) if cfg.aux_target_size else None
+        # ("head"), or estimated from the condition latents and fed to the state token ("token")
+        token = bool(cfg.aux_target_size) and cfg.aux_target_mode == "token"
+        head = bool(cfg.aux_target_size) and not token
+        self.aux_head = nn.Linear(d, cfg.aux_target_size) if head else None
+        self.target_estimator = TargetEstimator(cfg) if token else None
+        self.target_in = nn.Linear(cfg.aux_target_size, d) if token else None
+        if token:  # a policy that gains the token starts out acting as before
+            nn.init.zeros_(self.target_in.weight)
+            nn.init.zeros_(self.target_in.bias)
 
     def context(self, x: WAMInputs) -> ActionContext:
         """The tokens that do not change while the actions are denoised (state, kinematic,
@@ -189,6 +228,10 @@ class ActionExpert(nn.Module):
         cfg, b = self.cfg, x.state.shape[0]
         t = self.type_embedding
         head = self.state_in(x.state)[:, None] + t[self.STATE]  # (B, 1, d)
+        target = None
+        if self.target_estimator is not None:
+            target = self.target_estimator(x.cond_latents)  # (B, 6)
+            head = head + self.target_in(target)[:, None]
         tail = []
         if self.kinematic is not None:
             tail.append(
@@ -200,7 +243,7 @@ class ActionExpert(nn.Module):
         tail = torch.cat(tail, dim=1) if tail else head[:, :0]  # (B, K + R, d)
         zero = torch.zeros(b, 1, device=head.device, dtype=head.dtype)
         e0, e06 = self.time(zero)  # (B, 1, d), (B, 1, 6, d)
-        return ActionContext(head, tail, e0, e06)
+        return ActionContext(head, tail, e0, e06, target)
 
     def embed(
         self,
@@ -258,7 +301,8 @@ class DynamicWAM(nn.Module):
         With ``cached_kv`` the video stream is not run: the action stream attends to the cached
         per-layer video keys and values and ``u_video`` is None.
         """
-        xa, ea, ea6 = self.action.embed(x, actions, sigma_a, action_context)  # (B, La, d)
+        ctx = action_context or self.action.context(x)
+        xa, ea, ea6 = self.action.embed(x, actions, sigma_a, ctx)  # (B, La, d)
         run_video = cached_kv is None
         if run_video:
             v = self.video.embed(x.cond_latents, future, sigma_v, x.text)
@@ -283,7 +327,7 @@ class DynamicWAM(nn.Module):
         u_v = None
         if run_video:
             u_v = self.video.decode(xv[:, v.n_cond :], v.e[:, v.n_cond :], v.future_frames)
-        aux = None
+        aux = ctx.target  # the estimate the state token read ("token"), or the head's
         if self.action.aux_head is not None:
             aux = self.action.aux_head(self.action.head_norm(xa[:, 0]))  # (B, aux_target_size)
         return WAMOutput(u_v, u_a, kv if return_kv else None, qk if return_qk else None, aux)
@@ -308,7 +352,7 @@ class DynamicWAM(nn.Module):
         aux_target_size), standardised, the auxiliary head's mean squared error is added with
         weight ``lambda_aux`` (``ModelConfig.aux_target_size`` > 0 only).
         """
-        if aux_target is not None and self.action.aux_head is None:
+        if aux_target is not None and not self.cfg.aux_target_size:
             raise ValueError(
                 "aux_target given, but the model has no auxiliary head (aux_target_size 0)"
             )

@@ -94,6 +94,13 @@ class ActionField:
         return m(x, None, None, a, sb, cached_kv=kv, action_context=self._ctx).u_action
 
 
+def draw_action_noise(cfg, batch: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Initial noise of an action chunk (B, H, A): N(0, I) scaled by ``cfg.action_noise_scale``
+    (the same draw from ``generator`` whatever the scale)."""
+    eps = torch.randn(batch, cfg.chunk, cfg.action_size, generator=generator)
+    return eps * cfg.action_noise_scale if cfg.action_noise_scale != 1.0 else eps
+
+
 def draw_video_noise(cfg, batch: int, generator: torch.Generator | None = None) -> torch.Tensor:
     """Initial noise of the future latents (B, C, Ff, h, w)."""
     shape = (batch, cfg.latent_channels, cfg.future_latent_frames, *cfg.latent_grid)
@@ -133,7 +140,7 @@ def sample(
     if noise is None:
         noise = (
             draw_video_noise(cfg, x.batch, generator),
-            torch.randn(x.batch, cfg.chunk, cfg.action_size, generator=generator),
+            draw_action_noise(cfg, x.batch, generator),
         )
     field = action_field(model, x, num_steps, cache, noise[0], video_every_step=video_every_step)
     a, sig = noise[1].to(field.device, field.dtype), field.sigmas  # a: (B, H, A)

@@ -445,7 +445,18 @@ class MovingTargetEnv:
         u = v / sp if sp > 1e-6 else np.array([1.0, 0.0])
         along = float(rel[:2] @ u)
         across = float(np.hypot(rel[:2] @ np.array([-u[1], u[0]]), rel[2]))
-        self._close_events.append(dict(time=self.time, along=along, across=across))
+        self._close_events.append(
+            dict(
+                time=self.time, along=along, across=across, distance=float(np.linalg.norm(rel[:2]))
+            )
+        )
+
+    @property
+    def close_events(self) -> list[dict]:
+        """Every closing of the gripper this episode (a command crossing 0.5 downwards): the
+        time (s) and where the target was relative to the grip point (m): along and across its
+        motion and the horizontal distance."""
+        return [dict(e) for e in self._close_events]
 
     def _evaluate(self, clipped_pos: int, clipped_vel: int) -> StepInfo:
         lift = self.lift()

@@ -60,3 +60,50 @@ def test_the_auxiliary_loss_falls_and_the_head_travels_with_the_policy(aux_batch
     back = type(policy).load(tmp_path / "p")
     assert back.cfg.aux_target_size == 6
     assert torch.equal(back.model.action.aux_head.weight, model.action.aux_head.weight)
+
+
+@pytest.fixture(scope="module")
+def token_batcher(batcher):
+    d = {**batcher.cfg.to_dict(), "aux_target_size": 6, "aux_target_mode": "token"}
+    return LatentBatcher(batcher.ds, batcher.vae, batcher.cfg.__class__.from_dict(d))
+
+
+def test_a_policy_that_gains_the_target_token_acts_as_before(batcher, token_batcher):
+    torch.manual_seed(0)
+    base = DynamicWAM(batcher.cfg).eval()
+    torch.nn.init.normal_(base.action.head.weight, std=0.2)
+    grown = DynamicWAM(token_batcher.cfg).eval()
+    missing, unexpected = grown.load_state_dict(base.state_dict(), strict=False)
+    assert not unexpected and missing
+    assert all(k.startswith(("action.target_estimator.", "action.target_in.")) for k in missing)
+    assert grown.action.aux_head is None
+    x, fut, act, _ = batcher.inputs([(0, 5), (1, 9)])
+    s = torch.full((2,), 0.5)
+    a = base(x, fut, s, act, s)
+    b = grown(x, fut, s, act, s)
+    assert torch.equal(a.u_action, b.u_action) and a.aux is None
+    assert b.aux.shape == (2, len(AUX_TARGET_FIELDS))
+    # the estimate reads the condition latents
+    x2 = type(x)(**{**x.__dict__, "cond_latents": x.cond_latents.flip(-1)})
+    assert not torch.allclose(grown(x2, fut, s, act, s).aux, b.aux)
+
+
+def test_the_target_estimate_learns_and_then_moves_the_actions(token_batcher):
+    torch.manual_seed(0)
+    model = DynamicWAM(token_batcher.cfg)
+    items = token_batcher.step_items(0, 8)
+    x, fut, act, mask = token_batcher.inputs(items)
+    aux = token_batcher.aux_targets(items)
+    opt = torch.optim.AdamW(model.action.parameters(), 3e-3)
+    g = torch.Generator().manual_seed(0)
+    losses = []
+    for _ in range(40):
+        out = model.loss(
+            x, fut, act, mask, lambda_v=0.0, generator=g, aux_target=aux, lambda_aux=1.0
+        )
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+        losses.append(float(out["aux"].detach()))
+    assert losses[-1] < 0.3 * losses[0]
+    assert model.action.target_in.weight.abs().sum() > 0  # the action loss taught the token
