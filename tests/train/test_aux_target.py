@@ -17,6 +17,28 @@ def aux_batcher(batcher):
     return LatentBatcher(batcher.ds, batcher.vae, cfg)
 
 
+def fit_on_one_batch(batcher, steps: int = 40):
+    """A fresh model's action expert trained on one batch with the auxiliary loss at weight 1:
+    (the model, the auxiliary loss per step)."""
+    torch.manual_seed(0)
+    model = DynamicWAM(batcher.cfg)
+    items = batcher.step_items(0, 8)
+    x, fut, act, mask = batcher.inputs(items)
+    aux = batcher.aux_targets(items)
+    opt = torch.optim.AdamW(model.action.parameters(), 3e-3)
+    g = torch.Generator().manual_seed(0)
+    losses = []
+    for _ in range(steps):
+        out = model.loss(
+            x, fut, act, mask, lambda_v=0.0, generator=g, aux_target=aux, lambda_aux=1.0
+        )
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+        losses.append(float(out["aux"].detach()))
+    return model, losses
+
+
 def test_no_head_by_default(batcher):
     model = DynamicWAM(batcher.cfg)
     assert model.action.aux_head is None
@@ -38,22 +60,7 @@ def test_targets_are_the_recorded_relative_state_standardised(aux_batcher):
 
 
 def test_the_auxiliary_loss_falls_and_the_head_travels_with_the_policy(aux_batcher, tmp_path):
-    torch.manual_seed(0)
-    model = DynamicWAM(aux_batcher.cfg)
-    items = aux_batcher.step_items(0, 8)
-    x, fut, act, mask = aux_batcher.inputs(items)
-    aux = aux_batcher.aux_targets(items)
-    opt = torch.optim.AdamW(model.action.parameters(), 3e-3)
-    g = torch.Generator().manual_seed(0)
-    losses = []
-    for _ in range(40):
-        out = model.loss(
-            x, fut, act, mask, lambda_v=0.0, generator=g, aux_target=aux, lambda_aux=1.0
-        )
-        opt.zero_grad()
-        out["loss"].backward()
-        opt.step()
-        losses.append(float(out["aux"].detach()))
+    model, losses = fit_on_one_batch(aux_batcher)
     assert losses[-1] < 0.3 * losses[0]
     policy = aux_batcher.policy(model)
     policy.save(tmp_path / "p")
@@ -89,21 +96,6 @@ def test_a_policy_that_gains_the_target_token_acts_as_before(batcher, token_batc
 
 
 def test_the_target_estimate_learns_and_then_moves_the_actions(token_batcher):
-    torch.manual_seed(0)
-    model = DynamicWAM(token_batcher.cfg)
-    items = token_batcher.step_items(0, 8)
-    x, fut, act, mask = token_batcher.inputs(items)
-    aux = token_batcher.aux_targets(items)
-    opt = torch.optim.AdamW(model.action.parameters(), 3e-3)
-    g = torch.Generator().manual_seed(0)
-    losses = []
-    for _ in range(40):
-        out = model.loss(
-            x, fut, act, mask, lambda_v=0.0, generator=g, aux_target=aux, lambda_aux=1.0
-        )
-        opt.zero_grad()
-        out["loss"].backward()
-        opt.step()
-        losses.append(float(out["aux"].detach()))
+    model, losses = fit_on_one_batch(token_batcher)
     assert losses[-1] < 0.3 * losses[0]
     assert model.action.target_in.weight.abs().sum() > 0  # the action loss taught the token
