@@ -174,9 +174,12 @@ def fit(args) -> None:
     for spec in args.policy:
         n, folder = spec.split("=", 1)
         policy = Policy.load(folder)
-        policy.with_sampler(**sampler_fields(args.sampler))
+        sampler = sampler_fields(args.sampler)
+        policy.with_sampler(**sampler)
         rows = {s: open_loop_error(policy, args.data, s, args.windows) for s in args.splits}
         results[n] = {"folder": folder, "data": args.data, **rows}
+        if sampler:
+            results[n]["sampler"] = sampler
         print(n, json.dumps(rows), flush=True)
         atomic_write_json(out, results)
 

@@ -75,6 +75,10 @@ class LatentStore:
     def __contains__(self, key: tuple) -> bool:
         return key in self._index
 
+    def keys(self) -> list[tuple]:
+        """The stored keys, in the order they were stored."""
+        return list(self._index)
+
     def _slot(self, shape: tuple, n: int) -> torch.Tensor:
         return self._blocks[shape][n // self.block][n % self.block]
 

@@ -66,6 +66,7 @@ def test_store_round_trips_through_a_file(tmp_path):
     path = store.save(tmp_path / "c.safetensors", {"windows": 5})
     back, meta = LatentStore.load(path)
     assert meta == {"windows": 5} and len(back) == 5
+    assert store.keys() == list(want) and sorted(back.keys(), key=str) == sorted(want, key=str)
     for key, z in want.items():
         assert torch.equal(back.get(key), z)
     (tmp_path / "bad.safetensors").write_bytes(b"not a cache")
