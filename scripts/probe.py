@@ -72,7 +72,7 @@ def errors(pred: torch.Tensor, y: torch.Tensor) -> dict:
 
 
 class Probe(nn.Module):
-    def __init__(self, cin: int, size: int):
+    def __init__(self, cin: int, size: int, outputs: int = 4):
         super().__init__()
         layers, c = [], cin
         while size > 8:  # pixels: stride-2 convs down to the latents' 8 x 8
@@ -80,22 +80,24 @@ class Probe(nn.Module):
             c, size = 64, size // 2
         layers += [nn.Conv2d(c, 128, 3, 1, 1), nn.GELU(), nn.Conv2d(128, 128, 3, 1, 1), nn.GELU()]
         self.conv = nn.Sequential(*layers)
-        self.head = nn.Sequential(nn.Flatten(), nn.LazyLinear(256), nn.GELU(), nn.Linear(256, 4))
+        self.head = nn.Sequential(
+            nn.Flatten(), nn.LazyLinear(256), nn.GELU(), nn.Linear(256, outputs)
+        )
 
     def forward(self, x):
         return self.head(self.conv(x))
 
 
-def fit(name, xtr, ytr, xva, yva, steps: int, seed: int = 0) -> dict:
+def train_probe(xtr, ytr, steps: int, seed: int = 0):
+    """A ``Probe`` trained on standardised inputs and targets: ``predict(x)`` in target units."""
     torch.manual_seed(seed)
     mu, sd = xtr.mean((0, 2, 3), keepdim=True), xtr.std((0, 2, 3), keepdim=True) + 1e-6
     ym, ys = ytr.mean(0), ytr.std(0) + 1e-6
-    net = Probe(xtr.shape[1], xtr.shape[-1])
+    net = Probe(xtr.shape[1], xtr.shape[-1], ytr.shape[1])
     net(xtr[:2])
     opt = torch.optim.AdamW(net.parameters(), 1e-3, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, 1e-3, total_steps=steps)
     g = torch.Generator().manual_seed(seed)
-    t0 = time.time()
     for _ in range(steps):
         i = torch.randint(0, len(xtr), (64,), generator=g)
         loss = ((net((xtr[i] - mu) / sd) - (ytr[i] - ym) / ys) ** 2).mean()
@@ -104,13 +106,21 @@ def fit(name, xtr, ytr, xva, yva, steps: int, seed: int = 0) -> dict:
         opt.step()
         sched.step()
     net.eval()
-    with torch.no_grad():
 
-        def err(x, y):
-            pred = torch.cat([net((x[j : j + 256] - mu) / sd) for j in range(0, len(x), 256)])
-            return errors(pred * ys + ym, y)
+    @torch.no_grad()
+    def predict(x):
+        return torch.cat([net((x[j : j + 256] - mu) / sd) for j in range(0, len(x), 256)]) * ys + ym
 
-        out = {"train": err(xtr[:1500], ytr[:1500]), "validation": err(xva, yva)}
+    return predict
+
+
+def fit(name, xtr, ytr, xva, yva, steps: int, seed: int = 0) -> dict:
+    t0 = time.time()
+    predict = train_probe(xtr, ytr, steps, seed)
+    out = {
+        "train": errors(predict(xtr[:1500]), ytr[:1500]),
+        "validation": errors(predict(xva), yva),
+    }
     out["seconds"] = round(time.time() - t0, 1)
     print(name, json.dumps(out), flush=True)
     return out

@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 import torch
-from probe import Probe
+from probe import train_probe
 
 from dwamlib.dataset import DemoDataset
 from dwamlib.train.data import LatentStore, aux_target
@@ -49,31 +49,13 @@ def windows(store: LatentStore, ds: DemoDataset, limit: int):
 
 
 def fit(x, y, held, steps: int, seed: int = 0) -> dict:
-    xtr, xva, ytr, yva = x[~held], x[held], y[~held], y[held]
-    mu, sd = xtr.mean((0, 2, 3), keepdim=True), xtr.std((0, 2, 3), keepdim=True) + 1e-6
-    ym, ys = ytr.mean(0), ytr.std(0) + 1e-6
-    torch.manual_seed(seed)
-    net = Probe(x.shape[1], x.shape[-1])
-    net.head[-1] = torch.nn.Linear(256, y.shape[1])
-    net(xtr[:2])
-    opt = torch.optim.AdamW(net.parameters(), 1e-3, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, 1e-3, total_steps=steps)
-    g = torch.Generator().manual_seed(seed)
     t0 = time.time()
-    for _ in range(steps):
-        i = torch.randint(0, len(xtr), (64,), generator=g)
-        loss = ((net((xtr[i] - mu) / sd) - (ytr[i] - ym) / ys) ** 2).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-    with torch.no_grad():
-        p = torch.cat([net((xva[j : j + 512] - mu) / sd) for j in range(0, len(xva), 512)])
-        p = p * ys + ym
+    yva = y[held]
+    p = train_probe(x[~held], y[~held], steps, seed)(x[held])
     return {
         "position_cm": float((p[:, :2] - yva[:, :2]).norm(dim=1).mean() * 100),
         "velocity_cm_s": float((p[:, 3:5] - yva[:, 3:5]).norm(dim=1).mean() * 100),
-        "standardised_mse": float((((p - yva) / ys) ** 2).mean()),
+        "standardised_mse": float((((p - yva) / y[~held].std(0)) ** 2).mean()),
         "seconds": round(time.time() - t0, 1),
     }
 
