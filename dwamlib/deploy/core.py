@@ -28,6 +28,7 @@ import numpy as np
 from dwamlib.deploy.inference import InferenceError, InferenceProcess
 from dwamlib.deploy.robot import Robot, SafetyLayer
 from dwamlib.fr3 import CONTROL_DT
+from dwamlib.model.inputs import check_cameras
 from dwamlib.rtc import (
     JOINS,
     ActionQueue,
@@ -508,7 +509,7 @@ class RealCore:
         self.inference: InferenceProcess | None = None
 
     def _observe(self, images, state, motion) -> tuple:
-        self.policy.encoder.check_cameras(images)
+        check_cameras(images, self.policy.cameras)  # any policy object with its cameras
         return {c: images[c] for c in self.policy.cameras}, np.asarray(state), motion
 
     def warm_up(self, proc: InferenceProcess, timeout: float = 120.0) -> dict[str, float]:

@@ -191,6 +191,15 @@ def future_video(current: np.ndarray, future: np.ndarray, cfg: ModelConfig) -> t
     return _to_tensor(np.concatenate([cur, compose_views(future, cfg)], axis=1))
 
 
+def check_cameras(images: dict, cameras) -> None:
+    """Refuse a camera -> frame dict that lacks one of ``cameras`` (a policy's views), by name."""
+    missing = [c for c in cameras if c not in images]
+    if missing:
+        raise KeyError(
+            f"the policy reads the cameras {list(cameras)}, missing {missing} (got {list(images)})"
+        )
+
+
 class ObservationEncoder:
     """Observations -> ``WAMInputs`` with a policy's frozen VAE, text encoder, descriptor
     statistics and state normalisation.
@@ -216,12 +225,7 @@ class ObservationEncoder:
 
     def check_cameras(self, images: dict) -> None:
         """Refuse a camera -> frame dict that lacks a view of the layout, by name."""
-        missing = [c for c in self.cfg.views if c not in images]
-        if missing:
-            raise KeyError(
-                f"the policy reads the cameras {list(self.cfg.views)}, missing {missing} "
-                f"(got {list(images)})"
-            )
+        check_cameras(images, self.cfg.views)
 
     def views(self, images) -> np.ndarray:
         """The current frames of ``cfg.views`` from a camera -> (H, W, 3) dict: (1, V, H, W, 3).
