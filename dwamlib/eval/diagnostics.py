@@ -72,22 +72,36 @@ def open_loop_error(
     }
 
 
-def _episode_offsets(policy, task: str, seed: int, ticks: list[int]) -> dict[int, float]:
+def _sync_episode(policy, task: str, seed: int, max_seconds: float, on_tick) -> tuple[dict, list]:
+    """One trial of the synchronous protocol (frozen clock, no latency, held-out instructions,
+    the trial's seeded generator) calling ``on_tick(k, env)`` after every tick; returns the
+    result and the environment's ``close_events``."""
     import torch
 
     from dwamlib.deploy.core import simulate_execution
     from dwamlib.sim import make_env
 
-    env = make_env(
-        task,
-        seed=seed,
-        clock="frozen",
-        cameras=policy.cameras,
-        instructions="held_out",
-    )
+    env = make_env(task, seed=seed, clock="frozen", cameras=policy.cameras, instructions="held_out")
+    try:
+        res, _ = simulate_execution(
+            policy,
+            env,
+            execution="sync",
+            latency=0.0,
+            seed=seed,
+            max_seconds=max_seconds,
+            generator=torch.Generator().manual_seed(seed),
+            on_tick=lambda k, ex, trace: on_tick(k, env),
+        )
+        return res, list(env.close_events)
+    finally:
+        env.close()
+
+
+def _episode_offsets(policy, task: str, seed: int, ticks: list[int]) -> dict[int, float]:
     out: dict[int, float] = {}
 
-    def on_tick(k, ex, trace):
+    def on_tick(k, env):
         if k + 1 in ticks:  # the state after tick k's action: time (k + 1) dt
             v = env.target_velocity()
             speed = float(np.linalg.norm(v[:2]))
@@ -95,17 +109,7 @@ def _episode_offsets(policy, task: str, seed: int, ticks: list[int]) -> dict[int
                 off = env.ee_position() - env.target_position()
                 out[k + 1] = float(off[:2] @ (v[:2] / speed))
 
-    simulate_execution(
-        policy,
-        env,
-        execution="sync",
-        latency=0.0,
-        seed=seed,
-        max_seconds=(max(ticks) + 1) * CONTROL_DT,
-        generator=torch.Generator().manual_seed(seed),
-        on_tick=on_tick,
-    )
-    env.close()
+    _sync_episode(policy, task, seed, (max(ticks) + 1) * CONTROL_DT, on_tick)
     return out
 
 
@@ -188,12 +192,8 @@ def grasp_timing(policy, tasks: list[str], seeds: int = 2, max_seconds: float = 
     (cm), the time of its first closing (``MovingTargetEnv.close_events``: s, None if it never
     closes) and the grip point's horizontal distance to the target then (cm); with medians.
     ``policy``: a policy or its folder."""
-    import torch
-
-    from dwamlib.deploy.core import simulate_execution
     from dwamlib.eval.rollout import load_any_policy
     from dwamlib.fr3 import relative_target
-    from dwamlib.sim import make_env
 
     if isinstance(policy, (str, Path)):
         policy = load_any_policy(policy)
@@ -201,27 +201,14 @@ def grasp_timing(policy, tasks: list[str], seeds: int = 2, max_seconds: float = 
     for task in tasks:
         for i in range(seeds):
             seed = EVAL_SEED_OFFSET + i
-            env = make_env(
-                task, seed=seed, clock="frozen", cameras=policy.cameras, instructions="held_out"
-            )
             dist: list[float] = []  # after every tick
 
-            def on_tick(k, ex, trace, env=env, dist=dist):
+            def on_tick(k, env, dist=dist):
                 rel = relative_target(env.privileged_state())
                 dist.append(100 * float(np.linalg.norm(rel[:2])))
 
-            res, _ = simulate_execution(
-                policy,
-                env,
-                execution="sync",
-                latency=0.0,
-                seed=seed,
-                max_seconds=max_seconds,
-                generator=torch.Generator().manual_seed(seed),
-                on_tick=on_tick,
-            )
-            first = (env.close_events or [None])[0]
-            env.close()
+            res, events = _sync_episode(policy, task, seed, max_seconds, on_tick)
+            first = (events or [None])[0]
             trials.append(
                 {
                     "task": task,

@@ -22,6 +22,30 @@ def _free_port():
         return s.getsockname()[1]
 
 
+def _green_pixels(img):
+    return int((np.abs(img - GREEN).sum(-1) < 60).sum())
+
+
+def _screenshot(url, shot, budget_ms):
+    run = subprocess.run(
+        [
+            CHROMIUM,
+            "--headless=new",
+            "--no-sandbox",
+            "--use-angle=swiftshader",
+            "--enable-unsafe-swiftshader",
+            "--window-size=800,600",
+            f"--virtual-time-budget={budget_ms}",
+            f"--screenshot={shot}",
+            url,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert shot.exists(), run.stderr[-2000:]
+
+
 @pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium (.ci/run installs it)")
 def test_headless_chromium_renders_the_scene_and_the_chunk(tmp_path):
     env = make_env("tt_cube", cameras=())
@@ -42,31 +66,19 @@ def test_headless_chromium_renders_the_scene_and_the_chunk(tmp_path):
         assert np.linalg.norm(path[-1] - path[0]) > 0.1
         names = set(viewer.node_names())
         assert {"/world/target/target_geom", "/cameras/head"} <= names
-        shot = tmp_path / "viewer.png"
-        run = subprocess.run(
-            [
-                CHROMIUM,
-                "--headless=new",
-                "--no-sandbox",
-                "--use-angle=swiftshader",
-                "--enable-unsafe-swiftshader",
-                "--window-size=800,600",
-                "--virtual-time-budget=8000",
-                f"--screenshot={shot}",
-                viewer.url,
-            ],
-            capture_output=True,
-            text=True,
-            timeout=180,
-        )
-        assert shot.exists(), run.stderr[-2000:]
+        # Under a loaded machine the page can take a while to receive the scene: retake the
+        # screenshot with a longer virtual-time budget until the chunk's path shows (or give up).
+        for attempt, budget in enumerate((8000, 16000, 30000)):
+            shot = tmp_path / f"viewer{attempt}.png"
+            _screenshot(viewer.url, shot, budget)
+            img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
+            if _green_pixels(img) >= 5:
+                break
     finally:
         viewer.stop()
         env.close()
     assert clients, "the page never opened the viewer's websocket"
-    img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
     scene = img[180:, :450]  # left of the GUI panel, below the notifications
     not_white = (np.abs(scene - 255).sum(-1) > 30).mean()
     assert not_white > 0.2, f"the scene looks blank ({not_white:.1%} drawn)"
-    green = (np.abs(img - GREEN).sum(-1) < 60).sum()
-    assert green >= 5, "the predicted chunk's path is not drawn"
+    assert _green_pixels(img) >= 5, "the predicted chunk's path is not drawn"
