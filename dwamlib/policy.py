@@ -201,7 +201,7 @@ class Policy:
         t1 = time.perf_counter()
         cond = self.encoder.query_condition(images, motion)
         t2 = time.perf_counter()
-        x = self.encoder.query_inputs(cond, state, motion, instruction)
+        x = self.encoder.query_inputs(cond, state, motion, instruction, images)
         return x, (t0, t1, t2, time.perf_counter())
 
     def _record_timing(self, t: tuple[float, ...]) -> None:

@@ -9,6 +9,8 @@ evaluate any policies on the study's fixed small protocol.
     python scripts/lever.py eval --policy L2_n05=data/levers/L2 --out runs/levers/eval \
         --sampler action_noise_scale=0.5          # the same weights, sampled otherwise
     python scripts/lever.py grasp --policy L2=data/levers/L2   # where the gripper first shuts
+    python scripts/lever.py token --policy L7=runs/levers/L7/policy \
+        --data runs/levers/demos200_dagger1     # the token's estimate error; the truth in its place
 
 The protocol (README "Competent policies: the lever log"): the 12 tasks x 5 seeds
 (10000..10004), held-out instructions, the synchronous protocol (frozen clock, 16 actions per
@@ -48,6 +50,8 @@ def train(args) -> None:
         cfg = cfg.with_views(tuple(args.views.split(",")))
     if args.aux_target:  # the auxiliary target head or token, new; everything else carries over
         cfg = replace(cfg, aux_target_size=len(AUX_TARGET_FIELDS), aux_target_mode=args.aux_mode)
+    if args.aux_frame:  # the estimator's second branch: the frame's own latent and the state
+        cfg = replace(cfg, aux_target_frame=True)
     if cfg != init.cfg.with_variant(args.variant):
         moved = DynamicWAM(cfg)
         missing, unexpected = moved.load_state_dict(model.state_dict(), strict=False)
@@ -94,6 +98,7 @@ def train(args) -> None:
         model=model,
         lambda_anneal_steps=max(1, args.steps // 8),
         lambda_aux=args.lambda_aux,
+        teacher_noise=args.teacher_noise,
     )
     if args.cache_dir and len(batcher.latents) > cached:
         print(f"latent cache: {len(batcher.latents)} entries in {batcher.save_cache()}")
@@ -160,6 +165,40 @@ def grasp(args) -> None:
         atomic_write_json(out, results)
 
 
+def token(args) -> None:
+    """A token policy's closed-loop estimate error, and its success with the true target state
+    (plus noise) in place of the estimate."""
+    import torch
+
+    from dwamlib.eval.diagnostics import target_norm_of, target_token_study
+    from dwamlib.policy import Policy
+    from dwamlib.sim import TASKS
+    from dwamlib.utils.io import atomic_write_json
+
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    results = json.loads(out.read_text()) if out.exists() else {}
+    for spec in args.policy:
+        n, folder = spec.split("=", 1)
+        policy = Policy.load(folder)
+        try:
+            norm = target_norm_of(policy)
+        except ValueError:  # trained before policies recorded it: fit it on their data again
+            from dwamlib.dataset import DemoDataset
+            from dwamlib.train.data import LatentBatcher
+
+            b = LatentBatcher(DemoDataset(args.data, "train"), policy.vae, policy.cfg)
+            b.aux_targets([(0, 0)])
+            norm = b.aux_norm
+        noises = tuple(float(x) for x in args.noises.split(","))
+        r = target_token_study(
+            policy, list(TASKS), args.seeds, noises, target_norm=norm, max_seconds=args.max_seconds
+        )
+        results[n] = {"folder": folder, **r}
+        print(n, json.dumps(r), flush=True)
+        atomic_write_json(out, results)
+
+
 def fit(args) -> None:
     """Open-loop error on training and validation windows: does the policy under- or overfit?"""
     import torch
@@ -215,9 +254,27 @@ def table(args) -> None:
     print(text)
 
 
+COMMANDS = {
+    "train": train,
+    "eval": evaluate,
+    "table": table,
+    "fit": fit,
+    "grasp": grasp,
+    "token": token,
+}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
+    k = sub.add_parser("token", help=token.__doc__)
+    k.add_argument("--policy", action="append", required=True, help="name=folder")
+    k.add_argument("--data", help="the training data (for a policy without its aux_norm)")
+    k.add_argument("--seeds", type=int, default=LEVER_TRIALS)
+    k.add_argument("--noises", default="0,0.1,0.2,0.3", help="oracle noise levels (standardised)")
+    k.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
+    k.add_argument("--threads", type=int, default=2)
+    k.add_argument("--out", default="results/target_token.json")
     t = sub.add_parser("train")
     t.add_argument("--data", required=True)
     t.add_argument("--init", required=True, help="a policy folder to start from")
@@ -234,6 +291,19 @@ def main() -> None:
     t.add_argument("--windows", type=int, default=10, help="windows per episode and epoch")
     t.add_argument("--aux-target", action="store_true", help="add the auxiliary target-state head")
     t.add_argument("--lambda-aux", type=float, default=0.1, help="its loss weight")
+    t.add_argument(
+        "--teacher-noise",
+        type=float,
+        default=None,
+        help="train the target token on the true target + N(0, s^2) (standardised) instead of "
+        "its estimate (train_policy(teacher_noise=...))",
+    )
+    t.add_argument(
+        "--aux-frame",
+        action="store_true",
+        help="the token's estimator also reads the current frame's own latent and the robot "
+        "state (ModelConfig.aux_target_frame)",
+    )
     t.add_argument(
         "--aux-mode",
         choices=("head", "token"),
@@ -289,7 +359,7 @@ def main() -> None:
     tb.add_argument("--out", default="results/levers.md")
     tb.add_argument("--summary", default="", help="also write the rows into this summary.json")
     args = p.parse_args()
-    {"train": train, "eval": evaluate, "table": table, "fit": fit, "grasp": grasp}[args.cmd](args)
+    COMMANDS[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,11 @@ not); lower on training windows means it overfits.
 ``grasp_timing``: when and how far from the target a policy first commands its gripper shut
 (synchronous protocol): a policy that closes at the demonstrations' time whatever the distance
 replays their schedule instead of looking.
+
+``target_token_study``: for a policy with the target-estimate token (``aux_target_mode
+"token"``), how far its estimate of the target lies from the truth in closed loop, and what the
+same weights achieve when the estimate is replaced by the true relative target state (plus
+N(0, sigma) in standardised units): the success a better estimator could buy.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import numpy as np
 
 from dwamlib.eval.rollout import EVAL_SEED_OFFSET, EvalConfig, evaluate, summarise
 from dwamlib.fr3 import CONTROL_DT
+from dwamlib.model.inputs import Normalizer
 
 
 def open_loop_error(
@@ -72,16 +78,21 @@ def open_loop_error(
     }
 
 
-def _sync_episode(policy, task: str, seed: int, max_seconds: float, on_tick) -> tuple[dict, list]:
+def _sync_episode(
+    policy, task: str, seed: int, max_seconds: float, on_tick=None, on_env=None
+) -> tuple[dict, list]:
     """One trial of the synchronous protocol (frozen clock, no latency, held-out instructions,
-    the trial's seeded generator) calling ``on_tick(k, env)`` after every tick; returns the
-    result and the environment's ``close_events``."""
+    the trial's seeded generator) calling ``on_env(env)`` once the environment exists and
+    ``on_tick(k, env)`` after every tick; returns the result and the environment's
+    ``close_events``."""
     import torch
 
     from dwamlib.deploy.core import simulate_execution
     from dwamlib.sim import make_env
 
     env = make_env(task, seed=seed, clock="frozen", cameras=policy.cameras, instructions="held_out")
+    if on_env is not None:
+        on_env(env)
     try:
         res, _ = simulate_execution(
             policy,
@@ -91,7 +102,7 @@ def _sync_episode(policy, task: str, seed: int, max_seconds: float, on_tick) -> 
             seed=seed,
             max_seconds=max_seconds,
             generator=torch.Generator().manual_seed(seed),
-            on_tick=lambda k, ex, trace: on_tick(k, env),
+            on_tick=None if on_tick is None else lambda k, ex, trace: on_tick(k, env),
         )
         return res, list(env.close_events)
     finally:
@@ -232,3 +243,107 @@ def grasp_timing(policy, tasks: list[str], seeds: int = 2, max_seconds: float = 
         "median_close_s": med("close_s", closed),
         "median_close_cm": med("close_cm", closed),
     }
+
+
+def target_norm_of(policy) -> Normalizer:
+    """The normaliser of a token policy's target estimate (saved with policies trained since
+    it was recorded, ``meta["aux_norm"]``)."""
+    d = policy.meta.get("aux_norm")
+    if d is None:
+        raise ValueError(
+            "the policy does not record its target normaliser (meta['aux_norm']): pass "
+            "target_norm= (e.g. LatentBatcher(...).aux_norm after aux_targets())"
+        )
+    return Normalizer.from_dict(d)
+
+
+class _EstimateProbe:
+    """Wraps a policy's ``TargetEstimator`` during a study: records the truth at every query
+    (the environment's relative target state, standardised) beside the estimate, and with
+    ``oracle`` returns the truth plus N(0, noise^2) instead of the estimate."""
+
+    def __init__(self, estimator, norm: Normalizer, oracle: bool, noise: float, seed: int):
+        import torch
+
+        self.estimator, self.norm, self.oracle, self.noise = estimator, norm, oracle, noise
+        self.rng = np.random.default_rng(seed)
+        self.env = None
+        self.rows: list[tuple[float, np.ndarray, np.ndarray]] = []  # (time, truth, estimate)
+        self.module = torch.nn.Module()
+        self.module.forward = self.forward
+
+    def forward(self, cond_latents, frame=None, state=None):
+        import torch
+
+        from dwamlib.fr3 import relative_target
+
+        truth = self.norm.normalise(relative_target(self.env.privileged_state())[None])
+        if self.oracle:
+            est = torch.as_tensor(
+                truth + self.noise * self.rng.standard_normal(truth.shape), dtype=torch.float32
+            ).to(cond_latents)
+        else:
+            est = self.estimator(cond_latents, frame, state)
+        self.rows.append((self.env.time, truth[0], est[0].detach().cpu().numpy()))
+        return est
+
+
+def target_token_study(
+    policy,
+    tasks: list[str],
+    seeds: int = 5,
+    noises: tuple[float, ...] = (0.0,),
+    *,
+    target_norm: Normalizer | None = None,
+    max_seconds: float = 8.0,
+) -> dict:
+    """A token policy's learned estimate in closed loop against the truth, and its success with
+    the estimate replaced by the truth (+ N(0, sigma^2) standardised, per ``noises``), on
+    ``seeds`` evaluation seeds per task (synchronous protocol, held-out instructions).
+
+    Returns {"learned": block, "oracle": {sigma (str): block}}; a block has successes, trials,
+    sr, and the estimate's errors: ``error_std`` (standardised RMS over the six fields),
+    ``position_cm`` (median horizontal position error) and ``position_cm_by_time`` (median per
+    query time, s)."""
+    from dwamlib.eval.rollout import load_any_policy
+
+    if isinstance(policy, (str, Path)):
+        policy = load_any_policy(policy)
+    action = policy.model.action
+    if action.target_estimator is None:
+        raise ValueError("the policy has no target-estimate token (aux_target_mode 'token')")
+    norm = target_norm or target_norm_of(policy)
+    original = action.target_estimator
+
+    def run(oracle: bool, noise: float) -> dict:
+        probe = _EstimateProbe(original, norm, oracle, noise, seed=int(1000 * noise) + 1)
+        action.target_estimator = probe.module
+        wins = trials = 0
+        try:
+            for task in tasks:
+                for i in range(seeds):
+                    seed = EVAL_SEED_OFFSET + i
+                    res, _ = _sync_episode(
+                        policy, task, seed, max_seconds, on_env=lambda e: setattr(probe, "env", e)
+                    )
+                    wins += bool(res["success"])
+                    trials += 1
+        finally:
+            action.target_estimator = original
+        times = np.array([r[0] for r in probe.rows])
+        truth = np.stack([r[1] for r in probe.rows])
+        est = np.stack([r[2] for r in probe.rows])
+        pos = 100 * np.linalg.norm((est - truth)[:, :2] * norm.std[:2], axis=1)
+        by_time = {
+            f"{t:.2f}": float(np.median(pos[np.isclose(times, t)])) for t in np.unique(times)
+        }
+        return {
+            "successes": wins,
+            "trials": trials,
+            "sr": wins / max(trials, 1),
+            "error_std": float(np.sqrt(((est - truth) ** 2).mean())),
+            "position_cm": float(np.median(pos)),
+            "position_cm_by_time": by_time,
+        }
+
+    return {"learned": run(False, 0.0), "oracle": {str(s): run(True, s) for s in noises}}

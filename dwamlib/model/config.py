@@ -100,6 +100,11 @@ class ModelConfig:
     # expert reads where the target is (the estimate is trained on the auxiliary loss and by the
     # action loss through the token; inference computes it from the latents alone)
     aux_target_mode: str = "head"
+    # with the "token": the estimator also reads the current frame's own latent (O_t alone
+    # through the causal VAE, ``WAMInputs.frame``; in the condition video O_t shares its latent
+    # frame with three flow frames) and the robot state, through a second branch whose output
+    # starts at zero (a lever of issue 15, not in the paper)
+    aux_target_frame: bool = False
     vae: VAEConfig = VAEConfig(
         latent_channels=48, image_size=(192, 160), spatial_downsamples=3, base_channels=96
     )
@@ -157,6 +162,11 @@ class ModelConfig:
             self.aux_target_mode in AUX_TARGET_MODES,
             "aux_target_mode",
             f"must be one of {AUX_TARGET_MODES}",
+        )
+        need(
+            not self.aux_target_frame or (self.aux_target_size and self.aux_target_mode == "token"),
+            "aux_target_frame",
+            'feeds the target estimator: needs aux_target_size > 0 and aux_target_mode "token"',
         )
         need(
             self.aux_target_size in (0, len(AUX_TARGET_FIELDS)),

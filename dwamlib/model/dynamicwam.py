@@ -76,9 +76,47 @@ class TargetEstimator(nn.Module):
             nn.Linear(2 * width, cfg.aux_target_size),
         )
 
-    def forward(self, cond_latents: torch.Tensor) -> torch.Tensor:
+        # ``aux_target_frame``: a second branch on the current frame's own latent and the robot
+        # state, added to the first; its last layer starts at zero, so a model that gains it
+        # estimates exactly as before
+        self.frame_net = None
+        if cfg.aux_target_frame:
+            c = cfg.latent_channels
+            self.frame_net = nn.Sequential(
+                nn.GroupNorm(1, c),
+                nn.Conv2d(c, width, 3, 1, 1),
+                nn.GELU(),
+                nn.Conv2d(width, width, 3, 1, 1),
+                nn.GELU(),
+                nn.Conv2d(width, width, 3, 2, 1),
+                nn.GELU(),
+                nn.Flatten(),
+            )
+            flat = width * ((h + 1) // 2) * ((w + 1) // 2)
+            self.frame_mlp = nn.Sequential(
+                nn.Linear(flat + cfg.state_size, 2 * width),
+                nn.GELU(),
+                nn.Linear(2 * width, cfg.aux_target_size),
+            )
+            nn.init.zeros_(self.frame_mlp[-1].weight)
+            nn.init.zeros_(self.frame_mlp[-1].bias)
+
+    def forward(
+        self,
+        cond_latents: torch.Tensor,
+        frame: torch.Tensor | None = None,
+        state: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The estimate (B, aux_target_size) from the condition latents (B, C, Fc, h, w) and,
+        with ``aux_target_frame``, the frame's own latent (B, C, 1, h, w) and the state (B, S)."""
         b, c, f, h, w = cond_latents.shape
-        return self.net(cond_latents.reshape(b, c * f, h, w))
+        out = self.net(cond_latents.reshape(b, c * f, h, w))
+        if self.frame_net is not None:
+            if frame is None or state is None:
+                raise ValueError("this target estimator reads the frame's own latent and the state")
+            feat = self.frame_net(frame[:, :, 0])
+            out = out + self.frame_mlp(torch.cat([feat, state.to(feat)], dim=-1))
+        return out
 
 
 @dataclass
@@ -222,16 +260,23 @@ class ActionExpert(nn.Module):
             nn.init.zeros_(self.target_in.weight)
             nn.init.zeros_(self.target_in.bias)
 
-    def context(self, x: WAMInputs) -> ActionContext:
+    def context(self, x: WAMInputs, token_target: torch.Tensor | None = None) -> ActionContext:
         """The tokens that do not change while the actions are denoised (state, kinematic,
-        registers) with their timestep-0 embeddings; computed once per query."""
+        registers) with their timestep-0 embeddings; computed once per query.
+
+        ``token_target`` (B, 6), standardised: what the target token reads instead of the
+        estimate (training with the true target, ``train_policy(teacher_noise=...)``); the
+        estimate is still computed (``ActionContext.target``) for the auxiliary loss."""
         cfg, b = self.cfg, x.state.shape[0]
         t = self.type_embedding
         head = self.state_in(x.state)[:, None] + t[self.STATE]  # (B, 1, d)
         target = None
         if self.target_estimator is not None:
-            target = self.target_estimator(x.cond_latents)  # (B, 6)
-            head = head + self.target_in(target)[:, None]
+            target = self.target_estimator(x.cond_latents, x.frame, x.state)  # (B, 6)
+            read = target if token_target is None else token_target.to(target)
+            head = head + self.target_in(read)[:, None]
+        elif token_target is not None:
+            raise ValueError("token_target given, but the model has no target token")
         tail = []
         if self.kinematic is not None:
             tail.append(
@@ -344,13 +389,16 @@ class DynamicWAM(nn.Module):
         noise: tuple[torch.Tensor, ...] | None = None,
         aux_target: torch.Tensor | None = None,
         lambda_aux: float = 0.0,
+        token_target: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Joint flow-matching loss L_a + lambda_v L_v with independent noise levels.
 
         ``noise`` = (s_v (B,), s_a (B,), eps_v, eps_a), e.g. a slice of ``draw_noise`` for the
         global batch; by default it is drawn from ``generator``. With ``aux_target`` (B,
         aux_target_size), standardised, the auxiliary head's mean squared error is added with
-        weight ``lambda_aux`` (``ModelConfig.aux_target_size`` > 0 only).
+        weight ``lambda_aux`` (``ModelConfig.aux_target_size`` > 0 only). With ``token_target``
+        (B, 6) the target token reads it instead of the estimate (see ``ActionExpert.context``),
+        so the action loss no longer trains the estimator.
         """
         if aux_target is not None and not self.cfg.aux_target_size:
             raise ValueError(
@@ -360,8 +408,14 @@ class DynamicWAM(nn.Module):
             noise = draw_noise(self.cfg, actions.shape[0], generator)
         dev = actions.device
         s_v, s_a, eps_v, eps_a = (n.to(dev) for n in noise)
+        ctx = None if token_target is None else self.action.context(x, token_target)
         out = self(
-            x, add_noise(future_latents, eps_v, s_v), s_v, add_noise(actions, eps_a, s_a), s_a
+            x,
+            add_noise(future_latents, eps_v, s_v),
+            s_v,
+            add_noise(actions, eps_a, s_a),
+            s_a,
+            action_context=ctx,
         )
         err_a = (out.u_action - velocity_target(actions, eps_a)).pow(2).mean(-1)  # (B, H)
         if action_mask is not None:

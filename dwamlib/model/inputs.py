@@ -34,7 +34,8 @@ class WAMInputs:
 
     cond_latents (B, C, Fc, h, w); text (B, Lt, text_dim); text_mask (B, Lt) bool;
     state (B, S) normalised; features (B, K, 12) standardised; interval_valid and
-    acceleration_valid (B, K) bool.
+    acceleration_valid (B, K) bool; frame (B, C, 1, h, w): the current frame's own latent, only
+    for a target estimator that reads it (``ModelConfig.aux_target_frame``), else None.
     """
 
     cond_latents: torch.Tensor
@@ -44,6 +45,7 @@ class WAMInputs:
     features: torch.Tensor
     interval_valid: torch.Tensor
     acceleration_valid: torch.Tensor
+    frame: torch.Tensor | None = None
 
     @property
     def batch(self) -> int:
@@ -258,9 +260,16 @@ class ObservationEncoder:
         interval_valid: np.ndarray,
         acceleration_valid: np.ndarray,
         device="cpu",
+        frame: torch.Tensor | None = None,
     ) -> WAMInputs:
         """state (B, 8) in robot units; features (B, K, 12) raw descriptors with their masks
-        (B, K); standardised and normalised here."""
+        (B, K); standardised and normalised here; ``frame`` the current frames' own latents
+        (B, C, 1, h, w), needed when the target estimator reads them (``aux_target_frame``)."""
+        if self.cfg.aux_target_frame and frame is None:
+            raise ValueError(
+                "the model's target estimator reads the current frame's own latent "
+                "(ModelConfig.aux_target_frame): pass frame= (ObservationEncoder.frame_latent)"
+            )
         feats = self.descriptor_stats.standardise(features, interval_valid, acceleration_valid)
         text, mask = self.text.encode(list(instructions))
 
@@ -275,6 +284,7 @@ class ObservationEncoder:
             t(feats),
             t(interval_valid, torch.bool),
             t(acceleration_valid, torch.bool),
+            None if frame is None else frame.to(device),
         )
 
     def query_condition(self, images, motion) -> torch.Tensor:
@@ -283,8 +293,17 @@ class ObservationEncoder:
         past = None if motion.past_rgb is None else motion.past_rgb[None]
         return self.condition(self.views(images), motion.flow_rgb[None], past)
 
-    def query_inputs(self, cond, state: np.ndarray, motion, instruction: str) -> WAMInputs:
-        """``inputs`` of one query from its condition latents, state (8,), motion, instruction."""
+    def query_inputs(
+        self, cond, state: np.ndarray, motion, instruction: str, images=None
+    ) -> WAMInputs:
+        """``inputs`` of one query from its condition latents, state (8,), motion, instruction;
+        the current frames (``images``) are read only by a target estimator that reads the
+        frame's own latent (``aux_target_frame``)."""
+        frame = None
+        if self.cfg.aux_target_frame:
+            if images is None:
+                raise ValueError("the model's target estimator needs the current frames: images=")
+            frame = self.frame_latent(images)
         return self.inputs(
             cond,
             [instruction],
@@ -292,10 +311,11 @@ class ObservationEncoder:
             motion.features[None],
             motion.interval_valid[None],
             motion.acceleration_valid[None],
+            frame=frame,
         )
 
     def observation(self, images, state: np.ndarray, motion, instruction: str):
         """``WAMInputs`` (batch 1) of one query: the current frames (see ``views``), the state
         (8,), a ``MotionObservation`` and the instruction."""
         cond = self.query_condition(images, motion)
-        return self.query_inputs(cond, state, motion, instruction)
+        return self.query_inputs(cond, state, motion, instruction, images)

@@ -282,6 +282,8 @@ class LatentBatcher:
             motion_cfg=self.ds.motion_cfg,
             text_encoder=self.text,
             camera=self.ds.flow_camera,
+            # the target estimate's normaliser, so diagnostics read it in metres
+            meta=None if self.aux_norm is None else {"aux_norm": self.aux_norm.to_dict()},
         )
 
     def _vae_encode(self, video: torch.Tensor) -> torch.Tensor:
@@ -313,17 +315,18 @@ class LatentBatcher:
                 for j, (e, t) in enumerate(items)
             ]
         )
-        fut = torch.stack(
+        clip = torch.stack(
             [
                 self._cached(
                     ("future", e, t),
                     lambda j=j: self._vae_encode(
                         future_video(b["images"][j : j + 1], b["future"][j : j + 1], cfg)
                     )[0],
-                )[:, 1:]
+                )
                 for j, (e, t) in enumerate(items)
             ]
-        )
+        )  # (B, C, 1 + Ff, h, w): the causal VAE's first latent is O_t alone
+        fut = clip[:, :, 1:]
         x = enc.inputs(
             cond,
             b["instruction"],
@@ -331,6 +334,7 @@ class LatentBatcher:
             b["features"],
             b["interval_valid"],
             b["acceleration_valid"],
+            frame=clip[:, :, :1] if cfg.aux_target_frame else None,
         )
         actions = torch.from_numpy(self.action_norm.normalise(b["actions"]))
         return x, fut, actions, torch.from_numpy(b["action_mask"])

@@ -400,11 +400,21 @@ def train_policy(
     lambda_anneal_steps: int = 100,
     video_lr_ratio: float = 0.2,
     lambda_aux: float = 0.1,
+    teacher_noise: float | None = None,
     resume: bool = True,
 ) -> DynamicWAM:
     """Stage 2 (video frozen, lambda_v = 0) or Stage 3 (joint) for one variant. A model with an
     auxiliary target head (``ModelConfig.aux_target_size``) also regresses the target's state
-    relative to the grip point, weighted ``lambda_aux``."""
+    relative to the grip point, weighted ``lambda_aux``. With ``teacher_noise`` (a std in
+    standardised units) a model with the target token reads the true target state plus
+    N(0, teacher_noise^2) instead of its estimate while it trains (teacher forcing; the
+    estimator learns from the auxiliary loss alone), so the action expert learns to act on
+    where the target is; inference still reads the estimate."""
+    if teacher_noise is not None:
+        if model.action.target_estimator is None:
+            raise ValueError("teacher_noise needs a model with the target token (aux_mode token)")
+        if not (teacher_noise >= 0):
+            raise ValueError(f"teacher_noise must be a std >= 0, got {teacher_noise!r}")
     if stage not in (2, 3):
         raise ValueError(f"stage must be 2 or 3, got {stage}")
     run = Path(run)
@@ -430,8 +440,20 @@ def train_policy(
             n[sl] for n in draw_noise(mcfg, cfg.batch_size, step_generator(cfg.seed, step, micro))
         )
         lv = 0.0 if stage == 2 else lambda_v(step, lambda_anneal_steps)
+        token = None
+        if teacher_noise is not None:  # the true target, noised, from its own stream
+            g = step_generator(cfg.seed, step, micro, salt=1)
+            token = aux + teacher_noise * torch.randn(aux.shape, generator=g)
         out = model.loss(
-            x, fut, actions, mask, lambda_v=lv, noise=noise, aux_target=aux, lambda_aux=lambda_aux
+            x,
+            fut,
+            actions,
+            mask,
+            lambda_v=lv,
+            noise=noise,
+            aux_target=aux,
+            lambda_aux=lambda_aux,
+            token_target=token,
         )
         out["lambda_v"] = torch.tensor(lv)
         return out
@@ -453,6 +475,7 @@ def train_policy(
             "variant": variant,
             "history": trainer.history,
             "fingerprint": batcher.ds.fingerprint(),
+            **({} if teacher_noise is None else {"teacher_noise": teacher_noise}),
         },
     )
     return model

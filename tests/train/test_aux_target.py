@@ -99,3 +99,72 @@ def test_the_target_estimate_learns_and_then_moves_the_actions(token_batcher):
     model, losses = fit_on_one_batch(token_batcher)
     assert losses[-1] < 0.3 * losses[0]
     assert model.action.target_in.weight.abs().sum() > 0  # the action loss taught the token
+
+
+@pytest.fixture(scope="module")
+def frame_batcher(token_batcher):
+    d = {**token_batcher.cfg.to_dict(), "aux_target_frame": True}
+    return LatentBatcher(token_batcher.ds, token_batcher.vae, token_batcher.cfg.from_dict(d))
+
+
+def test_the_frame_branch_starts_silent_and_reads_the_frames_own_latent(
+    token_batcher, frame_batcher
+):
+    torch.manual_seed(0)
+    base = DynamicWAM(token_batcher.cfg).eval()
+    grown = DynamicWAM(frame_batcher.cfg).eval()
+    missing, unexpected = grown.load_state_dict(base.state_dict(), strict=False)
+    assert not unexpected and missing
+    assert all(k.startswith("action.target_estimator.frame_") for k in missing)
+    items = [(0, 5), (1, 9)]
+    x, fut, act, _ = frame_batcher.inputs(items)
+    # the frame latent is the cached clip's first latent: O_t through the causal VAE alone
+    enc = frame_batcher.encoder()
+    ep, _ = frame_batcher.ds[0]
+    one = enc.frame_latent({c: ep.images[c][5] for c in frame_batcher.cfg.views})
+    torch.testing.assert_close(x.frame[:1], one, atol=1e-5, rtol=1e-5)
+    s = torch.full((2,), 0.5)
+    assert torch.equal(base(x, fut, s, act, s).aux, grown(x, fut, s, act, s).aux)
+    # once trained, the branch depends on the frame latent
+    model, losses = fit_on_one_batch(frame_batcher)
+    assert losses[-1] < 0.3 * losses[0]
+    assert model.action.target_estimator.frame_mlp[-1].weight.abs().sum() > 0
+    model.eval()
+    x2 = type(x)(**{**x.__dict__, "frame": x.frame.flip(-1)})
+    assert not torch.allclose(model(x2, fut, s, act, s).aux, model(x, fut, s, act, s).aux)
+    with pytest.raises(ValueError, match="frame"):
+        model(type(x)(**{**x.__dict__, "frame": None}), fut, s, act, s)
+    # inference encodes the frame's own latent for the estimator
+    policy = frame_batcher.policy(model)
+    hist = policy.new_history()
+    images = {c: ep.images[c][5] for c in policy.cameras}
+    hist.push(images[policy.cameras[0]], 0.0)
+    obs = hist.observation()
+    q = policy.encoder.observation(images, ep.state[5], obs, "pick it up")
+    torch.testing.assert_close(q.frame, one)
+    assert policy.query(images, ep.state[5], obs, "pick it up").shape == (policy.cfg.chunk, 8)
+
+
+def test_the_frame_branch_needs_the_token():
+    from dwamlib.model.config import ModelConfig
+
+    with pytest.raises(ValueError, match="aux_target_frame"):
+        ModelConfig(aux_target_frame=True)
+
+
+def test_the_token_study_feeds_the_truth_and_measures_the_estimate(token_batcher, tmp_path):
+    from dwamlib.eval.diagnostics import target_token_study
+
+    model, _ = fit_on_one_batch(token_batcher, steps=5)
+    policy = token_batcher.policy(model)
+    assert "aux_norm" in policy.meta
+    folder = policy.save(tmp_path / "p")
+    out = target_token_study(folder, ["line_cube"], seeds=1, noises=(0.0, 0.5), max_seconds=1.0)
+    learned, exact, noisy = out["learned"], out["oracle"]["0.0"], out["oracle"]["0.5"]
+    assert exact["error_std"] == pytest.approx(0.0, abs=1e-6) and exact["position_cm"] < 1e-4
+    assert noisy["error_std"] == pytest.approx(0.5, rel=0.35)
+    assert learned["error_std"] > 0.05  # five steps do not make an estimator
+    assert learned["trials"] == 1 and set(learned["position_cm_by_time"]) >= {"0.00", "0.80"}
+    head = token_batcher.cfg.from_dict({**token_batcher.cfg.to_dict(), "aux_target_mode": "head"})
+    with pytest.raises(ValueError, match="no target-estimate token"):
+        target_token_study(token_batcher.policy(DynamicWAM(head)), ["line_cube"], 1)
