@@ -8,6 +8,7 @@ import torch
 
 from dwamlib.model import DynamicWAM
 from dwamlib.model.config import AUX_TARGET_FIELDS
+from dwamlib.model.dynamicwam import draw_noise
 from dwamlib.train.data import LatentBatcher
 
 
@@ -168,3 +169,29 @@ def test_the_token_study_feeds_the_truth_and_measures_the_estimate(token_batcher
     head = token_batcher.cfg.from_dict({**token_batcher.cfg.to_dict(), "aux_target_mode": "head"})
     with pytest.raises(ValueError, match="no target-estimate token"):
         target_token_study(token_batcher.policy(DynamicWAM(head)), ["line_cube"], 1)
+
+
+def test_teacher_forcing_feeds_the_token_the_truth_and_spares_the_estimator(token_batcher):
+    torch.manual_seed(0)
+    model = DynamicWAM(token_batcher.cfg)
+    torch.nn.init.normal_(model.action.target_in.weight, std=0.5)
+    torch.nn.init.normal_(model.action.head.weight, std=0.2)
+    items = token_batcher.step_items(0, 4)
+    x, fut, act, mask = token_batcher.inputs(items)
+    aux = token_batcher.aux_targets(items)
+    noise = draw_noise(model.cfg, 4, torch.Generator().manual_seed(0))
+    out = model.loss(x, fut, act, mask, noise=noise, aux_target=aux, token_target=aux)
+    out["action"].backward()
+    est = model.action.target_estimator
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in est.parameters())
+    assert model.action.target_in.weight.grad.abs().sum() > 0
+    # the token reads what it is given: another target, another action loss
+    moved = model.loss(x, fut, act, mask, noise=noise, aux_target=aux, token_target=aux + 1.0)
+    assert not torch.isclose(moved["action"], out["action"])
+    # and the estimate, not the given target, is what the auxiliary loss measures
+    torch.testing.assert_close(moved["aux"], out["aux"])
+    plain = token_batcher.cfg.from_dict(
+        {**token_batcher.cfg.to_dict(), "aux_target_size": 0, "aux_target_mode": "head"}
+    )
+    with pytest.raises(ValueError, match="no target token"):
+        DynamicWAM(plain).action.context(x, aux)
