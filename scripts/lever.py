@@ -6,10 +6,11 @@ evaluate any policies on the study's fixed small protocol.
     python scripts/lever.py eval --policy L1=runs/levers/L1/policy --policy \\
         shipped=data/policies/full --out runs/levers/eval
     python scripts/lever.py fit --policy L1=runs/levers/L1/policy --data runs/levers/demos200
-    python scripts/lever.py eval --policy L2_n05=data/levers/L2 --out runs/levers/eval \
+    python scripts/lever.py eval --policy L2_n05=data/levers/L2 --out runs/levers/eval \\
         --sampler action_noise_scale=0.5          # the same weights, sampled otherwise
     python scripts/lever.py grasp --policy L2=data/levers/L2   # where the gripper first shuts
-    python scripts/lever.py token --policy L7=runs/levers/L7/policy \
+    python scripts/lever.py estimator --policy runs/levers/L8/policy --out runs/levers/L8e
+    python scripts/lever.py token --policy L7=runs/levers/L7/policy \\
         --data runs/levers/demos200_dagger1     # the token's estimate error; the truth in its place
 
 The protocol (README "Competent policies: the lever log"): the 12 tasks x 5 seeds
@@ -199,6 +200,38 @@ def token(args) -> None:
         atomic_write_json(out, results)
 
 
+def estimator(args) -> None:
+    """Rounds of on-policy data for a token policy's estimator: the policy drives new seeds,
+    the simulator's truth labels each query, the estimator alone is fitted on all rounds so far."""
+    import torch
+
+    from dwamlib.policy import Policy
+    from dwamlib.sim import TASKS
+    from dwamlib.train.estimator import ESTIMATOR_SEED_OFFSET, EstimatorRecords, collect
+    from dwamlib.train.estimator import fit as fit_estimator
+    from dwamlib.utils.io import atomic_write_json
+
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    report_path = out / "report.json"
+    report = json.loads(report_path.read_text()) if report_path.exists() else {}
+    policy, parts = Policy.load(args.policy), []
+    for r in range(args.rounds):
+        folder, recs_path = out / f"round{r}" / "policy", out / f"records{r}.safetensors"
+        if folder.exists() and recs_path.exists():  # done before: resume after it
+            policy, parts = Policy.load(folder), parts + [EstimatorRecords.load(recs_path)]
+            continue
+        first = ESTIMATOR_SEED_OFFSET + r * args.seeds
+        recs, info = collect(policy, list(TASKS), range(first, first + args.seeds))
+        recs.save(recs_path)
+        parts.append(recs)
+        rep = fit_estimator(policy, EstimatorRecords.cat(parts), steps=args.steps, lr=args.lr)
+        policy.save(folder, {"estimator_round": r, "estimator_from": args.policy})
+        report[str(r)] = {"rollouts": info, **{k: v for k, v in rep.items() if k != "losses"}}
+        print(r, json.dumps(report[str(r)]), flush=True)
+        atomic_write_json(report_path, report)
+
+
 def fit(args) -> None:
     """Open-loop error on training and validation windows: does the policy under- or overfit?"""
     import torch
@@ -255,6 +288,7 @@ def table(args) -> None:
 
 
 COMMANDS = {
+    "estimator": estimator,
     "train": train,
     "eval": evaluate,
     "table": table,
@@ -275,6 +309,14 @@ def main() -> None:
     k.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
     k.add_argument("--threads", type=int, default=2)
     k.add_argument("--out", default="results/target_token.json")
+    e = sub.add_parser("estimator", help=estimator.__doc__)
+    e.add_argument("--policy", required=True, help="a token policy folder")
+    e.add_argument("--out", required=True)
+    e.add_argument("--rounds", type=int, default=2)
+    e.add_argument("--seeds", type=int, default=20, help="new seeds per task and round")
+    e.add_argument("--steps", type=int, default=1500)
+    e.add_argument("--lr", type=float, default=1e-3)
+    e.add_argument("--threads", type=int, default=2)
     t = sub.add_parser("train")
     t.add_argument("--data", required=True)
     t.add_argument("--init", required=True, help="a policy folder to start from")

@@ -257,20 +257,44 @@ def target_norm_of(policy) -> Normalizer:
     return Normalizer.from_dict(d)
 
 
-class _EstimateProbe:
-    """Wraps a policy's ``TargetEstimator`` during a study: records the truth at every query
-    (the environment's relative target state, standardised) beside the estimate, and with
-    ``oracle`` returns the truth plus N(0, noise^2) instead of the estimate."""
+class EstimateProbe:
+    """Wraps a token policy's ``TargetEstimator`` while it drives: at every query it records the
+    truth (the environment's target state relative to the grip point, standardised with
+    ``norm``) beside the estimate, with ``keep_inputs`` also the estimator's inputs (for
+    ``dwamlib.train.estimator``), and with ``oracle`` returns the truth plus N(0, noise^2)
+    instead of the estimate. ``install()`` / ``remove()`` swap it in and out; set ``env`` to the
+    episode's environment before it runs."""
 
-    def __init__(self, estimator, norm: Normalizer, oracle: bool, noise: float, seed: int):
+    def __init__(
+        self,
+        policy,
+        norm: Normalizer,
+        *,
+        oracle: bool = False,
+        noise: float = 0.0,
+        seed: int = 0,
+        keep_inputs: bool = False,
+    ):
         import torch
 
-        self.estimator, self.norm, self.oracle, self.noise = estimator, norm, oracle, noise
+        self.action = policy.model.action
+        if self.action.target_estimator is None:
+            raise ValueError("the policy has no target-estimate token (aux_target_mode 'token')")
+        self.estimator = self.action.target_estimator
+        self.norm, self.oracle, self.noise, self.keep_inputs = norm, oracle, noise, keep_inputs
         self.rng = np.random.default_rng(seed)
         self.env = None
         self.rows: list[tuple[float, np.ndarray, np.ndarray]] = []  # (time, truth, estimate)
+        self.inputs: list[tuple] = []  # (cond (C, Fc, h, w), frame or None, state (S,))
         self.module = torch.nn.Module()
         self.module.forward = self.forward
+
+    def install(self) -> EstimateProbe:
+        self.action.target_estimator = self.module
+        return self
+
+    def remove(self) -> None:
+        self.action.target_estimator = self.estimator
 
     def forward(self, cond_latents, frame=None, state=None):
         import torch
@@ -285,7 +309,49 @@ class _EstimateProbe:
         else:
             est = self.estimator(cond_latents, frame, state)
         self.rows.append((self.env.time, truth[0], est[0].detach().cpu().numpy()))
+        if self.keep_inputs:
+            self.inputs.append(
+                (
+                    cond_latents[0].detach().cpu(),
+                    None if frame is None else frame[0].detach().cpu(),
+                    state[0].detach().cpu(),
+                )
+            )
         return est
+
+    def errors(self) -> dict:
+        """The estimate's errors over the recorded queries: ``error_std`` (standardised RMS over
+        the fields), ``position_cm`` (median horizontal position error) and
+        ``position_cm_by_time`` (its median per query time, s)."""
+        times = np.array([r[0] for r in self.rows])
+        truth = np.stack([r[1] for r in self.rows])
+        est = np.stack([r[2] for r in self.rows])
+        pos = 100 * np.linalg.norm((est - truth)[:, :2] * self.norm.std[:2], axis=1)
+        return {
+            "error_std": float(np.sqrt(((est - truth) ** 2).mean())),
+            "position_cm": float(np.median(pos)),
+            "position_cm_by_time": {
+                f"{t:.2f}": float(np.median(pos[np.isclose(times, t)])) for t in np.unique(times)
+            },
+        }
+
+
+def run_with_probe(policy, probe: EstimateProbe, tasks, seeds, max_seconds: float) -> tuple:
+    """Synchronous-protocol episodes of ``policy`` on ``tasks`` x ``seeds`` with ``probe``
+    installed: (successes, trials)."""
+    wins = trials = 0
+    probe.install()
+    try:
+        for task in tasks:
+            for seed in seeds:
+                res, _ = _sync_episode(
+                    policy, task, seed, max_seconds, on_env=lambda e: setattr(probe, "env", e)
+                )
+                wins += bool(res["success"])
+                trials += 1
+    finally:
+        probe.remove()
+    return wins, trials
 
 
 def target_token_study(
@@ -309,41 +375,14 @@ def target_token_study(
 
     if isinstance(policy, (str, Path)):
         policy = load_any_policy(policy)
-    action = policy.model.action
-    if action.target_estimator is None:
+    if policy.model.action.target_estimator is None:
         raise ValueError("the policy has no target-estimate token (aux_target_mode 'token')")
     norm = target_norm or target_norm_of(policy)
-    original = action.target_estimator
+    seeds_ = [EVAL_SEED_OFFSET + i for i in range(seeds)]
 
     def run(oracle: bool, noise: float) -> dict:
-        probe = _EstimateProbe(original, norm, oracle, noise, seed=int(1000 * noise) + 1)
-        action.target_estimator = probe.module
-        wins = trials = 0
-        try:
-            for task in tasks:
-                for i in range(seeds):
-                    seed = EVAL_SEED_OFFSET + i
-                    res, _ = _sync_episode(
-                        policy, task, seed, max_seconds, on_env=lambda e: setattr(probe, "env", e)
-                    )
-                    wins += bool(res["success"])
-                    trials += 1
-        finally:
-            action.target_estimator = original
-        times = np.array([r[0] for r in probe.rows])
-        truth = np.stack([r[1] for r in probe.rows])
-        est = np.stack([r[2] for r in probe.rows])
-        pos = 100 * np.linalg.norm((est - truth)[:, :2] * norm.std[:2], axis=1)
-        by_time = {
-            f"{t:.2f}": float(np.median(pos[np.isclose(times, t)])) for t in np.unique(times)
-        }
-        return {
-            "successes": wins,
-            "trials": trials,
-            "sr": wins / max(trials, 1),
-            "error_std": float(np.sqrt(((est - truth) ** 2).mean())),
-            "position_cm": float(np.median(pos)),
-            "position_cm_by_time": by_time,
-        }
+        probe = EstimateProbe(policy, norm, oracle=oracle, noise=noise, seed=int(1000 * noise) + 1)
+        wins, trials = run_with_probe(policy, probe, tasks, seeds_, max_seconds)
+        return {"successes": wins, "trials": trials, "sr": wins / max(trials, 1), **probe.errors()}
 
     return {"learned": run(False, 0.0), "oracle": {str(s): run(True, s) for s in noises}}

@@ -1,0 +1,196 @@
+"""On-policy data for the target estimator of a token policy (a lever of issue 15, not in the
+paper).
+
+A token policy (``ModelConfig.aux_target_mode = "token"``) estimates where the target is
+relative to its grip point from the condition latents. The estimate is accurate on the
+demonstrated states and drifts once the policy's own actions leave them
+(``dwamlib.eval.diagnostics.target_token_study``: 3 cm at the first query, 6 cm 1.6 s later).
+The standard remedy is DAgger, and for the estimator it is cheap: the simulator knows the true
+target state of every state the policy visits, and the policy computes the estimator's inputs at
+every query anyway. ``collect`` lets the policy drive (synchronous protocol, seeds of its own, not
+the evaluation's) and keeps each query's estimator inputs with the truth; ``fit`` trains the
+estimator alone on them, the rest of the policy untouched::
+
+    recs = collect(policy, TASKS, seeds=range(20000, 20020))
+    report = fit(policy, recs, steps=1500)
+    policy.save("runs/levers/L8e1/policy")
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dwamlib.model.inputs import Normalizer
+
+# seeds of estimator rollouts: apart from the demonstrations' (0..) and the evaluation's (10000..)
+ESTIMATOR_SEED_OFFSET = 20000
+
+
+@dataclass
+class EstimatorRecords:
+    """Estimator inputs of visited states with their truth: cond (N, C, Fc, h, w), frame
+    (N, C, 1, h, w) or None, state (N, S) normalised, truth (N, 6) standardised, time (N,) s,
+    episode (N,) an index per rollout (for held-out splits by episode)."""
+
+    cond: torch.Tensor
+    frame: torch.Tensor | None
+    state: torch.Tensor
+    truth: torch.Tensor
+    time: torch.Tensor
+    episode: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.cond.shape[0]
+
+    def __getitem__(self, idx) -> EstimatorRecords:
+        return EstimatorRecords(
+            self.cond[idx],
+            None if self.frame is None else self.frame[idx],
+            self.state[idx],
+            self.truth[idx],
+            self.time[idx],
+            self.episode[idx],
+        )
+
+    @classmethod
+    def cat(cls, parts: Sequence[EstimatorRecords]) -> EstimatorRecords:
+        """Records of several collections; episode indices are renumbered to stay distinct."""
+        if not parts:
+            raise ValueError("nothing to concatenate")
+        if len({p.frame is None for p in parts}) > 1:
+            raise ValueError("some records carry the frame latent and some do not")
+        offset, episodes = 0, []
+        for p in parts:
+            episodes.append(p.episode + offset)
+            offset += int(p.episode.max()) + 1 if len(p) else 0
+        return cls(
+            torch.cat([p.cond for p in parts]),
+            None if parts[0].frame is None else torch.cat([p.frame for p in parts]),
+            torch.cat([p.state for p in parts]),
+            torch.cat([p.truth for p in parts]),
+            torch.cat([p.time for p in parts]),
+            torch.cat(episodes),
+        )
+
+    def save(self, path: str | Path) -> Path:
+        from safetensors.torch import save
+
+        from dwamlib.utils.io import atomic_write_bytes
+
+        tensors = {k: getattr(self, k).contiguous() for k in ("cond", "state", "truth", "time")}
+        tensors["episode"] = self.episode.contiguous()
+        if self.frame is not None:
+            tensors["frame"] = self.frame.contiguous()
+        return atomic_write_bytes(path, save(tensors))
+
+    @classmethod
+    def load(cls, path: str | Path) -> EstimatorRecords:
+        from safetensors.torch import load
+
+        t = load(Path(path).read_bytes())
+        missing = {"cond", "state", "truth", "time", "episode"} - set(t)
+        if missing:
+            raise ValueError(f"{path} is not a file of estimator records (lacks {sorted(missing)})")
+        return cls(t["cond"], t.get("frame"), t["state"], t["truth"], t["time"], t["episode"])
+
+
+def collect(
+    policy,
+    tasks: Sequence[str],
+    seeds: Sequence[int],
+    *,
+    norm: Normalizer | None = None,
+    max_seconds: float = 8.0,
+    progress: bool = True,
+) -> tuple[EstimatorRecords, dict]:
+    """Let a token ``policy`` drive ``tasks`` x ``seeds`` (synchronous protocol, held-out
+    instructions) and keep every query's estimator inputs with the true target state
+    (standardised with ``norm``, by default the policy's ``meta["aux_norm"]``): (the records,
+    {"successes", "trials" and the estimate's errors as ``target_token_study`` reports them})."""
+    from tqdm.auto import tqdm
+
+    from dwamlib.eval.diagnostics import EstimateProbe, run_with_probe, target_norm_of
+
+    norm = norm or target_norm_of(policy)
+    probe = EstimateProbe(policy, norm, keep_inputs=True)
+    wins = trials = 0
+    episode: list[int] = []
+    jobs = [(t, s) for t in tasks for s in seeds]
+    for i, (task, seed) in enumerate(tqdm(jobs, desc="estimator rollouts", disable=not progress)):
+        before = len(probe.rows)
+        w, n = run_with_probe(policy, probe, [task], [seed], max_seconds)
+        wins, trials = wins + w, trials + n
+        episode += [i] * (len(probe.rows) - before)
+    frames = [f for _, f, _ in probe.inputs]
+    recs = EstimatorRecords(
+        torch.stack([c for c, _, _ in probe.inputs]),
+        None if frames[0] is None else torch.stack(frames),
+        torch.stack([s for _, _, s in probe.inputs]),
+        torch.from_numpy(np.stack([r[1] for r in probe.rows])).float(),
+        torch.tensor([r[0] for r in probe.rows], dtype=torch.float32),
+        torch.tensor(episode, dtype=torch.long),
+    )
+    return recs, {"successes": wins, "trials": trials, **probe.errors()}
+
+
+def _mse(est, recs: EstimatorRecords, batch: int = 256) -> float:
+    with torch.no_grad():
+        err = [
+            (est(r.cond, r.frame, r.state) - r.truth).pow(2).mean(-1)
+            for r in (recs[i : i + batch] for i in range(0, len(recs), batch))
+        ]
+    return float(torch.cat(err).mean()) if err else float("nan")
+
+
+def fit(
+    policy,
+    records: EstimatorRecords,
+    *,
+    steps: int = 1500,
+    batch: int = 64,
+    lr: float = 1e-3,
+    held_out: float = 0.1,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict:
+    """Train the token ``policy``'s estimator alone (AdamW, MSE on the standardised truth) on
+    ``records``, keeping the episodes of a ``held_out`` share aside; the policy is changed in
+    place. Returns {"train_mse": [before, after], "held_out_mse": [before, after], "losses"}."""
+    from tqdm.auto import tqdm
+
+    est = policy.model.action.target_estimator
+    if est is None:
+        raise ValueError("the policy has no target-estimate token (aux_target_mode 'token')")
+    if not len(records):
+        raise ValueError("no records to fit the estimator on")
+    g = torch.Generator().manual_seed(seed)
+    episodes = torch.unique(records.episode)
+    order = episodes[torch.randperm(len(episodes), generator=g)]
+    n_val = int(round(held_out * len(episodes)))
+    val_mask = torch.isin(records.episode, order[:n_val])
+    train, val = records[~val_mask], records[val_mask]
+    before = (_mse(est, train), _mse(est, val))
+    opt = torch.optim.AdamW(est.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
+    losses = []
+    est.train()
+    for _ in tqdm(range(steps), desc="estimator", disable=not progress):
+        idx = torch.randint(len(train), (min(batch, len(train)),), generator=g)
+        r = train[idx]
+        loss = (est(r.cond, r.frame, r.state) - r.truth).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+    est.eval()
+    return {
+        "train_mse": [before[0], _mse(est, train)],
+        "held_out_mse": [before[1], _mse(est, val)],
+        "losses": losses,
+    }

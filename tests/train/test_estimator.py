@@ -1,0 +1,67 @@
+"""On-policy data for a token policy's target estimator: the records carry the simulator's
+truth at each query, and fitting on them lowers the estimator's error."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save
+
+from dwamlib.fr3 import CONTROL_DT, relative_target
+from dwamlib.model.config import AUX_TARGET_FIELDS, ModelConfig
+from dwamlib.model.inputs import Normalizer
+from dwamlib.policy import Policy
+from dwamlib.sim import make_env
+from dwamlib.train.estimator import EstimatorRecords, collect, fit
+
+
+@pytest.fixture(scope="module")
+def token_policy():
+    cfg = replace(ModelConfig.tiny(variant="full"), aux_target_size=6, aux_target_mode="token")
+    policy = Policy.untrained(cfg, seed=0)
+    norm = Normalizer(np.zeros(6), np.array([0.1, 0.1, 0.05, 0.05, 0.05, 0.05]))
+    policy.meta["aux_norm"] = norm.to_dict()
+    return policy, norm
+
+
+@pytest.fixture(scope="module")
+def records(token_policy):
+    policy, _ = token_policy
+    return collect(policy, ["line_cube"], [20000, 20001], max_seconds=1.0, progress=False)
+
+
+def test_records_carry_the_truth_of_each_query(token_policy, records):
+    policy, norm = token_policy
+    recs, info = records
+    per_episode = int(np.ceil(1.0 / (policy.cfg.chunk * CONTROL_DT)))
+    assert info["trials"] == 2 and len(recs) == 2 * per_episode
+    assert recs.episode.tolist() == [0] * per_episode + [1] * per_episode
+    assert recs.time[0] == 0.0 and recs.time[1] == pytest.approx(policy.cfg.chunk * CONTROL_DT)
+    assert recs.truth.shape == (len(recs), len(AUX_TARGET_FIELDS)) and recs.frame is None
+    env = make_env("line_cube", seed=20001, cameras=())
+    env.reset(20001)
+    want = norm.normalise(relative_target(env.privileged_state())[None])[0]
+    env.close()
+    np.testing.assert_allclose(recs.truth[per_episode].numpy(), want, rtol=1e-5, atol=1e-5)
+    # the estimator's inputs are the policy's own condition latents and normalised state
+    assert recs.cond.shape[1:] == (policy.cfg.latent_channels, *recs.cond.shape[2:])
+    assert torch.isfinite(recs.cond).all() and recs.state.shape == (len(recs), 8)
+
+
+def test_fitting_on_the_records_lowers_the_estimators_error(token_policy, records, tmp_path):
+    policy, _ = token_policy
+    recs, _ = records
+    many = EstimatorRecords.cat([recs] * 4)  # four "collections": the episodes stay distinct
+    assert many.episode.unique().numel() == 8
+    before = {k: v.clone() for k, v in policy.model.action.target_estimator.state_dict().items()}
+    report = fit(policy, many, steps=150, lr=3e-3, held_out=0.25, progress=False)
+    assert report["train_mse"][1] < 0.3 * report["train_mse"][0]
+    after = policy.model.action.target_estimator.state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+    path = many.save(tmp_path / "recs.safetensors")
+    back = EstimatorRecords.load(path)
+    assert torch.equal(back.cond, many.cond) and torch.equal(back.episode, many.episode)
+    (tmp_path / "bad.safetensors").write_bytes(save({"x": torch.zeros(1)}))
+    with pytest.raises(ValueError, match="estimator records"):
+        EstimatorRecords.load(tmp_path / "bad.safetensors")
