@@ -173,8 +173,11 @@ class Policy:
         bad = sorted(set(fields) - set(self.SAMPLER_FIELDS))
         if bad:
             raise ValueError(f"{bad} are not sampler settings; those are {self.SAMPLER_FIELDS}")
-        self.cfg = replace(self.cfg, **fields)  # validated by ModelConfig
-        self.model.cfg = self.encoder.cfg = self.cfg
+        old, self.cfg = self.cfg, replace(self.cfg, **fields)  # validated by ModelConfig
+        self.encoder.cfg = self.cfg
+        for m in self.model.modules():  # one configuration for the model and its experts
+            if getattr(m, "cfg", None) is old:
+                m.cfg = self.cfg
         return self
 
     def new_history(self) -> MotionHistory:

@@ -50,6 +50,8 @@ def test_with_sampler_changes_only_sampling_and_travels_with_the_checkpoint(tmp_
     assert policy.with_sampler(action_noise_scale=0.0) is policy
     assert policy.cfg.action_noise_scale == 0.0 == policy.model.cfg.action_noise_scale
     assert policy.encoder.cfg is policy.cfg
+    holders = [m for m in policy.model.modules() if hasattr(m, "cfg")]
+    assert len(holders) >= 3 and all(m.cfg is policy.cfg for m in holders)  # model and experts
     assert all(torch.equal(v, before[k]) for k, v in policy.model.state_dict().items())
     with pytest.raises(ValueError, match="not sampler settings"):
         policy.with_sampler(chunk=8)
