@@ -207,7 +207,7 @@ def estimator(args) -> None:
 
     from dwamlib.policy import Policy
     from dwamlib.sim import TASKS
-    from dwamlib.train.estimator import ESTIMATOR_SEED_OFFSET, EstimatorRecords, collect
+    from dwamlib.train.estimator import ESTIMATOR_SEED_OFFSET, EstimatorRecords, collect, grow
     from dwamlib.train.estimator import fit as fit_estimator
     from dwamlib.utils.io import atomic_write_json
 
@@ -216,6 +216,8 @@ def estimator(args) -> None:
     report_path = out / "report.json"
     report = json.loads(report_path.read_text()) if report_path.exists() else {}
     policy, parts = Policy.load(args.policy), []
+    if args.pixels:  # the estimator's pixel branch, zero-started: trained by the rounds alone
+        policy = grow(policy, aux_target_pixels=True)
     for r in range(args.rounds):
         folder, recs_path = out / f"round{r}" / "policy", out / f"records{r}.safetensors"
         if folder.exists() and recs_path.exists():  # done before: resume after it
@@ -317,6 +319,11 @@ def main() -> None:
     e.add_argument("--steps", type=int, default=1500)
     e.add_argument("--lr", type=float, default=1e-3)
     e.add_argument("--threads", type=int, default=2)
+    e.add_argument(
+        "--pixels",
+        action="store_true",
+        help="grow the estimator's pixel branch first (ModelConfig.aux_target_pixels)",
+    )
     t = sub.add_parser("train")
     t.add_argument("--data", required=True)
     t.add_argument("--init", required=True, help="a policy folder to start from")

@@ -285,7 +285,8 @@ class EstimateProbe:
         self.rng = np.random.default_rng(seed)
         self.env = None
         self.rows: list[tuple[float, np.ndarray, np.ndarray]] = []  # (time, truth, estimate)
-        self.inputs: list[tuple] = []  # (cond (C, Fc, h, w), frame or None, state (S,))
+        # (cond (C, Fc, h, w), frame or None, state (S,), image (3, H', W') uint8 or None)
+        self.inputs: list[tuple] = []
         self.module = torch.nn.Module()
         self.module.forward = self.forward
 
@@ -296,7 +297,7 @@ class EstimateProbe:
     def remove(self) -> None:
         self.action.target_estimator = self.estimator
 
-    def forward(self, cond_latents, frame=None, state=None):
+    def forward(self, cond_latents, frame=None, state=None, image=None):
         import torch
 
         from dwamlib.fr3 import relative_target
@@ -307,7 +308,7 @@ class EstimateProbe:
                 truth + self.noise * self.rng.standard_normal(truth.shape), dtype=torch.float32
             ).to(cond_latents)
         else:
-            est = self.estimator(cond_latents, frame, state)
+            est = self.estimator(cond_latents, frame, state, image)
         self.rows.append((self.env.time, truth[0], est[0].detach().cpu().numpy()))
         if self.keep_inputs:
             self.inputs.append(
@@ -315,6 +316,7 @@ class EstimateProbe:
                     cond_latents[0].detach().cpu(),
                     None if frame is None else frame[0].detach().cpu(),
                     state[0].detach().cpu(),
+                    None if image is None else (255 * image[0]).round().to(torch.uint8).cpu(),
                 )
             )
         return est

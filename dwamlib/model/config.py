@@ -105,6 +105,11 @@ class ModelConfig:
     # frame with three flow frames) and the robot state, through a second branch whose output
     # starts at zero (a lever of issue 15, not in the paper)
     aux_target_frame: bool = False
+    # with the "token": the estimator also reads the current observation frame's pixels
+    # (``WAMInputs.image``, the composite at ``frame_size``) through a small CoordConv net, a
+    # third branch whose output starts at zero: the head pixels localise the target better than
+    # the frozen VAE's latents do (``results/probe.json``; a lever of issue 15, not in the paper)
+    aux_target_pixels: bool = False
     vae: VAEConfig = VAEConfig(
         latent_channels=48, image_size=(192, 160), spatial_downsamples=3, base_channels=96
     )
@@ -166,6 +171,12 @@ class ModelConfig:
         need(
             not self.aux_target_frame or (self.aux_target_size and self.aux_target_mode == "token"),
             "aux_target_frame",
+            'feeds the target estimator: needs aux_target_size > 0 and aux_target_mode "token"',
+        )
+        token = bool(self.aux_target_size) and self.aux_target_mode == "token"
+        need(
+            not self.aux_target_pixels or token,
+            "aux_target_pixels",
             'feeds the target estimator: needs aux_target_size > 0 and aux_target_mode "token"',
         )
         need(

@@ -101,14 +101,44 @@ class TargetEstimator(nn.Module):
             nn.init.zeros_(self.frame_mlp[-1].weight)
             nn.init.zeros_(self.frame_mlp[-1].bias)
 
+        # ``aux_target_pixels``: a third branch on the observation frame's pixels (CoordConv:
+        # the pixel coordinates join the colour channels, so position is easy to read out) and
+        # the robot state, zero-started as the second
+        self.pixel_net = None
+        if cfg.aux_target_pixels:
+            fh, fw = cfg.frame_size
+            self.pixel_net = nn.Sequential(
+                nn.Conv2d(5, 32, 5, 2, 2),
+                nn.GELU(),
+                nn.Conv2d(32, 64, 3, 2, 1),
+                nn.GELU(),
+                nn.Conv2d(64, 64, 3, 2, 1),
+                nn.GELU(),
+                nn.Conv2d(64, 32, 3, 1, 1),
+                nn.GELU(),
+                nn.Flatten(),
+            )
+            for _ in range(3):  # three stride-2 convolutions
+                fh, fw = (fh + 1) // 2, (fw + 1) // 2
+            flat = 32 * fh * fw
+            self.pixel_mlp = nn.Sequential(
+                nn.Linear(flat + cfg.state_size, 4 * width),
+                nn.GELU(),
+                nn.Linear(4 * width, cfg.aux_target_size),
+            )
+            nn.init.zeros_(self.pixel_mlp[-1].weight)
+            nn.init.zeros_(self.pixel_mlp[-1].bias)
+
     def forward(
         self,
         cond_latents: torch.Tensor,
         frame: torch.Tensor | None = None,
         state: torch.Tensor | None = None,
+        image: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """The estimate (B, aux_target_size) from the condition latents (B, C, Fc, h, w) and,
-        with ``aux_target_frame``, the frame's own latent (B, C, 1, h, w) and the state (B, S)."""
+        """The estimate (B, aux_target_size) from the condition latents (B, C, Fc, h, w); with
+        ``aux_target_frame`` also the frame's own latent (B, C, 1, h, w) and the state (B, S);
+        with ``aux_target_pixels`` also the observation frame (B, 3, H', W') and the state."""
         b, c, f, h, w = cond_latents.shape
         out = self.net(cond_latents.reshape(b, c * f, h, w))
         if self.frame_net is not None:
@@ -116,6 +146,15 @@ class TargetEstimator(nn.Module):
                 raise ValueError("this target estimator reads the frame's own latent and the state")
             feat = self.frame_net(frame[:, :, 0])
             out = out + self.frame_mlp(torch.cat([feat, state.to(feat)], dim=-1))
+        if self.pixel_net is not None:
+            if image is None or state is None:
+                raise ValueError("this target estimator reads the frame's pixels and the state")
+            n, _, ih, iw = image.shape
+            ys = torch.linspace(-1, 1, ih, device=image.device, dtype=image.dtype)
+            xs = torch.linspace(-1, 1, iw, device=image.device, dtype=image.dtype)
+            grid = torch.stack(torch.meshgrid(ys, xs, indexing="ij"))[None].expand(n, -1, -1, -1)
+            feat = self.pixel_net(torch.cat([image, grid], dim=1))
+            out = out + self.pixel_mlp(torch.cat([feat, state.to(feat)], dim=-1))
         return out
 
 
@@ -272,7 +311,7 @@ class ActionExpert(nn.Module):
         head = self.state_in(x.state)[:, None] + t[self.STATE]  # (B, 1, d)
         target = None
         if self.target_estimator is not None:
-            target = self.target_estimator(x.cond_latents, x.frame, x.state)  # (B, 6)
+            target = self.target_estimator(x.cond_latents, x.frame, x.state, x.image)  # (B, 6)
             read = target if token_target is None else token_target.to(target)
             head = head + self.target_in(read)[:, None]
         elif token_target is not None:

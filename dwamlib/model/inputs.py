@@ -35,7 +35,9 @@ class WAMInputs:
     cond_latents (B, C, Fc, h, w); text (B, Lt, text_dim); text_mask (B, Lt) bool;
     state (B, S) normalised; features (B, K, 12) standardised; interval_valid and
     acceleration_valid (B, K) bool; frame (B, C, 1, h, w): the current frame's own latent, only
-    for a target estimator that reads it (``ModelConfig.aux_target_frame``), else None.
+    for a target estimator that reads it (``ModelConfig.aux_target_frame``), else None; image
+    (B, 3, H', W') in [0, 1]: the current observation frame (``compose_views``), only for an
+    estimator that reads pixels (``ModelConfig.aux_target_pixels``), else None.
     """
 
     cond_latents: torch.Tensor
@@ -46,6 +48,7 @@ class WAMInputs:
     interval_valid: torch.Tensor
     acceleration_valid: torch.Tensor
     frame: torch.Tensor | None = None
+    image: torch.Tensor | None = None
 
     @property
     def batch(self) -> int:
@@ -244,6 +247,11 @@ class ObservationEncoder:
             raise ValueError(f"the views {list(self.cfg.views)} differ in size: {sorted(sizes)}")
         return np.stack([np.asarray(images[c]) for c in self.cfg.views])[None]
 
+    def frame_image(self, views: np.ndarray) -> torch.Tensor:
+        """The observation frame of (B, V, H, W, 3) uint8 current views (a single-view model also
+        takes (B, H, W, 3)) as the pixel estimator reads it: (B, 3, H', W') in [0, 1]."""
+        return _to_tensor(compose_views(_current_views(views, self.cfg), self.cfg)[:, None])[:, 0]
+
     @torch.no_grad()
     def frame_latent(self, images) -> torch.Tensor:
         """The current frame alone through the causal VAE: (1, C, 1, h, w), the first latent of
@@ -261,6 +269,7 @@ class ObservationEncoder:
         acceleration_valid: np.ndarray,
         device="cpu",
         frame: torch.Tensor | None = None,
+        image: torch.Tensor | None = None,
     ) -> WAMInputs:
         """state (B, 8) in robot units; features (B, K, 12) raw descriptors with their masks
         (B, K); standardised and normalised here; ``frame`` the current frames' own latents
@@ -269,6 +278,11 @@ class ObservationEncoder:
             raise ValueError(
                 "the model's target estimator reads the current frame's own latent "
                 "(ModelConfig.aux_target_frame): pass frame= (ObservationEncoder.frame_latent)"
+            )
+        if self.cfg.aux_target_pixels and image is None:
+            raise ValueError(
+                "the model's target estimator reads the current frame's pixels "
+                "(ModelConfig.aux_target_pixels): pass image= (ObservationEncoder.frame_image)"
             )
         feats = self.descriptor_stats.standardise(features, interval_valid, acceleration_valid)
         text, mask = self.text.encode(list(instructions))
@@ -285,6 +299,7 @@ class ObservationEncoder:
             t(interval_valid, torch.bool),
             t(acceleration_valid, torch.bool),
             None if frame is None else frame.to(device),
+            None if image is None else image.to(device),
         )
 
     def query_condition(self, images, motion) -> torch.Tensor:
@@ -299,11 +314,14 @@ class ObservationEncoder:
         """``inputs`` of one query from its condition latents, state (8,), motion, instruction;
         the current frames (``images``) are read only by a target estimator that reads the
         frame's own latent (``aux_target_frame``)."""
-        frame = None
-        if self.cfg.aux_target_frame:
+        frame = image = None
+        if self.cfg.aux_target_frame or self.cfg.aux_target_pixels:
             if images is None:
                 raise ValueError("the model's target estimator needs the current frames: images=")
-            frame = self.frame_latent(images)
+            if self.cfg.aux_target_frame:
+                frame = self.frame_latent(images)
+            if self.cfg.aux_target_pixels:
+                image = self.frame_image(self.views(images))
         return self.inputs(
             cond,
             [instruction],
@@ -312,6 +330,7 @@ class ObservationEncoder:
             motion.interval_valid[None],
             motion.acceleration_valid[None],
             frame=frame,
+            image=image,
         )
 
     def observation(self, images, state: np.ndarray, motion, instruction: str):

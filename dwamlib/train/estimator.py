@@ -35,7 +35,8 @@ ESTIMATOR_SEED_OFFSET = 20000
 class EstimatorRecords:
     """Estimator inputs of visited states with their truth: cond (N, C, Fc, h, w), frame
     (N, C, 1, h, w) or None, state (N, S) normalised, truth (N, 6) standardised, time (N,) s,
-    episode (N,) an index per rollout (for held-out splits by episode)."""
+    episode (N,) an index per rollout (for held-out splits by episode), image (N, 3, H', W')
+    uint8 or None (the observation frame, for an estimator that reads pixels)."""
 
     cond: torch.Tensor
     frame: torch.Tensor | None
@@ -43,6 +44,7 @@ class EstimatorRecords:
     truth: torch.Tensor
     time: torch.Tensor
     episode: torch.Tensor
+    image: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return self.cond.shape[0]
@@ -55,15 +57,21 @@ class EstimatorRecords:
             self.truth[idx],
             self.time[idx],
             self.episode[idx],
+            None if self.image is None else self.image[idx],
         )
+
+    def pixels(self) -> torch.Tensor | None:
+        """The observation frames in [0, 1] as the estimator reads them (None without)."""
+        return None if self.image is None else self.image.float() / 255.0
 
     @classmethod
     def cat(cls, parts: Sequence[EstimatorRecords]) -> EstimatorRecords:
         """Records of several collections; episode indices are renumbered to stay distinct."""
         if not parts:
             raise ValueError("nothing to concatenate")
-        if len({p.frame is None for p in parts}) > 1:
-            raise ValueError("some records carry the frame latent and some do not")
+        for what in ("frame", "image"):
+            if len({getattr(p, what) is None for p in parts}) > 1:
+                raise ValueError(f"some records carry the {what} and some do not")
         offset, episodes = 0, []
         for p in parts:
             episodes.append(p.episode + offset)
@@ -75,6 +83,7 @@ class EstimatorRecords:
             torch.cat([p.truth for p in parts]),
             torch.cat([p.time for p in parts]),
             torch.cat(episodes),
+            None if parts[0].image is None else torch.cat([p.image for p in parts]),
         )
 
     def save(self, path: str | Path) -> Path:
@@ -84,8 +93,9 @@ class EstimatorRecords:
 
         tensors = {k: getattr(self, k).contiguous() for k in ("cond", "state", "truth", "time")}
         tensors["episode"] = self.episode.contiguous()
-        if self.frame is not None:
-            tensors["frame"] = self.frame.contiguous()
+        for what in ("frame", "image"):
+            if getattr(self, what) is not None:
+                tensors[what] = getattr(self, what).contiguous()
         return atomic_write_bytes(path, save(tensors))
 
     @classmethod
@@ -96,7 +106,8 @@ class EstimatorRecords:
         missing = {"cond", "state", "truth", "time", "episode"} - set(t)
         if missing:
             raise ValueError(f"{path} is not a file of estimator records (lacks {sorted(missing)})")
-        return cls(t["cond"], t.get("frame"), t["state"], t["truth"], t["time"], t["episode"])
+        keys = ("cond", "frame", "state", "truth", "time", "episode", "image")
+        return cls(*(t.get(k) for k in keys))
 
 
 def collect(
@@ -126,22 +137,34 @@ def collect(
         w, n = run_with_probe(policy, probe, [task], [seed], max_seconds)
         wins, trials = wins + w, trials + n
         episode += [i] * (len(probe.rows) - before)
-    frames = [f for _, f, _ in probe.inputs]
+    frames = [i[1] for i in probe.inputs]
+    images = [i[3] for i in probe.inputs]
     recs = EstimatorRecords(
-        torch.stack([c for c, _, _ in probe.inputs]),
+        torch.stack([i[0] for i in probe.inputs]),
         None if frames[0] is None else torch.stack(frames),
-        torch.stack([s for _, _, s in probe.inputs]),
+        torch.stack([i[2] for i in probe.inputs]),
         torch.from_numpy(np.stack([r[1] for r in probe.rows])).float(),
         torch.tensor([r[0] for r in probe.rows], dtype=torch.float32),
         torch.tensor(episode, dtype=torch.long),
+        None if images[0] is None else torch.stack(images),
     )
     return recs, {"successes": wins, "trials": trials, **probe.errors()}
+
+
+def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
+    """Each image (B, 3, H, W) shifted by up to ``pad`` pixels (edge-padded, then cropped)."""
+    b, _, h, w = images.shape
+    padded = torch.nn.functional.pad(images, (pad,) * 4, mode="replicate")
+    off = torch.randint(0, 2 * pad + 1, (b, 2), generator=generator)
+    return torch.stack(
+        [padded[i, :, y : y + h, x : x + w] for i, (y, x) in enumerate(off.tolist())]
+    )
 
 
 def _mse(est, recs: EstimatorRecords, batch: int = 256) -> float:
     with torch.no_grad():
         err = [
-            (est(r.cond, r.frame, r.state) - r.truth).pow(2).mean(-1)
+            (est(r.cond, r.frame, r.state, r.pixels()) - r.truth).pow(2).mean(-1)
             for r in (recs[i : i + batch] for i in range(0, len(recs), batch))
         ]
     return float(torch.cat(err).mean()) if err else float("nan")
@@ -156,11 +179,14 @@ def fit(
     lr: float = 1e-3,
     held_out: float = 0.1,
     seed: int = 0,
+    shift: int = 4,
     progress: bool = True,
 ) -> dict:
     """Train the token ``policy``'s estimator alone (AdamW, MSE on the standardised truth) on
     ``records``, keeping the episodes of a ``held_out`` share aside; the policy is changed in
-    place. Returns {"train_mse": [before, after], "held_out_mse": [before, after], "losses"}."""
+    place. Records with images are augmented by random shifts of up to ``shift`` pixels (the
+    target and the grip point move together in the frame). Returns {"train_mse": [before,
+    after], "held_out_mse": [before, after], "losses"}."""
     from tqdm.auto import tqdm
 
     est = policy.model.action.target_estimator
@@ -182,7 +208,10 @@ def fit(
     for _ in tqdm(range(steps), desc="estimator", disable=not progress):
         idx = torch.randint(len(train), (min(batch, len(train)),), generator=g)
         r = train[idx]
-        loss = (est(r.cond, r.frame, r.state) - r.truth).pow(2).mean()
+        img = r.pixels()
+        if img is not None and shift:
+            img = random_shift(img, shift, g)
+        loss = (est(r.cond, r.frame, r.state, img) - r.truth).pow(2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -194,3 +223,34 @@ def fit(
         "held_out_mse": [before[1], _mse(est, val)],
         "losses": losses,
     }
+
+
+def grow(policy, **fields):
+    """``policy`` with its estimator grown by the branches ``fields`` switch on
+    (``aux_target_frame``, ``aux_target_pixels``): the same weights, the new branches
+    zero-started, so it acts exactly as before until ``fit`` trains them."""
+    from dataclasses import replace
+
+    from dwamlib.model import DynamicWAM
+    from dwamlib.policy import Policy
+
+    bad = sorted(set(fields) - {"aux_target_frame", "aux_target_pixels"})
+    if bad:
+        raise ValueError(f"{bad} are not estimator branches (aux_target_frame, aux_target_pixels)")
+    cfg = replace(policy.cfg, **fields)
+    model = DynamicWAM(cfg)
+    missing, unexpected = model.load_state_dict(policy.model.state_dict(), strict=False)
+    new = ("action.target_estimator.frame_", "action.target_estimator.pixel_")
+    if unexpected or any(not k.startswith(new) for k in missing):
+        raise ValueError(f"the policy does not fit {fields}: {missing} {unexpected}")
+    return Policy(
+        model,
+        policy.vae,
+        descriptor_stats=policy.descriptor_stats,
+        state_norm=policy.state_norm,
+        action_norm=policy.action_norm,
+        motion_cfg=policy.motion_cfg,
+        text_encoder=policy.text,
+        camera=policy.camera,
+        meta=dict(policy.meta),
+    )

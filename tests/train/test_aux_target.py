@@ -195,3 +195,22 @@ def test_teacher_forcing_feeds_the_token_the_truth_and_spares_the_estimator(toke
     )
     with pytest.raises(ValueError, match="no target token"):
         DynamicWAM(plain).action.context(x, aux)
+
+
+def test_the_batches_and_the_query_give_a_pixel_estimator_the_frame(token_batcher):
+    d = {**token_batcher.cfg.to_dict(), "aux_target_pixels": True}
+    pix = LatentBatcher(token_batcher.ds, token_batcher.vae, token_batcher.cfg.from_dict(d))
+    x, *_ = pix.inputs([(0, 5)])
+    ep, _ = pix.ds[0]
+    images = {c: ep.images[c][5] for c in pix.cfg.views}
+    enc = pix.encoder()
+    want = enc.frame_image(enc.views(images))
+    torch.testing.assert_close(x.image, want)
+    assert x.image.shape == (1, 3, *pix.cfg.frame_size) and 0 <= x.image.min() <= x.image.max() <= 1
+    hist = pix.policy(DynamicWAM(pix.cfg)).new_history()
+    hist.push(images[pix.cfg.views[0]], 0.0)
+    q = enc.observation(images, ep.state[5], hist.observation(), "pick it up")
+    torch.testing.assert_close(q.image, want)
+    with pytest.raises(ValueError, match="pixels"):
+        model = DynamicWAM(pix.cfg)
+        model.action.context(type(x)(**{**x.__dict__, "image": None}))

@@ -13,7 +13,7 @@ from dwamlib.model.config import AUX_TARGET_FIELDS, ModelConfig
 from dwamlib.model.inputs import Normalizer
 from dwamlib.policy import Policy
 from dwamlib.sim import make_env
-from dwamlib.train.estimator import EstimatorRecords, collect, fit
+from dwamlib.train.estimator import EstimatorRecords, collect, fit, grow, random_shift
 
 
 @pytest.fixture(scope="module")
@@ -65,3 +65,30 @@ def test_fitting_on_the_records_lowers_the_estimators_error(token_policy, record
     (tmp_path / "bad.safetensors").write_bytes(save({"x": torch.zeros(1)}))
     with pytest.raises(ValueError, match="estimator records"):
         EstimatorRecords.load(tmp_path / "bad.safetensors")
+
+
+def test_a_grown_pixel_branch_starts_silent_and_records_keep_the_frames(token_policy, tmp_path):
+    policy, norm = token_policy
+    grown = grow(policy, aux_target_pixels=True)
+    assert grown.cfg.aux_target_pixels and grown.model.action.target_estimator.pixel_net is not None
+    recs, _ = collect(grown, ["line_cube"], [20002], max_seconds=0.5, progress=False)
+    assert recs.image.dtype == torch.uint8 and recs.image.shape[1:] == (3, *grown.cfg.frame_size)
+    env = make_env("line_cube", seed=20002, cameras=grown.cameras)
+    env.reset(20002)
+    want = grown.encoder.frame_image(np.asarray(env.render("head"))[None])
+    env.close()
+    torch.testing.assert_close(recs.pixels()[:1], want, atol=1 / 255, rtol=0)
+    est_old = policy.model.action.target_estimator
+    est_new = grown.model.action.target_estimator
+    torch.testing.assert_close(
+        est_new(recs.cond, None, recs.state, recs.pixels()), est_old(recs.cond, None, recs.state)
+    )
+    # once fitted the estimate depends on the pixels; shifts keep the frame's size
+    fit(grown, EstimatorRecords.cat([recs] * 4), steps=30, held_out=0.25, progress=False)
+    a = est_new(recs.cond, None, recs.state, recs.pixels())
+    b = est_new(recs.cond, None, recs.state, recs.pixels().flip(-1))
+    assert not torch.allclose(a, b)
+    img = recs.pixels()
+    assert random_shift(img, 4, torch.Generator().manual_seed(0)).shape == img.shape
+    with pytest.raises(ValueError, match="not estimator branches"):
+        grow(policy, chunk=8)
