@@ -218,6 +218,23 @@ def estimator(args) -> None:
     policy, parts = Policy.load(args.policy), []
     if args.pixels:  # the estimator's pixel branch, zero-started: trained by the rounds alone
         policy = grow(policy, aux_target_pixels=True)
+    demos = None
+    if args.data:  # the training windows beside the rollouts (cached latents: fast)
+        from dwamlib.dataset import DemoDataset
+        from dwamlib.model.inputs import Normalizer
+        from dwamlib.train.data import LatentBatcher
+        from dwamlib.train.estimator import from_batcher
+
+        b = LatentBatcher.for_policy(
+            DemoDataset(args.data, "train"),
+            policy,
+            windows_per_episode=args.windows,
+            resample_windows=False,
+            cache_dir=args.cache_dir,
+        )
+        b.aux_norm = Normalizer.from_dict(policy.meta["aux_norm"])
+        demos = from_batcher(b)
+        print(f"{len(demos)} training windows beside the rollouts", flush=True)
     for r in range(args.rounds):
         folder, recs_path = out / f"round{r}" / "policy", out / f"records{r}.safetensors"
         if folder.exists() and recs_path.exists():  # done before: resume after it
@@ -227,7 +244,8 @@ def estimator(args) -> None:
         recs, info = collect(policy, list(TASKS), range(first, first + args.seeds))
         recs.save(recs_path)
         parts.append(recs)
-        rep = fit_estimator(policy, EstimatorRecords.cat(parts), steps=args.steps, lr=args.lr)
+        pool = EstimatorRecords.cat(parts + ([demos] if demos is not None else []))
+        rep = fit_estimator(policy, pool, steps=args.steps, lr=args.lr)
         policy.save(folder, {"estimator_round": r, "estimator_from": args.policy})
         report[str(r)] = {"rollouts": info, **{k: v for k, v in rep.items() if k != "losses"}}
         print(r, json.dumps(report[str(r)]), flush=True)
@@ -319,6 +337,9 @@ def main() -> None:
     e.add_argument("--steps", type=int, default=1500)
     e.add_argument("--lr", type=float, default=1e-3)
     e.add_argument("--threads", type=int, default=2)
+    e.add_argument("--data", help="also fit on this dataset's fixed training windows")
+    e.add_argument("--windows", type=int, default=10, help="fixed windows per episode (--data)")
+    e.add_argument("--cache-dir", default="runs/levers/latent_cache")
     e.add_argument(
         "--pixels",
         action="store_true",

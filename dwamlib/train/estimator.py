@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dwamlib.fr3 import CONTROL_DT
 from dwamlib.model.inputs import Normalizer
 
 # seeds of estimator rollouts: apart from the demonstrations' (0..) and the evaluation's (10000..)
@@ -108,6 +109,45 @@ class EstimatorRecords:
             raise ValueError(f"{path} is not a file of estimator records (lacks {sorted(missing)})")
         keys = ("cond", "frame", "state", "truth", "time", "episode", "image")
         return cls(*(t.get(k) for k in keys))
+
+
+def from_batcher(batcher, items=None, *, batch: int = 64, progress: bool = True):
+    """Estimator records of a training set's windows (``LatentBatcher``; by default its fixed
+    windows, all of them; cached latents make this fast): the demonstrated states beside the
+    on-policy ones, so a fit on few rollouts does not forget them. The batcher's configuration
+    decides which inputs they carry (``aux_target_frame``, ``aux_target_pixels``)."""
+    from tqdm.auto import tqdm
+
+    if not batcher.cfg.aux_target_size:
+        raise ValueError("the batcher's configuration has no auxiliary target (aux_target_size 0)")
+    if items is None:
+        items = batcher.stream.global_items(0, batcher.stream.per_epoch)
+    parts = []
+    for i in tqdm(range(0, len(items), batch), desc="dataset windows", disable=not progress):
+        chunk = items[i : i + batch]
+        x, *_ = batcher.inputs(chunk)
+        parts.append(
+            EstimatorRecords(
+                x.cond_latents,
+                x.frame,
+                x.state,
+                batcher.aux_targets(chunk).float(),
+                torch.tensor([t * CONTROL_DT for _, t in chunk], dtype=torch.float32),
+                torch.tensor([e for e, _ in chunk], dtype=torch.long),
+                None if x.image is None else (255 * x.image).round().to(torch.uint8),
+            )
+        )
+    return _cat_same(parts)
+
+
+def _cat_same(parts: Sequence[EstimatorRecords]) -> EstimatorRecords:
+    """Concatenate parts of one collection (episode indices kept as they are)."""
+    return EstimatorRecords(
+        *(
+            None if getattr(parts[0], k) is None else torch.cat([getattr(p, k) for p in parts])
+            for k in ("cond", "frame", "state", "truth", "time", "episode", "image")
+        )
+    )
 
 
 def collect(

@@ -214,3 +214,17 @@ def test_the_batches_and_the_query_give_a_pixel_estimator_the_frame(token_batche
     with pytest.raises(ValueError, match="pixels"):
         model = DynamicWAM(pix.cfg)
         model.action.context(type(x)(**{**x.__dict__, "image": None}))
+
+
+def test_training_windows_become_estimator_records(token_batcher):
+    from dwamlib.fr3 import CONTROL_DT
+    from dwamlib.train.estimator import from_batcher
+
+    items = [(0, 5), (1, 9), (2, 3)]
+    recs = from_batcher(token_batcher, items, batch=2, progress=False)
+    x, *_ = token_batcher.inputs(items)
+    torch.testing.assert_close(recs.cond, x.cond_latents)
+    torch.testing.assert_close(recs.state, x.state)
+    torch.testing.assert_close(recs.truth, token_batcher.aux_targets(items).float())
+    assert recs.episode.tolist() == [0, 1, 2] and recs.frame is None and recs.image is None
+    assert recs.time.tolist() == pytest.approx([5 * CONTROL_DT, 9 * CONTROL_DT, 3 * CONTROL_DT])
