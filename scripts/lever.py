@@ -191,7 +191,7 @@ def token(args) -> None:
             b = LatentBatcher(DemoDataset(args.data, "train"), policy.vae, policy.cfg)
             b.aux_targets([(0, 0)])
             norm = b.aux_norm
-        noises = tuple(float(x) for x in args.noises.split(","))
+        noises = tuple(float(x) for x in args.noises.split(",") if x.strip())
         r = target_token_study(
             policy, list(TASKS), args.seeds, noises, target_norm=norm, max_seconds=args.max_seconds
         )
