@@ -180,6 +180,21 @@ class Policy:
                 m.cfg = self.cfg
         return self
 
+    def with_model(self, model: DynamicWAM) -> Policy:
+        """A policy serving ``model`` with this one's VAE, statistics, normalisation, motion
+        configuration, text encoder, camera and metadata (e.g. a grown estimator)."""
+        return Policy(
+            model,
+            self.vae,
+            descriptor_stats=self.descriptor_stats,
+            state_norm=self.state_norm,
+            action_norm=self.action_norm,
+            motion_cfg=self.motion_cfg,
+            text_encoder=self.text,
+            camera=self.camera,
+            meta=dict(self.meta),
+        )
+
     def new_history(self) -> MotionHistory:
         return MotionHistory(self.motion_cfg, keep_rgb=self.cfg.history_kind == "rgb")
 

@@ -51,6 +51,28 @@ class ActionContext:
     target: torch.Tensor | None = None  # (B, 6) the TargetEstimator's estimate, if any
 
 
+def _latent_trunk(cin: int, width: int) -> list[nn.Module]:
+    """The estimator's conv trunk on a latent grid: (B, cin, h, w) -> (B, width x h/2 x w/2)."""
+    return [
+        nn.GroupNorm(1, cin),
+        nn.Conv2d(cin, width, 3, 1, 1),
+        nn.GELU(),
+        nn.Conv2d(width, width, 3, 1, 1),
+        nn.GELU(),
+        nn.Conv2d(width, width, 3, 2, 1),
+        nn.GELU(),
+        nn.Flatten(),
+    ]
+
+
+def _silent_head(cin: int, hidden: int, out: int) -> nn.Sequential:
+    """An estimator branch's MLP whose output starts at zero (the branch starts silent)."""
+    head = nn.Sequential(nn.Linear(cin, hidden), nn.GELU(), nn.Linear(hidden, out))
+    nn.init.zeros_(head[-1].weight)
+    nn.init.zeros_(head[-1].bias)
+    return head
+
+
 class TargetEstimator(nn.Module):
     """Where the target is, relative to the grip point, and how it moves (``AUX_TARGET_FIELDS``,
     standardised), estimated from the condition latents (B, C, Fc, h, w) by a small conv net:
@@ -63,14 +85,7 @@ class TargetEstimator(nn.Module):
         cin = cfg.latent_channels * frames
         h, w = cfg.latent_grid
         self.net = nn.Sequential(
-            nn.GroupNorm(1, cin),
-            nn.Conv2d(cin, width, 3, 1, 1),
-            nn.GELU(),
-            nn.Conv2d(width, width, 3, 1, 1),
-            nn.GELU(),
-            nn.Conv2d(width, width, 3, 2, 1),
-            nn.GELU(),
-            nn.Flatten(),
+            *_latent_trunk(cin, width),
             nn.Linear(width * ((h + 1) // 2) * ((w + 1) // 2), 2 * width),
             nn.GELU(),
             nn.Linear(2 * width, cfg.aux_target_size),
@@ -82,24 +97,9 @@ class TargetEstimator(nn.Module):
         self.frame_net = None
         if cfg.aux_target_frame:
             c = cfg.latent_channels
-            self.frame_net = nn.Sequential(
-                nn.GroupNorm(1, c),
-                nn.Conv2d(c, width, 3, 1, 1),
-                nn.GELU(),
-                nn.Conv2d(width, width, 3, 1, 1),
-                nn.GELU(),
-                nn.Conv2d(width, width, 3, 2, 1),
-                nn.GELU(),
-                nn.Flatten(),
-            )
+            self.frame_net = nn.Sequential(*_latent_trunk(c, width))
             flat = width * ((h + 1) // 2) * ((w + 1) // 2)
-            self.frame_mlp = nn.Sequential(
-                nn.Linear(flat + cfg.state_size, 2 * width),
-                nn.GELU(),
-                nn.Linear(2 * width, cfg.aux_target_size),
-            )
-            nn.init.zeros_(self.frame_mlp[-1].weight)
-            nn.init.zeros_(self.frame_mlp[-1].bias)
+            self.frame_mlp = _silent_head(flat + cfg.state_size, 2 * width, cfg.aux_target_size)
 
         # ``aux_target_pixels``: a third branch on the observation frame's pixels (CoordConv:
         # the pixel coordinates join the colour channels, so position is easy to read out) and
@@ -121,13 +121,7 @@ class TargetEstimator(nn.Module):
             for _ in range(3):  # three stride-2 convolutions
                 fh, fw = (fh + 1) // 2, (fw + 1) // 2
             flat = 32 * fh * fw
-            self.pixel_mlp = nn.Sequential(
-                nn.Linear(flat + cfg.state_size, 4 * width),
-                nn.GELU(),
-                nn.Linear(4 * width, cfg.aux_target_size),
-            )
-            nn.init.zeros_(self.pixel_mlp[-1].weight)
-            nn.init.zeros_(self.pixel_mlp[-1].bias)
+            self.pixel_mlp = _silent_head(flat + cfg.state_size, 4 * width, cfg.aux_target_size)
 
     def forward(
         self,

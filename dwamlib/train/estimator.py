@@ -272,7 +272,6 @@ def grow(policy, **fields):
     from dataclasses import replace
 
     from dwamlib.model import DynamicWAM
-    from dwamlib.policy import Policy
 
     bad = sorted(set(fields) - {"aux_target_frame", "aux_target_pixels"})
     if bad:
@@ -283,14 +282,4 @@ def grow(policy, **fields):
     new = ("action.target_estimator.frame_", "action.target_estimator.pixel_")
     if unexpected or any(not k.startswith(new) for k in missing):
         raise ValueError(f"the policy does not fit {fields}: {missing} {unexpected}")
-    return Policy(
-        model,
-        policy.vae,
-        descriptor_stats=policy.descriptor_stats,
-        state_norm=policy.state_norm,
-        action_norm=policy.action_norm,
-        motion_cfg=policy.motion_cfg,
-        text_encoder=policy.text,
-        camera=policy.camera,
-        meta=dict(policy.meta),
-    )
+    return policy.with_model(model)
