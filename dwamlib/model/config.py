@@ -168,17 +168,13 @@ class ModelConfig:
             "aux_target_mode",
             f"must be one of {AUX_TARGET_MODES}",
         )
-        need(
-            not self.aux_target_frame or (self.aux_target_size and self.aux_target_mode == "token"),
-            "aux_target_frame",
-            'feeds the target estimator: needs aux_target_size > 0 and aux_target_mode "token"',
-        )
         token = bool(self.aux_target_size) and self.aux_target_mode == "token"
-        need(
-            not self.aux_target_pixels or token,
-            "aux_target_pixels",
-            'feeds the target estimator: needs aux_target_size > 0 and aux_target_mode "token"',
-        )
+        for branch in ("aux_target_frame", "aux_target_pixels"):
+            need(
+                not getattr(self, branch) or token,
+                branch,
+                'feeds the target estimator: needs aux_target_size > 0 and aux_target_mode "token"',
+            )
         need(
             self.aux_target_size in (0, len(AUX_TARGET_FIELDS)),
             "aux_target_size",

@@ -273,7 +273,8 @@ class ObservationEncoder:
     ) -> WAMInputs:
         """state (B, 8) in robot units; features (B, K, 12) raw descriptors with their masks
         (B, K); standardised and normalised here; ``frame`` the current frames' own latents
-        (B, C, 1, h, w), needed when the target estimator reads them (``aux_target_frame``)."""
+        (B, C, 1, h, w) and ``image`` the observation frames (B, 3, H', W'), needed when the
+        target estimator reads them (``aux_target_frame``, ``aux_target_pixels``)."""
         if self.cfg.aux_target_frame and frame is None:
             raise ValueError(
                 "the model's target estimator reads the current frame's own latent "
@@ -313,7 +314,7 @@ class ObservationEncoder:
     ) -> WAMInputs:
         """``inputs`` of one query from its condition latents, state (8,), motion, instruction;
         the current frames (``images``) are read only by a target estimator that reads the
-        frame's own latent (``aux_target_frame``)."""
+        frame's own latent or its pixels (``aux_target_frame``, ``aux_target_pixels``)."""
         frame = image = None
         if self.cfg.aux_target_frame or self.cfg.aux_target_pixels:
             if images is None:

@@ -19,7 +19,7 @@ estimator alone on them, the rest of the policy untouched::
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -47,18 +47,15 @@ class EstimatorRecords:
     episode: torch.Tensor
     image: torch.Tensor | None = None
 
+    FIELDS = ("cond", "frame", "state", "truth", "time", "episode", "image")
+    OPTIONAL = ("frame", "image")
+
     def __len__(self) -> int:
         return self.cond.shape[0]
 
     def __getitem__(self, idx) -> EstimatorRecords:
         return EstimatorRecords(
-            self.cond[idx],
-            None if self.frame is None else self.frame[idx],
-            self.state[idx],
-            self.truth[idx],
-            self.time[idx],
-            self.episode[idx],
-            None if self.image is None else self.image[idx],
+            *(None if (v := getattr(self, k)) is None else v[idx] for k in self.FIELDS)
         )
 
     def pixels(self) -> torch.Tensor | None:
@@ -66,37 +63,35 @@ class EstimatorRecords:
         return None if self.image is None else self.image.float() / 255.0
 
     @classmethod
-    def cat(cls, parts: Sequence[EstimatorRecords]) -> EstimatorRecords:
-        """Records of several collections; episode indices are renumbered to stay distinct."""
+    def join(cls, parts: Sequence[EstimatorRecords]) -> EstimatorRecords:
+        """The parts' records one after the other, episode indices as they are."""
         if not parts:
             raise ValueError("nothing to concatenate")
-        for what in ("frame", "image"):
+        for what in cls.OPTIONAL:
             if len({getattr(p, what) is None for p in parts}) > 1:
                 raise ValueError(f"some records carry the {what} and some do not")
-        offset, episodes = 0, []
-        for p in parts:
-            episodes.append(p.episode + offset)
-            offset += int(p.episode.max()) + 1 if len(p) else 0
         return cls(
-            torch.cat([p.cond for p in parts]),
-            None if parts[0].frame is None else torch.cat([p.frame for p in parts]),
-            torch.cat([p.state for p in parts]),
-            torch.cat([p.truth for p in parts]),
-            torch.cat([p.time for p in parts]),
-            torch.cat(episodes),
-            None if parts[0].image is None else torch.cat([p.image for p in parts]),
+            *(
+                None if getattr(parts[0], k) is None else torch.cat([getattr(p, k) for p in parts])
+                for k in cls.FIELDS
+            )
         )
+
+    @classmethod
+    def cat(cls, parts: Sequence[EstimatorRecords]) -> EstimatorRecords:
+        """Records of several collections; episode indices are renumbered to stay distinct."""
+        offset, renumbered = 0, []
+        for p in parts:
+            renumbered.append(replace(p, episode=p.episode + offset))
+            offset += int(p.episode.max()) + 1 if len(p) else 0
+        return cls.join(renumbered)
 
     def save(self, path: str | Path) -> Path:
         from safetensors.torch import save
 
         from dwamlib.utils.io import atomic_write_bytes
 
-        tensors = {k: getattr(self, k).contiguous() for k in ("cond", "state", "truth", "time")}
-        tensors["episode"] = self.episode.contiguous()
-        for what in ("frame", "image"):
-            if getattr(self, what) is not None:
-                tensors[what] = getattr(self, what).contiguous()
+        tensors = {k: v.contiguous() for k in self.FIELDS if (v := getattr(self, k)) is not None}
         return atomic_write_bytes(path, save(tensors))
 
     @classmethod
@@ -104,11 +99,10 @@ class EstimatorRecords:
         from safetensors.torch import load
 
         t = load(Path(path).read_bytes())
-        missing = {"cond", "state", "truth", "time", "episode"} - set(t)
+        missing = set(cls.FIELDS) - set(cls.OPTIONAL) - set(t)
         if missing:
             raise ValueError(f"{path} is not a file of estimator records (lacks {sorted(missing)})")
-        keys = ("cond", "frame", "state", "truth", "time", "episode", "image")
-        return cls(*(t.get(k) for k in keys))
+        return cls(*(t.get(k) for k in cls.FIELDS))
 
 
 def from_batcher(batcher, items=None, *, batch: int = 64, progress: bool = True):
@@ -137,17 +131,7 @@ def from_batcher(batcher, items=None, *, batch: int = 64, progress: bool = True)
                 None if x.image is None else (255 * x.image).round().to(torch.uint8),
             )
         )
-    return _cat_same(parts)
-
-
-def _cat_same(parts: Sequence[EstimatorRecords]) -> EstimatorRecords:
-    """Concatenate parts of one collection (episode indices kept as they are)."""
-    return EstimatorRecords(
-        *(
-            None if getattr(parts[0], k) is None else torch.cat([getattr(p, k) for p in parts])
-            for k in ("cond", "frame", "state", "truth", "time", "episode", "image")
-        )
-    )
+    return EstimatorRecords.join(parts)
 
 
 def collect(
