@@ -196,7 +196,8 @@ class Policy:
         )
 
     def new_history(self) -> MotionHistory:
-        return MotionHistory(self.motion_cfg, keep_rgb=self.cfg.history_kind == "rgb")
+        keep = self.cfg.history_kind == "rgb" or self.cfg.aux_target_past
+        return MotionHistory(self.motion_cfg, keep_rgb=keep)
 
     def __call__(
         self,

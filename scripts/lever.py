@@ -192,7 +192,13 @@ def token(args) -> None:
             norm = b.aux_norm
         noises = tuple(float(x) for x in args.noises.split(",") if x.strip())
         r = target_token_study(
-            policy, list(TASKS), args.seeds, noises, target_norm=norm, max_seconds=args.max_seconds
+            policy,
+            list(TASKS),
+            args.seeds,
+            noises,
+            target_norm=norm,
+            max_seconds=args.max_seconds,
+            partial=args.partial,
         )
         results[n] = {"folder": folder, **r}
         print(n, json.dumps(r), flush=True)
@@ -215,8 +221,17 @@ def estimator(args) -> None:
     report_path = out / "report.json"
     report = json.loads(report_path.read_text()) if report_path.exists() else {}
     policy, parts = Policy.load(args.policy), []
+    if args.past and not args.pixels:
+        raise SystemExit("--past feeds the pixel branch: add --pixels")
+    grown = {}
     if args.pixels:  # the estimator's pixel branch, zero-started: trained by the rounds alone
-        policy = grow(policy, aux_target_pixels=True)
+        grown.update(aux_target_pixels=True, aux_target_past=args.past)
+    if args.no_state:  # the frame and pixel branches read the images alone
+        grown.update(aux_target_state=False)
+    if args.only_pixels:  # the pixel branch alone: the latent and frame branches go
+        grown.update(aux_target_latents=False, aux_target_frame=False)
+    if grown:
+        policy = grow(policy, **grown)
     demos = None
     if args.data:  # the training windows beside the rollouts (cached latents: fast)
         from dwamlib.dataset import DemoDataset
@@ -237,14 +252,21 @@ def estimator(args) -> None:
     for r in range(args.rounds):
         folder, recs_path = out / f"round{r}" / "policy", out / f"records{r}.safetensors"
         if folder.exists() and recs_path.exists():  # done before: resume after it
-            policy, parts = Policy.load(folder), parts + [EstimatorRecords.load(recs_path)]
+            policy = Policy.load(folder)
+            parts.append(EstimatorRecords.load(recs_path).for_estimator(policy.cfg))
             continue
         first = ESTIMATOR_SEED_OFFSET + r * args.seeds
-        recs, info = collect(policy, list(TASKS), range(first, first + args.seeds))
-        recs.save(recs_path)
+        if recs_path.exists():  # collected before the fit was cut short: fit on them
+            recs = EstimatorRecords.load(recs_path).for_estimator(policy.cfg)
+            info = report.get(f"rollouts{r}", {})
+        else:
+            recs, info = collect(policy, list(TASKS), range(first, first + args.seeds))
+            recs.save(recs_path)
+            report[f"rollouts{r}"] = info
+            atomic_write_json(report_path, report)
         parts.append(recs)
         pool = EstimatorRecords.cat(parts + ([demos] if demos is not None else []))
-        rep = fit_estimator(policy, pool, steps=args.steps, lr=args.lr)
+        rep = fit_estimator(policy, pool, steps=args.steps, lr=args.lr, shift=args.shift)
         policy.save(folder, {"estimator_round": r, "estimator_from": args.policy})
         report[str(r)] = {"rollouts": info, **{k: v for k, v in rep.items() if k != "losses"}}
         print(r, json.dumps(report[str(r)]), flush=True)
@@ -328,6 +350,11 @@ def main() -> None:
     k.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
     k.add_argument("--threads", type=int, default=2)
     k.add_argument("--out", default="results/target_token.json")
+    k.add_argument(
+        "--partial",
+        action="store_true",
+        help="also the estimate with the true position, and with the true velocity, in its place",
+    )
     e = sub.add_parser("estimator", help=estimator.__doc__)
     e.add_argument("--policy", required=True, help="a token policy folder")
     e.add_argument("--out", required=True)
@@ -343,6 +370,22 @@ def main() -> None:
         "--pixels",
         action="store_true",
         help="grow the estimator's pixel branch first (ModelConfig.aux_target_pixels)",
+    )
+    e.add_argument(
+        "--past",
+        action="store_true",
+        help="the pixel branch also reads the K past head frames (ModelConfig.aux_target_past)",
+    )
+    e.add_argument("--shift", type=int, default=4, help="random-shift augmentation (pixels)")
+    e.add_argument(
+        "--no-state",
+        action="store_true",
+        help="the frame and pixel branches read the images alone (ModelConfig.aux_target_state)",
+    )
+    e.add_argument(
+        "--only-pixels",
+        action="store_true",
+        help="drop the latent and frame branches (ModelConfig.aux_target_latents)",
     )
     t = sub.add_parser("train")
     t.add_argument("--data", required=True)

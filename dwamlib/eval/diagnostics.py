@@ -262,7 +262,9 @@ class EstimateProbe:
     truth (the environment's target state relative to the grip point, standardised with
     ``norm``) beside the estimate, with ``keep_inputs`` also the estimator's inputs (for
     ``dwamlib.train.estimator``), and with ``oracle`` returns the truth plus N(0, noise^2)
-    instead of the estimate. ``install()`` / ``remove()`` swap it in and out; set ``env`` to the
+    instead of the estimate; with ``truth_fields`` (indices into ``AUX_TARGET_FIELDS``) it
+    returns the estimate with those fields replaced by the truth (which of the estimate's errors
+    cost the grasps?). ``install()`` / ``remove()`` swap it in and out; set ``env`` to the
     episode's environment before it runs."""
 
     def __init__(
@@ -274,6 +276,7 @@ class EstimateProbe:
         noise: float = 0.0,
         seed: int = 0,
         keep_inputs: bool = False,
+        truth_fields: tuple[int, ...] = (),
     ):
         import torch
 
@@ -282,6 +285,9 @@ class EstimateProbe:
             raise ValueError("the policy has no target-estimate token (aux_target_mode 'token')")
         self.estimator = self.action.target_estimator
         self.norm, self.oracle, self.noise, self.keep_inputs = norm, oracle, noise, keep_inputs
+        self.truth_fields = list(truth_fields)
+        if oracle and self.truth_fields:
+            raise ValueError("an oracle probe returns the truth in every field: no truth_fields")
         self.rng = np.random.default_rng(seed)
         self.env = None
         self.rows: list[tuple[float, np.ndarray, np.ndarray]] = []  # (time, truth, estimate)
@@ -309,6 +315,10 @@ class EstimateProbe:
             ).to(cond_latents)
         else:
             est = self.estimator(cond_latents, frame, state, image)
+            if self.truth_fields:
+                est = est.detach().clone()
+                f = self.truth_fields
+                est[0, f] = torch.as_tensor(truth[0, f], dtype=est.dtype, device=est.device)
         self.rows.append((self.env.time, truth[0], est[0].detach().cpu().numpy()))
         if self.keep_inputs:
             self.inputs.append(
@@ -323,18 +333,36 @@ class EstimateProbe:
 
     def errors(self) -> dict:
         """The estimate's errors over the recorded queries: ``error_std`` (standardised RMS over
-        the fields), ``position_cm`` (median horizontal position error) and
-        ``position_cm_by_time`` (its median per query time, s)."""
+        the fields), ``position_cm`` (median horizontal position error), and per query time (s)
+        ``position_cm_by_time`` (its median), ``velocity_cm_s_by_time`` (the median horizontal
+        velocity error) and ``along_cm_by_time`` (the mean position error along the target's
+        true direction of motion: negative when the estimate trails the target)."""
         times = np.array([r[0] for r in self.rows])
         truth = np.stack([r[1] for r in self.rows])
         est = np.stack([r[2] for r in self.rows])
-        pos = 100 * np.linalg.norm((est - truth)[:, :2] * self.norm.std[:2], axis=1)
+        std, mean = np.asarray(self.norm.std), np.asarray(self.norm.mean)
+        err = (est - truth) * std
+        pos = 100 * np.linalg.norm(err[:, :2], axis=1)
+        vel = 100 * np.linalg.norm(err[:, 3:5], axis=1)
+        v = (truth * std + mean)[:, 3:5]
+        speed = np.linalg.norm(v, axis=1)
+        moving = speed > 1e-3
+        along = 100 * (err[:, :2] * v).sum(1) / np.where(moving, speed, 1.0)
+
+        def per_time(x, stat, mask=None):
+            m = np.ones(len(x), bool) if mask is None else mask
+            return {
+                f"{t:.2f}": float(stat(x[np.isclose(times, t) & m]))
+                for t in np.unique(times)
+                if (np.isclose(times, t) & m).any()
+            }
+
         return {
             "error_std": float(np.sqrt(((est - truth) ** 2).mean())),
             "position_cm": float(np.median(pos)),
-            "position_cm_by_time": {
-                f"{t:.2f}": float(np.median(pos[np.isclose(times, t)])) for t in np.unique(times)
-            },
+            "position_cm_by_time": per_time(pos, np.median),
+            "velocity_cm_s_by_time": per_time(vel, np.median),
+            "along_cm_by_time": per_time(along, np.mean, moving),
         }
 
 
@@ -364,15 +392,19 @@ def target_token_study(
     *,
     target_norm: Normalizer | None = None,
     max_seconds: float = 8.0,
+    partial: bool = False,
 ) -> dict:
     """A token policy's learned estimate in closed loop against the truth, and its success with
     the estimate replaced by the truth (+ N(0, sigma^2) standardised, per ``noises``), on
     ``seeds`` evaluation seeds per task (synchronous protocol, held-out instructions).
 
-    Returns {"learned": block, "oracle": {sigma (str): block}}; a block has successes, trials,
-    sr, and the estimate's errors: ``error_std`` (standardised RMS over the six fields),
-    ``position_cm`` (median horizontal position error) and ``position_cm_by_time`` (median per
-    query time, s)."""
+    Returns {"learned": block, "oracle": {sigma (str): block}}, with ``partial`` also
+    {"partial": {"position": block, "velocity": block}}: the estimate with the true position
+    (its velocity kept), and with the true velocity (its position kept), so the study tells
+    which of the two errors costs the grasps. A block has successes, trials, sr, and the
+    estimate's errors as ``EstimateProbe.errors`` gives them (``error_std``, ``position_cm``,
+    and per query time ``position_cm_by_time``, ``velocity_cm_s_by_time``,
+    ``along_cm_by_time``)."""
     from dwamlib.eval.rollout import load_any_policy
 
     if isinstance(policy, (str, Path)):
@@ -382,9 +414,18 @@ def target_token_study(
     norm = target_norm or target_norm_of(policy)
     seeds_ = [EVAL_SEED_OFFSET + i for i in range(seeds)]
 
-    def run(oracle: bool, noise: float) -> dict:
-        probe = EstimateProbe(policy, norm, oracle=oracle, noise=noise, seed=int(1000 * noise) + 1)
+    def run(oracle: bool, noise: float, fields: tuple[int, ...] = ()) -> dict:
+        seed = int(1000 * noise) + 1
+        probe = EstimateProbe(
+            policy, norm, oracle=oracle, noise=noise, seed=seed, truth_fields=fields
+        )
         wins, trials = run_with_probe(policy, probe, tasks, seeds_, max_seconds)
         return {"successes": wins, "trials": trials, "sr": wins / max(trials, 1), **probe.errors()}
 
-    return {"learned": run(False, 0.0), "oracle": {str(s): run(True, s) for s in noises}}
+    out = {"learned": run(False, 0.0), "oracle": {str(s): run(True, s) for s in noises}}
+    if partial:
+        out["partial"] = {
+            "position": run(False, 0.0, (0, 1, 2)),
+            "velocity": run(False, 0.0, (3, 4, 5)),
+        }
+    return out

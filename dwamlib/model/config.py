@@ -110,6 +110,21 @@ class ModelConfig:
     # third branch whose output starts at zero: the head pixels localise the target better than
     # the frozen VAE's latents do (``results/probe.json``; a lever of issue 15, not in the paper)
     aux_target_pixels: bool = False
+    # with the pixel branch: it also reads the head frames at the K history intervals' start
+    # points (the frames the history flow was computed from, 4 to 16 policy steps back; black
+    # before the episode's first frame), stacked with the current frame along channels: the
+    # target's displacement between them is its velocity, which neither the current frame nor
+    # the frozen VAE's latents of the flow renderings give the estimator (a lever of issue 15)
+    aux_target_past: bool = False
+    # whether the estimator's frame and pixel branches also read the robot state (False: the
+    # images alone). On demonstrations the expert's arm chases the target, so an estimator that
+    # reads the arm's state can read the target's motion off it, a shortcut that fails once the
+    # policy drives the arm (a lever of issue 15)
+    aux_target_state: bool = True
+    # whether the estimator keeps its first branch, the conv net on the condition latents
+    # (False, with the pixel branch: the estimate is the pixels' alone; the latents of the flow
+    # renderings also show the expert's arm chasing the target, the same shortcut as the state)
+    aux_target_latents: bool = True
     vae: VAEConfig = VAEConfig(
         latent_channels=48, image_size=(192, 160), spatial_downsamples=3, base_channels=96
     )
@@ -175,6 +190,16 @@ class ModelConfig:
                 branch,
                 'feeds the target estimator: needs aux_target_size > 0 and aux_target_mode "token"',
             )
+        need(
+            self.aux_target_latents or self.aux_target_frame or self.aux_target_pixels,
+            "aux_target_latents",
+            "the target estimator needs a branch: the latents, the frame or the pixels",
+        )
+        need(
+            not self.aux_target_past or self.aux_target_pixels,
+            "aux_target_past",
+            "the past head frames feed the estimator's pixel branch: needs aux_target_pixels",
+        )
         need(
             self.aux_target_size in (0, len(AUX_TARGET_FIELDS)),
             "aux_target_size",

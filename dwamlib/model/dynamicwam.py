@@ -84,22 +84,26 @@ class TargetEstimator(nn.Module):
         frames = cfg.condition_latent_frames if cfg.uses_flow else 1
         cin = cfg.latent_channels * frames
         h, w = cfg.latent_grid
-        self.net = nn.Sequential(
-            *_latent_trunk(cin, width),
-            nn.Linear(width * ((h + 1) // 2) * ((w + 1) // 2), 2 * width),
-            nn.GELU(),
-            nn.Linear(2 * width, cfg.aux_target_size),
-        )
+        self.size = cfg.aux_target_size
+        self.net = None  # without ``aux_target_latents``: the other branches alone
+        if cfg.aux_target_latents:
+            self.net = nn.Sequential(
+                *_latent_trunk(cin, width),
+                nn.Linear(width * ((h + 1) // 2) * ((w + 1) // 2), 2 * width),
+                nn.GELU(),
+                nn.Linear(2 * width, cfg.aux_target_size),
+            )
 
         # ``aux_target_frame``: a second branch on the current frame's own latent and the robot
         # state, added to the first; its last layer starts at zero, so a model that gains it
         # estimates exactly as before
+        self.state_in = cfg.state_size if cfg.aux_target_state else 0  # the branches' state
         self.frame_net = None
         if cfg.aux_target_frame:
             c = cfg.latent_channels
             self.frame_net = nn.Sequential(*_latent_trunk(c, width))
             flat = width * ((h + 1) // 2) * ((w + 1) // 2)
-            self.frame_mlp = _silent_head(flat + cfg.state_size, 2 * width, cfg.aux_target_size)
+            self.frame_mlp = _silent_head(flat + self.state_in, 2 * width, cfg.aux_target_size)
 
         # ``aux_target_pixels``: a third branch on the observation frame's pixels (CoordConv:
         # the pixel coordinates join the colour channels, so position is easy to read out) and
@@ -107,21 +111,30 @@ class TargetEstimator(nn.Module):
         self.pixel_net = None
         if cfg.aux_target_pixels:
             fh, fw = cfg.frame_size
+            # the current frame (and with ``aux_target_past`` the K past head frames) + 2 coords;
+            # the shape of ``scripts/probe.py``'s regressor: three stride-2 convolutions, two
+            # more at 1/8 of the frame (a sub-pixel displacement between the frames must survive)
+            cin = 3 * (1 + (cfg.history_count if cfg.aux_target_past else 0)) + 2
             self.pixel_net = nn.Sequential(
-                nn.Conv2d(5, 32, 5, 2, 2),
-                nn.GELU(),
-                nn.Conv2d(32, 64, 3, 2, 1),
+                nn.Conv2d(cin, 64, 3, 2, 1),
                 nn.GELU(),
                 nn.Conv2d(64, 64, 3, 2, 1),
                 nn.GELU(),
-                nn.Conv2d(64, 32, 3, 1, 1),
+                nn.Conv2d(64, 64, 3, 2, 1),
+                nn.GELU(),
+                nn.Conv2d(64, 128, 3, 1, 1),
+                nn.GELU(),
+                nn.Conv2d(128, 128, 3, 1, 1),
                 nn.GELU(),
                 nn.Flatten(),
             )
             for _ in range(3):  # three stride-2 convolutions
                 fh, fw = (fh + 1) // 2, (fw + 1) // 2
-            flat = 32 * fh * fw
-            self.pixel_mlp = _silent_head(flat + cfg.state_size, 4 * width, cfg.aux_target_size)
+            flat = 128 * fh * fw
+            self.pixel_mlp = _silent_head(flat + self.state_in, 4 * width, cfg.aux_target_size)
+
+    def _with_state(self, feat: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        return torch.cat([feat, state.to(feat)], dim=-1) if self.state_in else feat
 
     def forward(
         self,
@@ -132,14 +145,19 @@ class TargetEstimator(nn.Module):
     ) -> torch.Tensor:
         """The estimate (B, aux_target_size) from the condition latents (B, C, Fc, h, w); with
         ``aux_target_frame`` also the frame's own latent (B, C, 1, h, w) and the state (B, S);
-        with ``aux_target_pixels`` also the observation frame (B, 3, H', W') and the state."""
+        with ``aux_target_pixels`` also the observation frame (B, 3, H', W'; with
+        ``aux_target_past`` (B, 3 (1 + K), H', W'), ``ObservationEncoder.frame_image``) and the
+        state."""
         b, c, f, h, w = cond_latents.shape
-        out = self.net(cond_latents.reshape(b, c * f, h, w))
+        if self.net is not None:
+            out = self.net(cond_latents.reshape(b, c * f, h, w))
+        else:
+            out = cond_latents.new_zeros(b, self.size)
         if self.frame_net is not None:
             if frame is None or state is None:
                 raise ValueError("this target estimator reads the frame's own latent and the state")
             feat = self.frame_net(frame[:, :, 0])
-            out = out + self.frame_mlp(torch.cat([feat, state.to(feat)], dim=-1))
+            out = out + self.frame_mlp(self._with_state(feat, state))
         if self.pixel_net is not None:
             if image is None or state is None:
                 raise ValueError("this target estimator reads the frame's pixels and the state")
@@ -147,8 +165,8 @@ class TargetEstimator(nn.Module):
             ys = torch.linspace(-1, 1, ih, device=image.device, dtype=image.dtype)
             xs = torch.linspace(-1, 1, iw, device=image.device, dtype=image.dtype)
             grid = torch.stack(torch.meshgrid(ys, xs, indexing="ij"))[None].expand(n, -1, -1, -1)
-            feat = self.pixel_net(torch.cat([image, grid], dim=1))
-            out = out + self.pixel_mlp(torch.cat([feat, state.to(feat)], dim=-1))
+            feat = self.pixel_net(torch.cat([image - 0.5, grid], dim=1))  # centred colours
+            out = out + self.pixel_mlp(self._with_state(feat, state))
         return out
 
 

@@ -247,10 +247,25 @@ class ObservationEncoder:
             raise ValueError(f"the views {list(self.cfg.views)} differ in size: {sorted(sizes)}")
         return np.stack([np.asarray(images[c]) for c in self.cfg.views])[None]
 
-    def frame_image(self, views: np.ndarray) -> torch.Tensor:
+    def frame_image(self, views: np.ndarray, past_rgb: np.ndarray | None = None) -> torch.Tensor:
         """The observation frame of (B, V, H, W, 3) uint8 current views (a single-view model also
-        takes (B, H, W, 3)) as the pixel estimator reads it: (B, 3, H', W') in [0, 1]."""
-        return _to_tensor(compose_views(_current_views(views, self.cfg), self.cfg)[:, None])[:, 0]
+        takes (B, H, W, 3)) as the pixel estimator reads it: (B, 3, H', W') in [0, 1]. With
+        ``aux_target_past`` the K past head frames ``past_rgb`` (B, K, H, W, 3) uint8 (the
+        history's interval starts, ``MotionObservation.past_rgb``), resized to the frame, follow
+        along channels: (B, 3 (1 + K), H', W')."""
+        cur = _to_tensor(compose_views(_current_views(views, self.cfg), self.cfg)[:, None])[:, 0]
+        if not self.cfg.aux_target_past:
+            return cur
+        k = self.cfg.history_count
+        if past_rgb is None or np.ndim(past_rgb) != 5 or np.shape(past_rgb)[1] != k:
+            got = None if past_rgb is None else np.shape(past_rgb)
+            raise ValueError(
+                "the pixel estimator reads the K past head frames (ModelConfig.aux_target_past): "
+                f"past_rgb must be (B, K={k}, H, W, 3) uint8 (MotionHistory(keep_rgb=True)), "
+                f"got {got}"
+            )
+        past = _to_tensor(_resize(np.asarray(past_rgb), self.cfg.frame_size))  # (B, K, 3, H', W')
+        return torch.cat([cur, past.flatten(1, 2)], dim=1)
 
     @torch.no_grad()
     def frame_latent(self, images) -> torch.Tensor:
@@ -322,7 +337,8 @@ class ObservationEncoder:
             if self.cfg.aux_target_frame:
                 frame = self.frame_latent(images)
             if self.cfg.aux_target_pixels:
-                image = self.frame_image(self.views(images))
+                past = None if motion.past_rgb is None else motion.past_rgb[None]
+                image = self.frame_image(self.views(images), past)
         return self.inputs(
             cond,
             [instruction],

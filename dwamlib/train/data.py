@@ -335,7 +335,7 @@ class LatentBatcher:
             b["interval_valid"],
             b["acceleration_valid"],
             frame=clip[:, :, :1] if cfg.aux_target_frame else None,
-            image=enc.frame_image(b["images"]) if cfg.aux_target_pixels else None,
+            image=enc.frame_image(b["images"], b["past_rgb"]) if cfg.aux_target_pixels else None,
         )
         actions = torch.from_numpy(self.action_norm.normalise(b["actions"]))
         return x, fut, actions, torch.from_numpy(b["action_mask"])

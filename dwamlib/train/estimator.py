@@ -58,6 +58,12 @@ class EstimatorRecords:
             *(None if (v := getattr(self, k)) is None else v[idx] for k in self.FIELDS)
         )
 
+    def for_estimator(self, cfg) -> EstimatorRecords:
+        """The records without the optional inputs that ``cfg``'s estimator does not read (records
+        of an estimator with more branches can then join those of one with fewer)."""
+        keep = {"frame": cfg.aux_target_frame, "image": cfg.aux_target_pixels}
+        return replace(self, **{k: None for k, read in keep.items() if not read})
+
     def pixels(self) -> torch.Tensor | None:
         """The observation frames in [0, 1] as the estimator reads them (None without)."""
         return None if self.image is None else self.image.float() / 255.0
@@ -251,18 +257,48 @@ def fit(
 
 def grow(policy, **fields):
     """``policy`` with its estimator grown by the branches ``fields`` switch on
-    (``aux_target_frame``, ``aux_target_pixels``): the same weights, the new branches
-    zero-started, so it acts exactly as before until ``fit`` trains them."""
+    (``aux_target_frame``, ``aux_target_pixels``, with the latter ``aux_target_past``): the same
+    weights, the new branches zero-started, so it acts exactly as before until ``fit`` trains
+    them. ``aux_target_state=False`` takes the robot state away from the frame and pixel
+    branches: their heads restart (silent: the estimate is the condition latents' branch alone
+    until ``fit`` trains them). ``aux_target_latents=False`` / ``aux_target_frame=False`` drop
+    those branches (the estimate then changes: ``fit`` it)."""
     from dataclasses import replace
 
     from dwamlib.model import DynamicWAM
 
-    bad = sorted(set(fields) - {"aux_target_frame", "aux_target_pixels"})
+    branches = (
+        "aux_target_frame",
+        "aux_target_pixels",
+        "aux_target_past",
+        "aux_target_state",
+        "aux_target_latents",
+    )
+    bad = sorted(set(fields) - set(branches))
     if bad:
-        raise ValueError(f"{bad} are not estimator branches (aux_target_frame, aux_target_pixels)")
+        raise ValueError(f"{bad} are not estimator branches {branches}")
+    if fields.get("aux_target_past") and policy.cfg.aux_target_pixels:
+        raise ValueError(
+            "the policy's pixel branch reads the current frame alone; the past frames need a new "
+            "branch: grow a policy without aux_target_pixels"
+        )
+    for what in ("aux_target_state", "aux_target_latents"):
+        if fields.get(what, False) and not getattr(policy.cfg, what):
+            raise ValueError(f"{what}: the estimator cannot be given it back (train anew)")
     cfg = replace(policy.cfg, **fields)
     model = DynamicWAM(cfg)
-    missing, unexpected = model.load_state_dict(policy.model.state_dict(), strict=False)
+    state = policy.model.state_dict()
+    restart = ()
+    if policy.cfg.aux_target_state and not cfg.aux_target_state:  # heads that read the state
+        restart = ("action.target_estimator.frame_mlp.", "action.target_estimator.pixel_mlp.")
+        state = {k: v for k, v in state.items() if not k.startswith(restart)}
+    dropped = tuple(  # branches switched off: their weights go
+        f"action.target_estimator.{b}"
+        for b, on in (("net.", cfg.aux_target_latents), ("frame_", cfg.aux_target_frame))
+        if not on
+    )
+    state = {k: v for k, v in state.items() if not (dropped and k.startswith(dropped))}
+    missing, unexpected = model.load_state_dict(state, strict=False)
     new = ("action.target_estimator.frame_", "action.target_estimator.pixel_")
     if unexpected or any(not k.startswith(new) for k in missing):
         raise ValueError(f"the policy does not fit {fields}: {missing} {unexpected}")

@@ -160,9 +160,18 @@ def test_the_token_study_feeds_the_truth_and_measures_the_estimate(token_batcher
     policy = token_batcher.policy(model)
     assert "aux_norm" in policy.meta
     folder = policy.save(tmp_path / "p")
-    out = target_token_study(folder, ["line_cube"], seeds=1, noises=(0.0, 0.5), max_seconds=1.0)
+    out = target_token_study(
+        folder, ["line_cube"], seeds=1, noises=(0.0, 0.5), max_seconds=1.0, partial=True
+    )
     learned, exact, noisy = out["learned"], out["oracle"]["0.0"], out["oracle"]["0.5"]
     assert exact["error_std"] == pytest.approx(0.0, abs=1e-6) and exact["position_cm"] < 1e-4
+    assert max(map(abs, exact["along_cm_by_time"].values())) < 1e-4
+    # the partial blocks: the true position with the estimated velocity, and the reverse
+    pos, vel = out["partial"]["position"], out["partial"]["velocity"]
+    assert pos["position_cm"] < 1e-4 and min(pos["velocity_cm_s_by_time"].values()) > 1e-3
+    assert max(vel["velocity_cm_s_by_time"].values()) < 1e-4 and vel["position_cm"] > 1e-3
+    # the learned block's velocity error is the estimate's, not the truth's
+    assert min(learned["velocity_cm_s_by_time"].values()) > 1e-3
     assert noisy["error_std"] == pytest.approx(0.5, rel=0.35)
     assert learned["error_std"] > 0.05  # five steps do not make an estimator
     assert learned["trials"] == 1 and set(learned["position_cm_by_time"]) >= {"0.00", "0.80"}
@@ -228,3 +237,41 @@ def test_training_windows_become_estimator_records(token_batcher):
     torch.testing.assert_close(recs.truth, token_batcher.aux_targets(items).float())
     assert recs.episode.tolist() == [0, 1, 2] and recs.frame is None and recs.image is None
     assert recs.time.tolist() == pytest.approx([5 * CONTROL_DT, 9 * CONTROL_DT, 3 * CONTROL_DT])
+
+
+def test_the_pixel_estimator_reads_the_past_head_frames_in_training_and_at_a_query(
+    token_batcher,
+):
+    from dwamlib.fr3 import CONTROL_DT
+    from dwamlib.model.config import ModelConfig
+    from dwamlib.model.inputs import _resize, _to_tensor
+
+    d = {**token_batcher.cfg.to_dict(), "aux_target_pixels": True, "aux_target_past": True}
+    pix = LatentBatcher(token_batcher.ds, token_batcher.vae, token_batcher.cfg.from_dict(d))
+    k, t = pix.cfg.history_count, 9
+    x, *_ = pix.inputs([(0, t)])
+    ep, _ = pix.ds[0]
+    assert x.image.shape == (1, 3 * (1 + k), *pix.cfg.frame_size)
+    # the channels after the current frame are the head frames at the intervals' starts
+    hist = pix.policy(DynamicWAM(pix.cfg)).new_history()
+    for i in range(t + 1):
+        hist.push(ep.images["head"][i], i * CONTROL_DT)
+    obs = hist.observation()
+    starts = obs.intervals[:, 0]
+    enc = pix.encoder()
+    for j, s in enumerate(starts):
+        got = x.image[0, 3 * (1 + j) : 3 * (2 + j)]
+        if s < 0:  # before the episode's first frame: black
+            assert float(got.abs().max()) == 0.0
+        else:
+            want = _to_tensor(_resize(ep.images["head"][s][None, None], pix.cfg.frame_size))
+            torch.testing.assert_close(got, want[0, 0])
+    assert (starts >= 0).any() and (starts < 0).any()
+    # the query builds the same input from the streaming history
+    images = {c: ep.images[c][t] for c in pix.cfg.views}
+    q = enc.observation(images, ep.state[t], obs, "pick it up")
+    torch.testing.assert_close(q.image, x.image)
+    with pytest.raises(ValueError, match="past head frames"):
+        enc.frame_image(enc.views(images), None)
+    with pytest.raises(ValueError, match="aux_target_past"):
+        ModelConfig.from_dict({**token_batcher.cfg.to_dict(), "aux_target_past": True})

@@ -62,6 +62,12 @@ def test_fitting_on_the_records_lowers_the_estimators_error(token_policy, record
     path = many.save(tmp_path / "recs.safetensors")
     back = EstimatorRecords.load(path)
     assert torch.equal(back.cond, many.cond) and torch.equal(back.episode, many.episode)
+    # records with inputs an estimator does not read join its own once stripped of them
+    rich = replace(recs, image=torch.zeros(len(recs), 3, 8, 8, dtype=torch.uint8))
+    with pytest.raises(ValueError, match="carry the image"):
+        EstimatorRecords.join([rich, recs])
+    joined = EstimatorRecords.join([rich.for_estimator(policy.cfg), recs])
+    assert joined.image is None and len(joined) == 2 * len(recs)
     (tmp_path / "bad.safetensors").write_bytes(save({"x": torch.zeros(1)}))
     with pytest.raises(ValueError, match="estimator records"):
         EstimatorRecords.load(tmp_path / "bad.safetensors")
@@ -92,3 +98,50 @@ def test_a_grown_pixel_branch_starts_silent_and_records_keep_the_frames(token_po
     assert random_shift(img, 4, torch.Generator().manual_seed(0)).shape == img.shape
     with pytest.raises(ValueError, match="not estimator branches"):
         grow(policy, chunk=8)
+
+
+def test_branches_without_the_state_ignore_it(token_policy):
+    policy, _ = token_policy
+    grown = grow(policy, aux_target_pixels=True, aux_target_past=True, aux_target_state=False)
+    cfg = grown.cfg
+    assert cfg.aux_target_past and not cfg.aux_target_state
+    est = grown.model.action.target_estimator
+    k = cfg.history_count
+    torch.manual_seed(0)
+    cond = torch.randn(2, cfg.latent_channels, cfg.condition_latent_frames, *cfg.latent_grid)
+    image = torch.rand(2, 3 * (1 + k), *cfg.frame_size)
+    state = torch.randn(2, cfg.state_size)
+    # silent at first: the condition latents' branch alone, as the policy estimated before
+    torch.testing.assert_close(
+        est(cond, None, state, image), policy.model.action.target_estimator(cond, None, state)
+    )
+    for p in est.pixel_mlp[-1].parameters():  # a trained head: the pixels now count
+        torch.nn.init.normal_(p)
+    a = est(cond, None, state, image)
+    torch.testing.assert_close(a, est(cond, None, -state, image))
+    assert not torch.allclose(a, est(cond, None, state, image.flip(-1)))
+    with pytest.raises(ValueError, match="given it back"):
+        grow(grown, aux_target_state=True)
+
+
+def test_an_estimator_of_the_pixels_alone_reads_nothing_else(token_policy):
+    policy, _ = token_policy
+    fields = dict(aux_target_pixels=True, aux_target_past=True, aux_target_state=False)
+    alone = grow(policy, **fields, aux_target_latents=False)
+    est = alone.model.action.target_estimator
+    assert est.net is None and est.frame_net is None and est.pixel_net is not None
+    cfg = alone.cfg
+    torch.manual_seed(1)
+    cond = torch.randn(2, cfg.latent_channels, cfg.condition_latent_frames, *cfg.latent_grid)
+    image = torch.rand(2, 3 * (1 + cfg.history_count), *cfg.frame_size)
+    state = torch.randn(2, cfg.state_size)
+    assert float(est(cond, None, state, image).detach().abs().max()) == 0.0  # silent at first
+    for p in est.pixel_mlp[-1].parameters():
+        torch.nn.init.normal_(p)
+    a = est(cond, None, state, image)
+    torch.testing.assert_close(a, est(torch.randn_like(cond), None, -state, image))
+    assert not torch.allclose(a, est(cond, None, state, image.flip(-1)))
+    with pytest.raises(ValueError, match="given it back"):
+        grow(alone, aux_target_latents=True)
+    with pytest.raises(ValueError, match="needs a branch"):
+        grow(policy, aux_target_latents=False)
