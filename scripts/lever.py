@@ -99,6 +99,7 @@ def train(args) -> None:
         lambda_anneal_steps=max(1, args.steps // 8),
         lambda_aux=args.lambda_aux,
         teacher_noise=args.teacher_noise,
+        teacher_blind_start=args.teacher_blind_start,
     )
     if args.cache_dir and len(batcher.latents) > cached:
         print(f"latent cache: {len(batcher.latents)} entries in {batcher.save_cache()}")
@@ -409,6 +410,12 @@ def main() -> None:
         default=None,
         help="train the target token on the true target + N(0, s^2) (standardised) instead of "
         "its estimate (train_policy(teacher_noise=...))",
+    )
+    t.add_argument(
+        "--teacher-blind-start",
+        action="store_true",
+        help="with --teacher-noise: the token's velocity is the estimate where the history is "
+        "incomplete (train_policy(teacher_blind_start=True))",
     )
     t.add_argument(
         "--aux-frame",

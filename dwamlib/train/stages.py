@@ -389,6 +389,20 @@ def build_policy_model(
     return model
 
 
+def blind_start_token(model: DynamicWAM, x, token: torch.Tensor) -> torch.Tensor:
+    """``token`` (B, 6, the teacher's target) with the velocity fields replaced by the model's
+    own detached estimate in the windows whose history is incomplete (an interval invalid)."""
+    blind = ~x.interval_valid.all(dim=-1)
+    if not bool(blind.any()):
+        return token
+    with torch.no_grad():
+        est = model.action.target_estimator(x.cond_latents, x.frame, x.state, x.image)
+    token = token.clone()
+    vel = list(range(3, token.shape[-1]))  # AUX_TARGET_FIELDS: dx dy dz, then vx vy vz
+    token[blind.nonzero()[:, :1], vel] = est[blind][:, vel].to(token)
+    return token
+
+
 def train_policy(
     batcher: LatentBatcher,
     run: str | Path,
@@ -401,6 +415,7 @@ def train_policy(
     video_lr_ratio: float = 0.2,
     lambda_aux: float = 0.1,
     teacher_noise: float | None = None,
+    teacher_blind_start: bool = False,
     resume: bool = True,
 ) -> DynamicWAM:
     """Stage 2 (video frozen, lambda_v = 0) or Stage 3 (joint) for one variant. A model with an
@@ -409,7 +424,13 @@ def train_policy(
     standardised units) a model with the target token reads the true target state plus
     N(0, teacher_noise^2) instead of its estimate while it trains (teacher forcing; the
     estimator learns from the auxiliary loss alone), so the action expert learns to act on
-    where the target is; inference still reads the estimate."""
+    where the target is; inference still reads the estimate. With ``teacher_blind_start``
+    the token's velocity is the estimator's own (detached) wherever a history interval of the
+    window is invalid (an episode's first queries, before the history exists): no estimator
+    can know the velocity there, so the action expert learns those queries as it will meet
+    them instead of acting on a velocity it will not have."""
+    if teacher_blind_start and teacher_noise is None:
+        raise ValueError("teacher_blind_start changes teacher forcing: give teacher_noise too")
     if teacher_noise is not None:
         if model.action.target_estimator is None:
             raise ValueError("teacher_noise needs a model with the target token (aux_mode token)")
@@ -444,6 +465,8 @@ def train_policy(
         if teacher_noise is not None:  # the true target, noised, from its own stream
             g = step_generator(cfg.seed, step, micro, salt=1)
             token = aux + teacher_noise * torch.randn(aux.shape, generator=g)
+            if teacher_blind_start:
+                token = blind_start_token(model, x, token)
         out = model.loss(
             x,
             fut,
@@ -476,6 +499,7 @@ def train_policy(
             "history": trainer.history,
             "fingerprint": batcher.ds.fingerprint(),
             **({} if teacher_noise is None else {"teacher_noise": teacher_noise}),
+            **({"teacher_blind_start": True} if teacher_blind_start else {}),
         },
     )
     return model

@@ -275,3 +275,35 @@ def test_the_pixel_estimator_reads_the_past_head_frames_in_training_and_at_a_que
         enc.frame_image(enc.views(images), None)
     with pytest.raises(ValueError, match="aux_target_past"):
         ModelConfig.from_dict({**token_batcher.cfg.to_dict(), "aux_target_past": True})
+
+
+def test_a_blind_start_gives_the_token_the_estimated_velocity_where_the_history_is_missing(
+    token_batcher,
+):
+    from dwamlib.train.stages import blind_start_token, train_policy
+
+    torch.manual_seed(0)
+    model = DynamicWAM(token_batcher.cfg)
+    for p in model.action.target_estimator.parameters():  # an estimator that says something
+        torch.nn.init.normal_(p, std=0.1)
+    ep_len = token_batcher.ds.lengths()[0]
+    items = [(0, 0), (0, ep_len - 1)]  # the first step (no history) and the last (full history)
+    x, *_ = token_batcher.inputs(items)
+    assert not x.interval_valid[0].any() and x.interval_valid[1].all()
+    teacher = token_batcher.aux_targets(items).float()
+    with torch.no_grad():
+        est = model.action.target_estimator(x.cond_latents, x.frame, x.state, x.image)
+    token = blind_start_token(model, x, teacher)
+    torch.testing.assert_close(token[0, :3], teacher[0, :3])  # the position stays the truth
+    torch.testing.assert_close(token[0, 3:], est[0, 3:])  # the velocity is the estimate's
+    torch.testing.assert_close(token[1], teacher[1])  # a full history: the truth throughout
+    with pytest.raises(ValueError, match="teacher_noise"):
+        train_policy(
+            token_batcher,
+            "unused",
+            None,
+            variant="full",
+            stage=3,
+            model=model,
+            teacher_blind_start=True,
+        )
