@@ -77,7 +77,11 @@ class TargetEstimator(nn.Module):
     """Where the target is, relative to the grip point, and how it moves (``AUX_TARGET_FIELDS``,
     standardised), estimated from the condition latents (B, C, Fc, h, w) by a small conv net:
     the ``aux_target_mode="token"`` lever (issue 15, not in the paper). The probe of the frozen
-    VAE's latents (``scripts/probe.py``) shows the position is there to about 1 cm."""
+    VAE's latents (``scripts/probe.py``) shows the position is there to about 1 cm. Optional
+    branches on the current frame's latent (``aux_target_frame``) and on the pixels of the
+    current and past head frames (``aux_target_pixels``, ``aux_target_past``) add to it; with
+    ``aux_target_latents`` off the latents' branch goes, and ``aux_target_state`` decides
+    whether the branches also read the robot state."""
 
     def __init__(self, cfg: ModelConfig, width: int = 64):
         super().__init__()
