@@ -315,20 +315,32 @@ class ActionExpert(nn.Module):
             nn.init.zeros_(self.target_in.weight)
             nn.init.zeros_(self.target_in.bias)
 
-    def context(self, x: WAMInputs, token_target: torch.Tensor | None = None) -> ActionContext:
+    def context(
+        self,
+        x: WAMInputs,
+        token_target: torch.Tensor | None = None,
+        own_velocity: torch.Tensor | None = None,
+    ) -> ActionContext:
         """The tokens that do not change while the actions are denoised (state, kinematic,
         registers) with their timestep-0 embeddings; computed once per query.
 
         ``token_target`` (B, 6), standardised: what the target token reads instead of the
         estimate (training with the true target, ``train_policy(teacher_noise=...)``); the
-        estimate is still computed (``ActionContext.target``) for the auxiliary loss."""
+        estimate is still computed (``ActionContext.target``) for the auxiliary loss. Where
+        ``own_velocity`` (B,) is true the token reads the estimate's own velocity (detached)
+        and ``token_target``'s position (``train_policy(teacher_blind_start=True)``)."""
         cfg, b = self.cfg, x.state.shape[0]
         t = self.type_embedding
         head = self.state_in(x.state)[:, None] + t[self.STATE]  # (B, 1, d)
         target = None
+        if own_velocity is not None and token_target is None:
+            raise ValueError("own_velocity mixes the estimate into token_target: give it too")
         if self.target_estimator is not None:
             target = self.target_estimator(x.cond_latents, x.frame, x.state, x.image)  # (B, 6)
             read = target if token_target is None else token_target.to(target)
+            if own_velocity is not None:  # AUX_TARGET_FIELDS: dx dy dz, then vx vy vz
+                swap = own_velocity.to(torch.bool)[:, None] & (torch.arange(6) >= 3).to(read.device)
+                read = torch.where(swap, target.detach(), read)
             head = head + self.target_in(read)[:, None]
         elif token_target is not None:
             raise ValueError("token_target given, but the model has no target token")
@@ -445,6 +457,7 @@ class DynamicWAM(nn.Module):
         aux_target: torch.Tensor | None = None,
         lambda_aux: float = 0.0,
         token_target: torch.Tensor | None = None,
+        own_velocity: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Joint flow-matching loss L_a + lambda_v L_v with independent noise levels.
 
@@ -453,7 +466,8 @@ class DynamicWAM(nn.Module):
         aux_target_size), standardised, the auxiliary head's mean squared error is added with
         weight ``lambda_aux`` (``ModelConfig.aux_target_size`` > 0 only). With ``token_target``
         (B, 6) the target token reads it instead of the estimate (see ``ActionExpert.context``),
-        so the action loss no longer trains the estimator.
+        so the action loss no longer trains the estimator; where ``own_velocity`` (B,) is true
+        its velocity is the estimate's, detached.
         """
         if aux_target is not None and not self.cfg.aux_target_size:
             raise ValueError(
@@ -463,7 +477,7 @@ class DynamicWAM(nn.Module):
             noise = draw_noise(self.cfg, actions.shape[0], generator)
         dev = actions.device
         s_v, s_a, eps_v, eps_a = (n.to(dev) for n in noise)
-        ctx = None if token_target is None else self.action.context(x, token_target)
+        ctx = None if token_target is None else self.action.context(x, token_target, own_velocity)
         out = self(
             x,
             add_noise(future_latents, eps_v, s_v),

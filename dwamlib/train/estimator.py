@@ -288,16 +288,17 @@ def grow(policy, **fields):
     cfg = replace(policy.cfg, **fields)
     model = DynamicWAM(cfg)
     state = policy.model.state_dict()
-    restart = ()
+    skip = []  # weights not to load
     if policy.cfg.aux_target_state and not cfg.aux_target_state:  # heads that read the state
-        restart = ("action.target_estimator.frame_mlp.", "action.target_estimator.pixel_mlp.")
-        state = {k: v for k, v in state.items() if not k.startswith(restart)}
-    dropped = tuple(  # branches switched off: their weights go
-        f"action.target_estimator.{b}"
+        skip += ["frame_mlp.", "pixel_mlp."]
+    # branches switched off: their weights go
+    skip += [
+        b
         for b, on in (("net.", cfg.aux_target_latents), ("frame_", cfg.aux_target_frame))
         if not on
-    )
-    state = {k: v for k, v in state.items() if not (dropped and k.startswith(dropped))}
+    ]
+    skip = tuple(f"action.target_estimator.{b}" for b in skip)
+    state = {k: v for k, v in state.items() if not (skip and k.startswith(skip))}
     missing, unexpected = model.load_state_dict(state, strict=False)
     new = ("action.target_estimator.frame_", "action.target_estimator.pixel_")
     if unexpected or any(not k.startswith(new) for k in missing):

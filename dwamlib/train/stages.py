@@ -389,20 +389,6 @@ def build_policy_model(
     return model
 
 
-def blind_start_token(model: DynamicWAM, x, token: torch.Tensor) -> torch.Tensor:
-    """``token`` (B, 6, the teacher's target) with the velocity fields replaced by the model's
-    own detached estimate in the windows whose history is incomplete (an interval invalid)."""
-    blind = ~x.interval_valid.all(dim=-1)
-    if not bool(blind.any()):
-        return token
-    with torch.no_grad():
-        est = model.action.target_estimator(x.cond_latents, x.frame, x.state, x.image)
-    token = token.clone()
-    vel = list(range(3, token.shape[-1]))  # AUX_TARGET_FIELDS: dx dy dz, then vx vy vz
-    token[blind.nonzero()[:, :1], vel] = est[blind][:, vel].to(token)
-    return token
-
-
 def train_policy(
     batcher: LatentBatcher,
     run: str | Path,
@@ -461,12 +447,12 @@ def train_policy(
             n[sl] for n in draw_noise(mcfg, cfg.batch_size, step_generator(cfg.seed, step, micro))
         )
         lv = 0.0 if stage == 2 else lambda_v(step, lambda_anneal_steps)
-        token = None
+        token = own_velocity = None
         if teacher_noise is not None:  # the true target, noised, from its own stream
             g = step_generator(cfg.seed, step, micro, salt=1)
             token = aux + teacher_noise * torch.randn(aux.shape, generator=g)
-            if teacher_blind_start:
-                token = blind_start_token(model, x, token)
+            if teacher_blind_start:  # a window whose history is incomplete
+                own_velocity = ~x.interval_valid.all(dim=-1)
         out = model.loss(
             x,
             fut,
@@ -477,6 +463,7 @@ def train_policy(
             aux_target=aux,
             lambda_aux=lambda_aux,
             token_target=token,
+            own_velocity=own_velocity,
         )
         out["lambda_v"] = torch.tensor(lv)
         return out

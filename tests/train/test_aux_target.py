@@ -170,6 +170,9 @@ def test_the_token_study_feeds_the_truth_and_measures_the_estimate(token_batcher
     pos, vel = out["partial"]["position"], out["partial"]["velocity"]
     assert pos["position_cm"] < 1e-4 and min(pos["velocity_cm_s_by_time"].values()) > 1e-3
     assert max(vel["velocity_cm_s_by_time"].values()) < 1e-4 and vel["position_cm"] > 1e-3
+    # the true velocity at the first query alone (no history yet), the estimate's afterwards
+    first = out["partial"]["velocity_first"]["velocity_cm_s_by_time"]
+    assert first["0.00"] < 1e-4 and first["0.80"] > 1e-3
     # the learned block's velocity error is the estimate's, not the truth's
     assert min(learned["velocity_cm_s_by_time"].values()) > 1e-3
     assert noisy["error_std"] == pytest.approx(0.5, rel=0.35)
@@ -280,23 +283,31 @@ def test_the_pixel_estimator_reads_the_past_head_frames_in_training_and_at_a_que
 def test_a_blind_start_gives_the_token_the_estimated_velocity_where_the_history_is_missing(
     token_batcher,
 ):
-    from dwamlib.train.stages import blind_start_token, train_policy
+    from dwamlib.train.stages import train_policy
 
     torch.manual_seed(0)
     model = DynamicWAM(token_batcher.cfg)
-    for p in model.action.target_estimator.parameters():  # an estimator that says something
+    for p in model.action.parameters():  # an estimator and a token that say something
         torch.nn.init.normal_(p, std=0.1)
     ep_len = token_batcher.ds.lengths()[0]
     items = [(0, 0), (0, ep_len - 1)]  # the first step (no history) and the last (full history)
     x, *_ = token_batcher.inputs(items)
     assert not x.interval_valid[0].any() and x.interval_valid[1].all()
     teacher = token_batcher.aux_targets(items).float()
-    with torch.no_grad():
-        est = model.action.target_estimator(x.cond_latents, x.frame, x.state, x.image)
-    token = blind_start_token(model, x, teacher)
-    torch.testing.assert_close(token[0, :3], teacher[0, :3])  # the position stays the truth
-    torch.testing.assert_close(token[0, 3:], est[0, 3:])  # the velocity is the estimate's
-    torch.testing.assert_close(token[1], teacher[1])  # a full history: the truth throughout
+    own = ~x.interval_valid.all(dim=-1)
+    act = model.action
+    ctx = act.context(x, teacher, own)
+    est = ctx.target.detach()
+    read = teacher.clone()
+    read[0, 3:] = est[0, 3:]  # the first step: the truth's position, the estimate's velocity
+    torch.testing.assert_close(ctx.head, act.context(x, read).head)
+    assert not torch.allclose(ctx.head[0], act.context(x, teacher).head[0])
+    torch.testing.assert_close(ctx.head[1], act.context(x, teacher).head[1])  # the truth
+    # the estimate enters detached: the token's reading trains no estimator weight
+    ctx.head.sum().backward()
+    assert all(p.grad is None for p in act.target_estimator.parameters())
+    with pytest.raises(ValueError, match="token_target"):
+        act.context(x, None, own)
     with pytest.raises(ValueError, match="teacher_noise"):
         train_policy(
             token_batcher,
