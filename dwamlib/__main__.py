@@ -79,6 +79,12 @@ def _parser() -> argparse.ArgumentParser:
         default=0.0,
         help="std (rad) of the arm's start pose around home, per joint (default 0: home)",
     )
+    col.add_argument(
+        "--hold-start",
+        type=NON_NEGATIVE,
+        default=0.0,
+        help="s the expert first holds its start pose, watching the target (default 0)",
+    )
 
     view = sub.add_parser("view", help="serve the viser 3D viewer on localhost")
     view.add_argument("--task", default="tt_cube")
@@ -236,6 +242,7 @@ def main(argv: list[str] | None = None) -> int:
             cameras=tuple(args.cameras.split(",")),
             trajectory=args.trajectory,
             start_jitter=args.start_jitter,
+            hold_start=args.hold_start,
         )
         summary = collect(
             tasks, episodes, args.out, cfg=cfg, workers=args.workers, seed_offset=args.seed_offset

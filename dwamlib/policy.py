@@ -180,6 +180,27 @@ class Policy:
                 m.cfg = self.cfg
         return self
 
+    @property
+    def hold_start(self) -> float:
+        """Seconds the policy first holds its start pose, watching the target move, before its
+        first query (``meta["hold_start"]``, 0 by default): its motion history then exists at
+        the first query, so the first chunk need not guess the target's velocity. Every
+        executor honours it (``simulate_execution``)."""
+        return float(self.meta.get("hold_start", 0.0))
+
+    def with_hold_start(self, seconds: float) -> Policy:
+        """This policy holding its start pose for ``seconds`` first (see ``hold_start``);
+        changes it in place and returns it; a saved policy keeps the setting."""
+        import math
+
+        if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds >= 0):
+            raise ValueError(f"hold_start must be a finite time >= 0 s, got {seconds!r}")
+        if seconds:
+            self.meta["hold_start"] = float(seconds)
+        else:
+            self.meta.pop("hold_start", None)
+        return self
+
     def with_model(self, model: DynamicWAM) -> Policy:
         """A policy serving ``model`` with this one's VAE, statistics, normalisation, motion
         configuration, text encoder, camera and metadata (e.g. a grown estimator)."""

@@ -182,6 +182,8 @@ def token(args) -> None:
     for spec in args.policy:
         n, folder = spec.split("=", 1)
         policy = Policy.load(folder)
+        if args.hold_start is not None:
+            policy.with_hold_start(args.hold_start)
         try:
             norm = target_norm_of(policy)
         except ValueError:  # trained before policies recorded it: fit it on their data again
@@ -233,6 +235,10 @@ def estimator(args) -> None:
         grown.update(aux_target_latents=False, aux_target_frame=False)
     if grown:
         policy = grow(policy, **grown)
+    if args.hold_start is not None:  # it drives (and is saved) holding its start pose first
+        policy.with_hold_start(args.hold_start)
+    for extra in args.records:  # earlier rounds' records join every fit
+        parts.append(EstimatorRecords.load(extra).for_estimator(policy.cfg))
     demos = None
     if args.data:  # the training windows beside the rollouts (cached latents: fast)
         from dwamlib.dataset import DemoDataset
@@ -256,7 +262,7 @@ def estimator(args) -> None:
             policy = Policy.load(folder)
             parts.append(EstimatorRecords.load(recs_path).for_estimator(policy.cfg))
             continue
-        first = ESTIMATOR_SEED_OFFSET + r * args.seeds
+        first = (args.first_seed or ESTIMATOR_SEED_OFFSET) + r * args.seeds
         if recs_path.exists():  # collected before the fit was cut short: fit on them
             recs = EstimatorRecords.load(recs_path).for_estimator(policy.cfg)
             info = report.get(f"rollouts{r}", {})
@@ -356,6 +362,11 @@ def main() -> None:
         action="store_true",
         help="also the estimate with the true position, and with the true velocity, in its place",
     )
+    k.add_argument(
+        "--hold-start",
+        type=float,
+        help="the policies first hold their start pose this many s (Policy.with_hold_start)",
+    )
     e = sub.add_parser("estimator", help=estimator.__doc__)
     e.add_argument("--policy", required=True, help="a token policy folder")
     e.add_argument("--out", required=True)
@@ -378,6 +389,18 @@ def main() -> None:
         help="the pixel branch also reads the K past head frames (ModelConfig.aux_target_past)",
     )
     e.add_argument("--shift", type=int, default=4, help="random-shift augmentation (pixels)")
+    e.add_argument(
+        "--hold-start",
+        type=float,
+        help="the policy first holds its start pose for this many s (Policy.with_hold_start)",
+    )
+    e.add_argument(
+        "--records",
+        action="append",
+        default=[],
+        help="records of earlier rounds (records*.safetensors) to fit on too; repeatable",
+    )
+    e.add_argument("--first-seed", type=int, help="the first round's first seed (default 20000)")
     e.add_argument(
         "--no-state",
         action="store_true",

@@ -40,6 +40,10 @@ class CollectConfig:
     # the arm starts at HOME_Q + N(0, start_jitter) rad per joint (0: always at home); seeded by
     # the episode's seed, so a rerun records the same start
     start_jitter: float = 0.0
+    # the expert first holds its start pose for this many s (gripper open) while the target
+    # moves on, then intercepts: demonstrations of a policy that watches before it acts
+    # (``Policy.hold_start``); 0: it moves from the first step
+    hold_start: float = 0.0
 
 
 def start_pose(seed: int, jitter: float) -> np.ndarray | None:
@@ -127,14 +131,20 @@ class EpisodeRecorder:
 
 def record_episode(task: str, seed: int, cfg: CollectConfig = CollectConfig()) -> Episode:
     """Run the scripted expert on (task, seed) and return the recorded episode."""
+    from dwamlib.fr3 import CONTROL_DT
     from dwamlib.sim.expert import ScriptedExpert
 
+    if not (np.isfinite(cfg.hold_start) and cfg.hold_start >= 0):
+        raise ValueError(f"hold_start must be a finite time >= 0 s, got {cfg.hold_start!r}")
     rec = EpisodeRecorder(task, seed, cfg)
     expert = ScriptedExpert(rec.env)
     obs = rec.reset()
     expert.reset()
+    hold, k = int(round(cfg.hold_start / CONTROL_DT)), 0
+    start = np.r_[obs.state[:7], 1.0].astype(np.float64)
     while True:
-        a = expert.act(obs)
+        a = start.copy() if k < hold else expert.act(obs)  # the expert re-plans from now
+        k += 1
         rec.record(obs, a)
         obs, info = rec.env.step(a)
         if info.done:
@@ -232,14 +242,18 @@ def collect(
 
 def _settings(cfg: CollectConfig, motion_cfg: MotionConfig) -> dict:
     """What a dataset's episodes and motion depend on, as the manifest records it."""
-    return dict(
-        cameras=list(cfg.cameras),
-        image_size=list(cfg.image_size),
-        flow_camera=cfg.flow_camera,
-        task_motion=cfg.trajectory,  # the on-disk key of the trajectory
-        visual_shift=cfg.visual_shift,
-        motion=motion_cfg.to_dict(),
-    ) | ({"start_jitter": cfg.start_jitter} if cfg.start_jitter else {})
+    return (
+        dict(
+            cameras=list(cfg.cameras),
+            image_size=list(cfg.image_size),
+            flow_camera=cfg.flow_camera,
+            task_motion=cfg.trajectory,  # the on-disk key of the trajectory
+            visual_shift=cfg.visual_shift,
+            motion=motion_cfg.to_dict(),
+        )
+        | ({"start_jitter": cfg.start_jitter} if cfg.start_jitter else {})
+        | ({"hold_start": cfg.hold_start} if cfg.hold_start else {})
+    )
 
 
 def _read_json(path: Path) -> dict:

@@ -52,6 +52,7 @@ def record_relabelled_episode(
     obs = rec.reset()
     expert.reset()
     history = policy.new_history()
+    hold, start = float(getattr(policy, "hold_start", 0.0)), np.r_[obs.state[:7], 1.0]
     rng = np.random.default_rng([int(seed), 77])
     gen = torch.Generator().manual_seed(int(seed))
     plan: list[np.ndarray] = []
@@ -62,7 +63,9 @@ def record_relabelled_episode(
         rec.record(obs, a_expert)  # the label: what the expert would do here
         if policy.camera is not None:
             history.push(obs.images[policy.camera], obs.time)
-        if not plan:
+        if env.time < hold - 1e-9:  # the policy watches first (Policy.hold_start)
+            plan = [start.copy()]
+        elif not plan:
             images, extra = sim_observation(policy, obs.images.__getitem__, env)
             chunk = policy.query(
                 images,

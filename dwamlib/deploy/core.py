@@ -337,6 +337,7 @@ def simulate_execution(
     generator=None,
     on_tick: Callable | None = None,
     action_noise: float = 0.0,
+    hold_start: float | None = None,
 ) -> tuple[dict, Trace]:
     """One episode with the world advancing on the simulator's clock while the policy thinks.
 
@@ -346,7 +347,10 @@ def simulate_execution(
     of every query is known exactly from the start. Under ``env.clock == "frozen"`` the world does
     not move while the robot holds, so with ``execution="sync"`` and ``latency=0`` this is
     DOMINO's synchronous protocol. ``action_noise`` (rad) adds N(0, action_noise) to every
-    executed joint target (seeded by ``seed``): how precise a policy must be. ``on_tick(k,
+    executed joint target (seeded by ``seed``): how precise a policy must be. ``hold_start``
+    (s; None: the policy's own ``Policy.hold_start``, 0 for policies without one): the robot
+    first holds its start pose (gripper open) while the world moves on and the policy's history
+    fills, then queries (a policy that watches before it acts). ``on_tick(k,
     executor, trace)`` is called after every tick. Returns (outcome and metrics, trace).
     """
     check_execution(execution)
@@ -370,9 +374,22 @@ def simulate_execution(
     if not (math.isfinite(action_noise) and action_noise >= 0):
         raise ValueError(f"action_noise must be a finite std >= 0 (rad), got {action_noise!r}")
     noise = np.random.default_rng([0 if seed is None else int(seed), 5])
+    if hold_start is None:
+        hold_start = float(getattr(policy, "hold_start", 0.0))
+    if not (math.isfinite(hold_start) and hold_start >= 0):
+        raise ValueError(f"hold_start must be a finite time >= 0 s, got {hold_start!r}")
+    hold = int(round(hold_start / CONTROL_DT))
     while not env.done and k * CONTROL_DT < limit:
         image = None if policy.camera is None else env.render(policy.camera)
         history.push(image, k * CONTROL_DT)
+        if k < hold:  # watching: the start pose held, the world moves on
+            _, cid, idx = ex.pop()  # an idle tick: nothing is planned yet
+            _, info = env.step(np.concatenate([q_cmd, [1.0]]))
+            _record(trace, ex, k, k * CONTROL_DT, None, q_cmd, cid, idx, False)
+            if on_tick is not None:
+                on_tick(k, ex, trace)
+            k += 1
+            continue
         if pending is None and ex.wants_query():
             kind = ex.next_kind()
             t0 = time.perf_counter()
@@ -503,6 +520,7 @@ class RealCore:
         self.safety = safety or SafetyLayer(dt=self.dt)
         self.on_tick, self.seed, self.threads, self.warmup = on_tick, seed, threads, warmup
         self.history = policy.new_history()
+        self.hold_start = float(getattr(policy, "hold_start", 0.0))  # Policy.hold_start
         self._interrupted = False
         self.trace = Trace(self.dt)
         self.warmup_latency: dict[str, float] = {}
@@ -610,8 +628,9 @@ class RealCore:
             if trusted and q_cmd is None:
                 q_cmd = np.asarray(state[:7], np.float64)
             self.history.push(images[self.policy.camera], k * self.dt)
-            # never a query from a reading that cannot be trusted
-            if trusted and in_flight is None and ex.wants_query():
+            # never a query from a reading that cannot be trusted, none while the policy watches
+            watching = k * self.dt < self.hold_start - 1e-9
+            if trusted and in_flight is None and not watching and ex.wants_query():
                 kind = ex.next_kind()
                 motion = self.history.observation()
                 tr.flow = motion.flow_rgb

@@ -79,7 +79,7 @@ def open_loop_error(
 
 
 def _sync_episode(
-    policy, task: str, seed: int, max_seconds: float, on_tick=None, on_env=None
+    policy, task: str, seed: int, max_seconds: float, on_tick=None, on_env=None, hold_start=None
 ) -> tuple[dict, list]:
     """One trial of the synchronous protocol (frozen clock, no latency, held-out instructions,
     the trial's seeded generator) calling ``on_env(env)`` once the environment exists and
@@ -103,6 +103,7 @@ def _sync_episode(
             max_seconds=max_seconds,
             generator=torch.Generator().manual_seed(seed),
             on_tick=None if on_tick is None else lambda k, ex, trace: on_tick(k, env),
+            hold_start=hold_start,
         )
         return res, list(env.close_events)
     finally:
@@ -264,7 +265,8 @@ class EstimateProbe:
     ``dwamlib.train.estimator``), and with ``oracle`` returns the truth plus N(0, noise^2)
     instead of the estimate; with ``truth_fields`` (indices into ``AUX_TARGET_FIELDS``) it
     returns the estimate with those fields replaced by the truth (which of the estimate's errors
-    cost the grasps?). ``install()`` / ``remove()`` swap it in and out; set ``env`` to the
+    cost the grasps?), with ``truth_before`` (s) only at the queries before that time (is it the
+    first query's?). ``install()`` / ``remove()`` swap it in and out; set ``env`` to the
     episode's environment before it runs."""
 
     def __init__(
@@ -277,6 +279,7 @@ class EstimateProbe:
         seed: int = 0,
         keep_inputs: bool = False,
         truth_fields: tuple[int, ...] = (),
+        truth_before: float = float("inf"),
     ):
         import torch
 
@@ -285,9 +288,11 @@ class EstimateProbe:
             raise ValueError("the policy has no target-estimate token (aux_target_mode 'token')")
         self.estimator = self.action.target_estimator
         self.norm, self.oracle, self.noise, self.keep_inputs = norm, oracle, noise, keep_inputs
-        self.truth_fields = list(truth_fields)
+        self.truth_fields, self.truth_before = list(truth_fields), float(truth_before)
         if oracle and self.truth_fields:
             raise ValueError("an oracle probe returns the truth in every field: no truth_fields")
+        if not self.truth_before > 0:
+            raise ValueError(f"truth_before must be a time > 0 s, got {truth_before!r}")
         self.rng = np.random.default_rng(seed)
         self.env = None
         self.rows: list[tuple[float, np.ndarray, np.ndarray]] = []  # (time, truth, estimate)
@@ -315,7 +320,7 @@ class EstimateProbe:
             ).to(cond_latents)
         else:
             est = self.estimator(cond_latents, frame, state, image)
-            if self.truth_fields:
+            if self.truth_fields and self.env.time < self.truth_before:
                 est = est.detach().clone()
                 f = self.truth_fields
                 est[0, f] = torch.as_tensor(truth[0, f], dtype=est.dtype, device=est.device)
@@ -366,7 +371,9 @@ class EstimateProbe:
         }
 
 
-def run_with_probe(policy, probe: EstimateProbe, tasks, seeds, max_seconds: float) -> tuple:
+def run_with_probe(
+    policy, probe: EstimateProbe, tasks, seeds, max_seconds: float, hold_start=None
+) -> tuple:
     """Synchronous-protocol episodes of ``policy`` on ``tasks`` x ``seeds`` with ``probe``
     installed: (successes, trials)."""
     wins = trials = 0
@@ -375,7 +382,12 @@ def run_with_probe(policy, probe: EstimateProbe, tasks, seeds, max_seconds: floa
         for task in tasks:
             for seed in seeds:
                 res, _ = _sync_episode(
-                    policy, task, seed, max_seconds, on_env=lambda e: setattr(probe, "env", e)
+                    policy,
+                    task,
+                    seed,
+                    max_seconds,
+                    on_env=lambda e: setattr(probe, "env", e),
+                    hold_start=hold_start,
                 )
                 wins += bool(res["success"])
                 trials += 1
@@ -399,9 +411,10 @@ def target_token_study(
     ``seeds`` evaluation seeds per task (synchronous protocol, held-out instructions).
 
     Returns {"learned": block, "oracle": {sigma (str): block}}, with ``partial`` also
-    {"partial": {"position": block, "velocity": block}}: the estimate with the true position
-    (its velocity kept), and with the true velocity (its position kept), so the study tells
-    which of the two errors costs the grasps. A block has successes, trials, sr, and the
+    {"partial": {"position": block, "velocity": block, "velocity_first": block}}: the estimate
+    with the true position (its velocity kept), with the true velocity (its position kept), and
+    with the true velocity at the first query alone (t = 0, where no history exists yet), so the
+    study tells which of the errors costs the grasps. A block has successes, trials, sr, and the
     estimate's errors as ``EstimateProbe.errors`` gives them (``error_std``, ``position_cm``,
     and per query time ``position_cm_by_time``, ``velocity_cm_s_by_time``,
     ``along_cm_by_time``)."""
@@ -414,10 +427,16 @@ def target_token_study(
     norm = target_norm or target_norm_of(policy)
     seeds_ = [EVAL_SEED_OFFSET + i for i in range(seeds)]
 
-    def run(oracle: bool, noise: float, fields: tuple[int, ...] = ()) -> dict:
+    def run(oracle: bool, noise: float, fields: tuple[int, ...] = (), before=float("inf")):
         seed = int(1000 * noise) + 1
         probe = EstimateProbe(
-            policy, norm, oracle=oracle, noise=noise, seed=seed, truth_fields=fields
+            policy,
+            norm,
+            oracle=oracle,
+            noise=noise,
+            seed=seed,
+            truth_fields=fields,
+            truth_before=before,
         )
         wins, trials = run_with_probe(policy, probe, tasks, seeds_, max_seconds)
         return {"successes": wins, "trials": trials, "sr": wins / max(trials, 1), **probe.errors()}
@@ -427,5 +446,7 @@ def target_token_study(
         out["partial"] = {
             "position": run(False, 0.0, (0, 1, 2)),
             "velocity": run(False, 0.0, (3, 4, 5)),
+            # the first query alone (t = 0, before any history interval is valid)
+            "velocity_first": run(False, 0.0, (3, 4, 5), CONTROL_DT / 2),
         }
     return out

@@ -1,6 +1,7 @@
 """On-policy relabelling: the policy drives, the expert labels, the merged dataset trains."""
 
 import numpy as np
+import pytest
 
 from dwamlib.dataset import CollectConfig, DemoDataset, collect
 from dwamlib.dataset.collect import start_pose
@@ -52,3 +53,17 @@ def test_start_jitter_varies_the_start_and_zero_keeps_home():
     obs = env.reset(3, a)
     assert np.allclose(obs.state[:7], a, atol=1e-6) and not np.allclose(obs.state[:7], HOME_Q)
     env.close()
+
+
+def test_a_held_start_demonstration_watches_then_intercepts():
+    from dwamlib.dataset.collect import record_episode
+
+    ep = record_episode("line_cube", 3, CollectConfig(cameras=("head",), hold_start=0.4))
+    assert ep.meta["success"]
+    # 8 steps holding the start pose, gripper open, while the target moves on
+    np.testing.assert_allclose(ep.action[:8], np.r_[ep.state[0, :7], 1.0][None].repeat(8, 0))
+    np.testing.assert_allclose(ep.state[7, :7], ep.state[0, :7], atol=2e-3)
+    assert np.linalg.norm(ep.privileged[8, :2] - ep.privileged[0, :2]) > 0.01
+    assert np.abs(ep.action[8, :7] - ep.action[0, :7]).max() > 1e-3  # then the expert moves
+    with pytest.raises(ValueError, match="hold_start"):
+        record_episode("line_cube", 3, CollectConfig(cameras=("head",), hold_start=-1.0))

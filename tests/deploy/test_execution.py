@@ -6,6 +6,7 @@ import torch
 
 from dwamlib.deploy import SafetyLayer, simulate_execution
 from dwamlib.motion import MotionHistory
+from dwamlib.policy import Policy
 from dwamlib.rtc import RTCConfig, make_prefix
 from dwamlib.sim import make_env
 from dwamlib.sim.robot import DQ_MAX, HOME_Q, Q_MAX, Q_MIN
@@ -169,3 +170,55 @@ def test_guided_switch_lands_nearer_the_old_plan_than_a_naive_one(policy):
     naive, _ = _run(policy, "realcore", PAPER, seconds=3.0)
     guided, _ = _run(policy, "rtc", PAPER, seconds=3.0, guided_cost=1.0)
     assert guided["switch_gap"] < 0.5 * naive["switch_gap"]
+
+
+def test_a_held_start_watches_the_target_move_before_the_first_query(policy):
+    """``hold_start``: the arm holds its start pose (gripper open) while the frozen clock's world
+    still moves, and the first query sees a history of that many frames."""
+    seen = []
+
+    class Watch:  # the policy's own history, recording what each query observes
+        def __init__(self, h):
+            self.h = h
+
+        def push(self, image, t):
+            self.h.push(image, t)
+
+        def observation(self):
+            obs = self.h.observation()
+            seen.append(obs)
+            return obs
+
+    class Watching:
+        def __init__(self, p):
+            self.p = p
+
+        def new_history(self):
+            return Watch(self.p.new_history())
+
+        def __getattr__(self, name):
+            return getattr(self.p, name)
+
+    env = make_env("line_cube", seed=0, clock="frozen", cameras=("head",))
+    env.reset(0)
+    start, moved = env.target_position().copy(), []
+    out, trace = simulate_execution(  # the policy's own rule (Policy.hold_start)
+        Watching(Policy.untrained(seed=0).with_hold_start(0.4)),
+        env,
+        execution="sync",
+        latency=0.0,
+        seed=0,
+        max_seconds=1.0,
+        generator=torch.Generator().manual_seed(0),
+        on_tick=lambda k, ex, tr: moved.append(env.target_position().copy()),
+    )
+    env.close()
+    assert np.linalg.norm(moved[7] - start) > 0.01  # the target moved on while the arm held
+    assert [c["obs_step"] for c in trace.chunks] == [8]  # the first query after 8 ticks
+    assert trace.executed[:8] == [False] * 8 and all(trace.executed[8:])
+    np.testing.assert_allclose(np.asarray(trace.q[:8]), np.asarray(trace.q[:1]).repeat(8, 0))
+    assert out["idle_ticks"] == 8
+    # the first query has a history: the two newest intervals (oldest first) end at 4 and 8
+    assert list(seen[0].interval_valid) == [False, False, True, True]
+    with pytest.raises(ValueError, match="hold_start"):
+        _run(policy, "sync", 0.0, hold_start=-1.0)

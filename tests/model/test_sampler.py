@@ -57,3 +57,15 @@ def test_with_sampler_changes_only_sampling_and_travels_with_the_checkpoint(tmp_
         policy.with_sampler(chunk=8)
     back = Policy.load(policy.save(tmp_path / "p"))
     assert back.cfg.action_noise_scale == 0.0
+
+
+def test_a_held_start_travels_with_the_checkpoint(tmp_path):
+    policy = Policy.untrained(seed=0)
+    assert policy.hold_start == 0.0
+    assert policy.with_hold_start(0.4) is policy and policy.hold_start == 0.4
+    back = Policy.load(policy.save(tmp_path / "p"))
+    assert back.hold_start == 0.4
+    assert back.with_hold_start(0).hold_start == 0.0 and "hold_start" not in back.meta
+    for bad in (-0.1, float("nan"), "1"):
+        with pytest.raises(ValueError, match="hold_start"):
+            policy.with_hold_start(bad)
