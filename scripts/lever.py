@@ -59,15 +59,22 @@ def train(args) -> None:
         if unexpected or any(not k.startswith(new) for k in missing):
             raise SystemExit(f"{args.init} does not fit {cfg}: {missing} {unexpected}")
         model = moved
-    batcher = LatentBatcher(
-        ds,
-        init.vae,
-        cfg,
+    kw = dict(
         seed=args.seed,
         windows_per_episode=args.windows,
         resample_windows=not args.fixed_windows,
         cache_dir=args.cache_dir or None,
     )
+    if args.keep_norm:  # the initial policy's statistics, not those of the new data
+        from dwamlib.model.inputs import Normalizer
+
+        if cfg != init.cfg:
+            raise SystemExit("--keep-norm trains the policy as it is: no new branch or layout")
+        batcher = LatentBatcher.for_policy(ds, init, **kw)
+        if "aux_norm" in init.meta:
+            batcher.aux_norm = Normalizer.from_dict(init.meta["aux_norm"])
+    else:
+        batcher = LatentBatcher(ds, init.vae, cfg, **kw)
     cached = len(batcher.latents)
     if args.warm_cache and args.fixed_windows:  # encode the fixed windows once, keep them
         from tqdm.auto import tqdm
@@ -103,6 +110,9 @@ def train(args) -> None:
     )
     if args.cache_dir and len(batcher.latents) > cached:
         print(f"latent cache: {len(batcher.latents)} entries in {batcher.save_cache()}")
+    if init.hold_start:  # the initial policy's start rule travels with the weights
+        trained = Policy.load(Path(args.out) / "policy").with_hold_start(init.hold_start)
+        trained.save(Path(args.out) / "policy")
     print(f"trained {args.out} in {(time.time() - t0) / 60:.1f} min")
 
 
@@ -425,6 +435,11 @@ def main() -> None:
     t.add_argument("--fresh-action", action="store_true", help="a new action expert")
     t.add_argument("--views", default=None, help="another camera layout, e.g. head,wrist")
     t.add_argument("--windows", type=int, default=10, help="windows per episode and epoch")
+    t.add_argument(
+        "--keep-norm",
+        action="store_true",
+        help="keep the initial policy's state, action, descriptor and target normalisation",
+    )
     t.add_argument("--aux-target", action="store_true", help="add the auxiliary target-state head")
     t.add_argument("--lambda-aux", type=float, default=0.1, help="its loss weight")
     t.add_argument(

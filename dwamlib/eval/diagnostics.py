@@ -265,8 +265,8 @@ class EstimateProbe:
     ``dwamlib.train.estimator``), and with ``oracle`` returns the truth plus N(0, noise^2)
     instead of the estimate; with ``truth_fields`` (indices into ``AUX_TARGET_FIELDS``) it
     returns the estimate with those fields replaced by the truth (which of the estimate's errors
-    cost the grasps?), with ``truth_before`` (s) only at the queries before that time (is it the
-    first query's?). ``install()`` / ``remove()`` swap it in and out; set ``env`` to the
+    cost the grasps?), with ``truth_queries`` = n only at each episode's first n queries (is it
+    the first query's error?). ``install()`` / ``remove()`` swap it in and out; set ``env`` to the
     episode's environment before it runs."""
 
     def __init__(
@@ -279,7 +279,7 @@ class EstimateProbe:
         seed: int = 0,
         keep_inputs: bool = False,
         truth_fields: tuple[int, ...] = (),
-        truth_before: float = float("inf"),
+        truth_queries: int = 0,
     ):
         import torch
 
@@ -288,18 +288,26 @@ class EstimateProbe:
             raise ValueError("the policy has no target-estimate token (aux_target_mode 'token')")
         self.estimator = self.action.target_estimator
         self.norm, self.oracle, self.noise, self.keep_inputs = norm, oracle, noise, keep_inputs
-        self.truth_fields, self.truth_before = list(truth_fields), float(truth_before)
+        self.truth_fields, self.truth_queries = list(truth_fields), int(truth_queries)
         if oracle and self.truth_fields:
             raise ValueError("an oracle probe returns the truth in every field: no truth_fields")
-        if not self.truth_before > 0:
-            raise ValueError(f"truth_before must be a time > 0 s, got {truth_before!r}")
+        if self.truth_queries < 0:
+            raise ValueError(f"truth_queries must be >= 0 (0: every query), got {truth_queries!r}")
         self.rng = np.random.default_rng(seed)
-        self.env = None
+        self._env, self.episode_queries = None, 0
         self.rows: list[tuple[float, np.ndarray, np.ndarray]] = []  # (time, truth, estimate)
         # (cond (C, Fc, h, w), frame or None, state (S,), image (3, H', W') uint8 or None)
         self.inputs: list[tuple] = []
         self.module = torch.nn.Module()
         self.module.forward = self.forward
+
+    @property
+    def env(self):
+        return self._env
+
+    @env.setter
+    def env(self, env) -> None:  # a new episode
+        self._env, self.episode_queries = env, 0
 
     def install(self) -> EstimateProbe:
         self.action.target_estimator = self.module
@@ -320,10 +328,12 @@ class EstimateProbe:
             ).to(cond_latents)
         else:
             est = self.estimator(cond_latents, frame, state, image)
-            if self.truth_fields and self.env.time < self.truth_before:
+            n = self.truth_queries
+            if self.truth_fields and (not n or self.episode_queries < n):
                 est = est.detach().clone()
                 f = self.truth_fields
                 est[0, f] = torch.as_tensor(truth[0, f], dtype=est.dtype, device=est.device)
+        self.episode_queries += 1
         self.rows.append((self.env.time, truth[0], est[0].detach().cpu().numpy()))
         if self.keep_inputs:
             self.inputs.append(
@@ -413,10 +423,10 @@ def target_token_study(
     Returns {"learned": block, "oracle": {sigma (str): block}}, with ``partial`` also
     {"partial": {"position": block, "velocity": block, "velocity_first": block}}: the estimate
     with the true position (its velocity kept), with the true velocity (its position kept), and
-    with the true velocity at the first query alone (t = 0, where no history exists yet), so the
-    study tells which of the errors costs the grasps. A block has successes, trials, sr, and the
-    estimate's errors as ``EstimateProbe.errors`` gives them (``error_std``, ``position_cm``,
-    and per query time ``position_cm_by_time``, ``velocity_cm_s_by_time``,
+    with the true velocity at each episode's first query alone (at t = 0 no history exists yet),
+    so the study tells which of the errors costs the grasps. A block has successes, trials, sr,
+    and the estimate's errors as ``EstimateProbe.errors`` gives them (``error_std``,
+    ``position_cm``, and per query time ``position_cm_by_time``, ``velocity_cm_s_by_time``,
     ``along_cm_by_time``)."""
     from dwamlib.eval.rollout import load_any_policy
 
@@ -427,7 +437,7 @@ def target_token_study(
     norm = target_norm or target_norm_of(policy)
     seeds_ = [EVAL_SEED_OFFSET + i for i in range(seeds)]
 
-    def run(oracle: bool, noise: float, fields: tuple[int, ...] = (), before=float("inf")):
+    def run(oracle: bool, noise: float, fields: tuple[int, ...] = (), queries: int = 0):
         seed = int(1000 * noise) + 1
         probe = EstimateProbe(
             policy,
@@ -436,7 +446,7 @@ def target_token_study(
             noise=noise,
             seed=seed,
             truth_fields=fields,
-            truth_before=before,
+            truth_queries=queries,
         )
         wins, trials = run_with_probe(policy, probe, tasks, seeds_, max_seconds)
         return {"successes": wins, "trials": trials, "sr": wins / max(trials, 1), **probe.errors()}
@@ -446,7 +456,7 @@ def target_token_study(
         out["partial"] = {
             "position": run(False, 0.0, (0, 1, 2)),
             "velocity": run(False, 0.0, (3, 4, 5)),
-            # the first query alone (t = 0, before any history interval is valid)
-            "velocity_first": run(False, 0.0, (3, 4, 5), CONTROL_DT / 2),
+            # each episode's first query alone (without Policy.hold_start: t = 0, no history yet)
+            "velocity_first": run(False, 0.0, (3, 4, 5), 1),
         }
     return out
