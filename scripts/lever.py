@@ -10,7 +10,7 @@ evaluate any policies on the study's fixed small protocol.
         --sampler action_noise_scale=0.5          # the same weights, sampled otherwise
     python scripts/lever.py grasp --policy L13=data/levers/L13  # where the gripper first shuts
     python scripts/lever.py estimator --policy runs/levers/L8/policy --out runs/levers/L8e
-    python scripts/lever.py token --policy L13=data/levers/L13  # the estimate; the truth in its place
+    python scripts/lever.py token --policy L13=data/levers/L13  # the estimate; the truth instead
 
 The protocol (README "Competent policies: the lever log"): the 12 tasks x 5 seeds
 (10000..10004), held-out instructions, the synchronous protocol (frozen clock, 16 actions per

@@ -339,7 +339,8 @@ class ActionExpert(nn.Module):
             target = self.target_estimator(x.cond_latents, x.frame, x.state, x.image)  # (B, 6)
             read = target if token_target is None else token_target.to(target)
             if own_velocity is not None:  # AUX_TARGET_FIELDS: dx dy dz, then vx vy vz
-                swap = own_velocity.to(torch.bool)[:, None] & (torch.arange(6) >= 3).to(read.device)
+                vel = torch.arange(read.shape[-1], device=read.device) >= 3
+                swap = own_velocity.to(torch.bool)[:, None] & vel
                 read = torch.where(swap, target.detach(), read)
             head = head + self.target_in(read)[:, None]
         elif token_target is not None:
