@@ -66,13 +66,9 @@ def train(args) -> None:
         cache_dir=args.cache_dir or None,
     )
     if args.keep_norm:  # the initial policy's statistics, not those of the new data
-        from dwamlib.model.inputs import Normalizer
-
         if cfg != init.cfg:
             raise SystemExit("--keep-norm trains the policy as it is: no new branch or layout")
         batcher = LatentBatcher.for_policy(ds, init, **kw)
-        if "aux_norm" in init.meta:
-            batcher.aux_norm = Normalizer.from_dict(init.meta["aux_norm"])
     else:
         batcher = LatentBatcher(ds, init.vae, cfg, **kw)
     cached = len(batcher.latents)
@@ -252,7 +248,6 @@ def estimator(args) -> None:
     demos = None
     if args.data:  # the training windows beside the rollouts (cached latents: fast)
         from dwamlib.dataset import DemoDataset
-        from dwamlib.model.inputs import Normalizer
         from dwamlib.train.data import LatentBatcher
         from dwamlib.train.estimator import from_batcher
 
@@ -263,7 +258,8 @@ def estimator(args) -> None:
             resample_windows=False,
             cache_dir=args.cache_dir,
         )
-        b.aux_norm = Normalizer.from_dict(policy.meta["aux_norm"])
+        if b.aux_norm is None:  # the windows' truth must be standardised as the policy's
+            raise SystemExit(f"{args.policy} records no target normaliser (meta['aux_norm'])")
         demos = from_batcher(b)
         print(f"{len(demos)} training windows beside the rollouts", flush=True)
     for r in range(args.rounds):

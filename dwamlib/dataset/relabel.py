@@ -40,8 +40,9 @@ def record_relabelled_episode(
 ) -> Episode:
     import torch
 
-    from dwamlib.deploy.core import sim_observation
+    from dwamlib.deploy.core import hold_ticks, sim_observation
     from dwamlib.eval.rollout import load_any_policy
+    from dwamlib.fr3 import CONTROL_DT
     from dwamlib.sim.expert import ScriptedExpert
 
     torch.set_num_threads(1)
@@ -52,7 +53,7 @@ def record_relabelled_episode(
     obs = rec.reset()
     expert.reset()
     history = policy.new_history()
-    hold, start = float(getattr(policy, "hold_start", 0.0)), np.r_[obs.state[:7], 1.0]
+    hold, start = hold_ticks(policy, CONTROL_DT), np.r_[obs.state[:7], 1.0]
     rng = np.random.default_rng([int(seed), 77])
     gen = torch.Generator().manual_seed(int(seed))
     plan: list[np.ndarray] = []
@@ -63,7 +64,7 @@ def record_relabelled_episode(
         rec.record(obs, a_expert)  # the label: what the expert would do here
         if policy.camera is not None:
             history.push(obs.images[policy.camera], obs.time)
-        if env.time < hold - 1e-9:  # the policy watches first (Policy.hold_start)
+        if round(env.time / CONTROL_DT) < hold:  # the policy watches first (Policy.hold_start)
             plan = [start.copy()]
         elif not plan:
             images, extra = sim_observation(policy, obs.images.__getitem__, env)

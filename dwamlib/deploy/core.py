@@ -270,6 +270,17 @@ def execution_metrics(trace: Trace) -> dict:
 _GUIDED_COST: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
+def hold_ticks(policy, dt: float, seconds: float | None = None) -> int:
+    """The control ticks (period ``dt``) ``policy`` first holds its start pose, watching the
+    target, before its first query: its ``Policy.hold_start`` (0 for a policy without one), or
+    ``seconds`` in its place."""
+    if seconds is None:
+        seconds = float(getattr(policy, "hold_start", 0.0))
+    if not (math.isfinite(seconds) and seconds >= 0):
+        raise ValueError(f"hold_start must be a finite time >= 0 s, got {seconds!r}")
+    return int(round(seconds / dt))
+
+
 def sim_observation(policy, frame, env) -> tuple[dict[str, np.ndarray], dict]:
     """What a query of ``policy`` is handed in a simulator ``env``: the frames of its cameras
     (``frame(camera)``: the frame already rendered or a fresh render) and, for a reference policy
@@ -374,11 +385,7 @@ def simulate_execution(
     if not (math.isfinite(action_noise) and action_noise >= 0):
         raise ValueError(f"action_noise must be a finite std >= 0 (rad), got {action_noise!r}")
     noise = np.random.default_rng([0 if seed is None else int(seed), 5])
-    if hold_start is None:
-        hold_start = float(getattr(policy, "hold_start", 0.0))
-    if not (math.isfinite(hold_start) and hold_start >= 0):
-        raise ValueError(f"hold_start must be a finite time >= 0 s, got {hold_start!r}")
-    hold = int(round(hold_start / CONTROL_DT))
+    hold = hold_ticks(policy, CONTROL_DT, hold_start)
     while not env.done and k * CONTROL_DT < limit:
         image = None if policy.camera is None else env.render(policy.camera)
         history.push(image, k * CONTROL_DT)
@@ -520,7 +527,7 @@ class RealCore:
         self.safety = safety or SafetyLayer(dt=self.dt)
         self.on_tick, self.seed, self.threads, self.warmup = on_tick, seed, threads, warmup
         self.history = policy.new_history()
-        self.hold_start = float(getattr(policy, "hold_start", 0.0))  # Policy.hold_start
+        self.hold_ticks = hold_ticks(policy, self.dt)  # Policy.hold_start
         self._interrupted = False
         self.trace = Trace(self.dt)
         self.warmup_latency: dict[str, float] = {}
@@ -629,7 +636,7 @@ class RealCore:
                 q_cmd = np.asarray(state[:7], np.float64)
             self.history.push(images[self.policy.camera], k * self.dt)
             # never a query from a reading that cannot be trusted, none while the policy watches
-            watching = k * self.dt < self.hold_start - 1e-9
+            watching = k < self.hold_ticks
             if trusted and in_flight is None and not watching and ex.wants_query():
                 kind = ex.next_kind()
                 motion = self.history.observation()

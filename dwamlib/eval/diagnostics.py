@@ -79,7 +79,7 @@ def open_loop_error(
 
 
 def _sync_episode(
-    policy, task: str, seed: int, max_seconds: float, on_tick=None, on_env=None, hold_start=None
+    policy, task: str, seed: int, max_seconds: float, on_tick=None, on_env=None
 ) -> tuple[dict, list]:
     """One trial of the synchronous protocol (frozen clock, no latency, held-out instructions,
     the trial's seeded generator) calling ``on_env(env)`` once the environment exists and
@@ -103,7 +103,6 @@ def _sync_episode(
             max_seconds=max_seconds,
             generator=torch.Generator().manual_seed(seed),
             on_tick=None if on_tick is None else lambda k, ex, trace: on_tick(k, env),
-            hold_start=hold_start,
         )
         return res, list(env.close_events)
     finally:
@@ -381,9 +380,7 @@ class EstimateProbe:
         }
 
 
-def run_with_probe(
-    policy, probe: EstimateProbe, tasks, seeds, max_seconds: float, hold_start=None
-) -> tuple:
+def run_with_probe(policy, probe: EstimateProbe, tasks, seeds, max_seconds: float) -> tuple:
     """Synchronous-protocol episodes of ``policy`` on ``tasks`` x ``seeds`` with ``probe``
     installed: (successes, trials)."""
     wins = trials = 0
@@ -392,12 +389,7 @@ def run_with_probe(
         for task in tasks:
             for seed in seeds:
                 res, _ = _sync_episode(
-                    policy,
-                    task,
-                    seed,
-                    max_seconds,
-                    on_env=lambda e: setattr(probe, "env", e),
-                    hold_start=hold_start,
+                    policy, task, seed, max_seconds, on_env=lambda e: setattr(probe, "env", e)
                 )
                 wins += bool(res["success"])
                 trials += 1

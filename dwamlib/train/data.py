@@ -234,11 +234,14 @@ class LatentBatcher:
     @classmethod
     def for_policy(cls, dataset: DemoDataset, policy: Policy, **kw) -> LatentBatcher:
         """Batches of ``dataset`` as a trained ``policy`` reads them: its frozen VAE, text
-        encoder, layout, descriptor statistics and state/action normalisation (not the ones
-        this dataset would give), e.g. to measure it on windows it never saw."""
+        encoder, layout, descriptor statistics, state/action normalisation and, where it has
+        one, its target normaliser (``meta["aux_norm"]``; not the ones this dataset would
+        give), e.g. to measure it on windows it never saw or to train it on more data."""
         b = cls(dataset, policy.vae, policy.cfg, text=policy.text, **kw)
         b.state_norm, b.action_norm = policy.state_norm, policy.action_norm
         b.descriptor_stats = policy.descriptor_stats
+        if "aux_norm" in policy.meta:
+            b.aux_norm = Normalizer.from_dict(policy.meta["aux_norm"])
         return b
 
     def encoder(self, variant: str | None = None) -> ObservationEncoder:
