@@ -66,6 +66,20 @@ def test_the_motion_blind_reference_cannot_see_velocity():
     assert "target_x" in blind and set(blind) < set(REFERENCES["oracle_state"].privileged)
 
 
+def test_the_token_reference_reads_what_the_target_token_carries():
+    """oracle_token: the target's position (with the grip point) and velocity, no yaw, no yaw
+    rate: the fields AUX_TARGET_FIELDS are made of (fr3.relative_target)."""
+    fields = REFERENCES["oracle_token"].privileged
+    p = np.arange(len(PRIVILEGED_FIELDS), dtype=np.float32) + 1.0
+    rel = relative_target(p)
+    idx = [PRIVILEGED_FIELDS.index(f) for f in fields]
+    # every value of the token is a difference or a copy of the fields the reference reads
+    for v in rel:
+        assert any(v == p[i] for i in idx) or any(v == p[i] - p[j] for i in idx for j in idx)
+    assert not {"target_yaw_sin", "target_yaw_cos", "carrier_yaw_rate"} & set(fields)
+    assert {"target_vx", "target_vy", "target_vz"} <= set(fields)
+
+
 def test_a_state_reference_refuses_to_run_without_the_privileged_state(demos, tmp_path):
     cfg = TrainConfig(steps=2, batch_size=8, warmup=1, ckpt_every=2)
     cfg.progress = False

@@ -6,6 +6,7 @@ import sys
 
 import pytest
 
+from dwamlib.baselines import REFERENCES
 from dwamlib.eval.artefacts import BUDGET_BYTES, verify
 
 VARIANTS = ["static", "flow_only", "kinematic_only", "full"]
@@ -38,7 +39,7 @@ def test_reproduce_quick_writes_the_results_and_resumes(tmp_path):
         lo, hi = b["sr_ci95"]
         assert 0 <= lo <= b["sr"] <= hi <= 100
     refs = s["references"]  # trained on the same demonstrations, the same protocol
-    assert sorted(refs) == ["bc_image", "oracle_state", "oracle_state_no_velocity"]
+    assert sorted(refs) == sorted(REFERENCES)
     assert all(b["trials"] == 12 for b in refs.values())
     assert sorted(s["execution"]) == ["realcore", "rtc", "rtc_paper", "sync"]
     assert s["execution"]["rtc"]["guided_cost"] > 1  # the guided rows paid for their VJP

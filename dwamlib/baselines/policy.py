@@ -28,6 +28,7 @@ from dwamlib.sim.tasks import TASKS
 
 KIND = "dwamlib-reference"
 VELOCITY_FIELDS = ("target_vx", "target_vy", "target_vz", "carrier_yaw_rate")
+YAW_FIELDS = ("target_yaw_sin", "target_yaw_cos", "carrier_yaw_rate")
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,10 @@ oracle_state              robot state + the true target position, velocity, yaw 
                           the demonstrations (what a perfect perception would leave)
 oracle_state_no_velocity  the same without the target's velocity and the yaw rate: the
                           motion-blind ceiling (it still sees where the target is)
+oracle_token              the same without the target's yaw and the yaw rate: what
+                          DynamicWAM's target-estimate token carries (the target's position
+                          relative to the grip point and its velocity, AUX_TARGET_FIELDS), so
+                          its row is the ceiling of an action expert that reads that token
 bc_image                  plain image behaviour cloning: the head frames at t and t - 4,
                           a conv encoder with spatial-softmax keypoints, random-shift
                           augmentation, the state and the task (robomimic / diffusion
@@ -13,7 +17,7 @@ bc_image                  plain image behaviour cloning: the head frames at t an
 
 from __future__ import annotations
 
-from dwamlib.baselines.policy import VELOCITY_FIELDS, ReferenceConfig
+from dwamlib.baselines.policy import VELOCITY_FIELDS, YAW_FIELDS, ReferenceConfig
 from dwamlib.fr3 import PRIVILEGED_FIELDS
 
 REFERENCES: dict[str, ReferenceConfig] = {
@@ -24,6 +28,11 @@ REFERENCES: dict[str, ReferenceConfig] = {
             "oracle_state_no_velocity",
             "state",
             tuple(f for f in PRIVILEGED_FIELDS if f not in VELOCITY_FIELDS),
+        ),
+        ReferenceConfig(
+            "oracle_token",
+            "state",
+            tuple(f for f in PRIVILEGED_FIELDS if f not in YAW_FIELDS),
         ),
         ReferenceConfig("bc_image", "image", camera="head", width=256, depth=2),
     )

@@ -10,7 +10,7 @@ Each experiment is a module with
     figure(result)              a matplotlib ``Figure`` (optional)
 
     ablation    the two motion paths: static, flow_only, kinematic_only, full, synchronous protocol
-    references  oracle_state, oracle_state_no_velocity, bc_image on the same protocol
+    references  oracle_state, oracle_state_no_velocity, oracle_token, bc_image on the same protocol
     execution   synchronous vs RealCore vs RTC under the realtime clock at the paper's latency
     latency     success against injected latency, static and full, synchronous and RTC
     visual      in-distribution vs background, object colour and lighting shifts
