@@ -164,7 +164,9 @@ class Policy:
         """The cameras a query reads (``ModelConfig.views``; the head camera first)."""
         return self.cfg.views
 
-    SAMPLER_FIELDS = ("sampling_steps", "cached_video_steps", "action_noise_scale")
+    # shift: the sigma schedule's (the paper's 5); at inference it spaces the Euler steps, but
+    # a policy trained on from here also draws its training sigmas with it
+    SAMPLER_FIELDS = ("sampling_steps", "cached_video_steps", "action_noise_scale", "shift")
 
     def with_sampler(self, **fields) -> Policy:
         """This policy sampling its chunks otherwise (``SAMPLER_FIELDS`` of its ``ModelConfig``,

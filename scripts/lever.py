@@ -83,6 +83,8 @@ def train(args) -> None:
             cached = len(batcher.latents)
     if args.fresh_action:
         model = stages.build_policy_model(cfg, init.model.video.state_dict(), None)
+    if args.action_ffn:  # more capacity, the same function to start from
+        model = stages.widen_action_ffn(model, args.action_ffn, seed=args.seed)
     tcfg = TrainConfig(
         steps=args.steps,
         batch_size=args.batch,
@@ -139,7 +141,13 @@ def evaluate(args) -> None:
         max_seconds=args.max_seconds,
         workers=args.workers,
     )
-    blocks = run_sync({n: Path(p) for n, p in pols.items()}, protocol, "levers.jsonl", "levers")
+    blocks = run_sync(
+        {n: Path(p) for n, p in pols.items()},
+        protocol,
+        "levers.jsonl" if args.instructions == "held_out" else f"levers_{args.instructions}.jsonl",
+        "levers",
+        instructions=args.instructions,
+    )
     print(success_table(blocks, "policy"))
     log = Path(args.log)
     log.parent.mkdir(parents=True, exist_ok=True)
@@ -148,6 +156,8 @@ def evaluate(args) -> None:
             row = {"policy": n, "folder": source[n], "note": args.note, **strip(b)}
             row["levels"] = {k: strip(v) for k, v in b["levels"].items()}
             row["protocol"] = {"trials": args.trials, "max_seconds": args.max_seconds}
+            if args.instructions != "held_out":
+                row["protocol"]["instructions"] = args.instructions
             if sampler:
                 row["sampler"] = sampler
             f.write(json.dumps(row) + "\n")
@@ -302,7 +312,10 @@ def fit(args) -> None:
         policy = Policy.load(folder)
         sampler = sampler_fields(args.sampler)
         policy.with_sampler(**sampler)
-        rows = {s: open_loop_error(policy, args.data, s, args.windows) for s in args.splits}
+        rows = {
+            s: open_loop_error(policy, args.data, s, args.windows, truth=args.truth)
+            for s in args.splits
+        }
         results[n] = {"folder": folder, "data": args.data, **rows}
         if sampler:
             results[n]["sampler"] = sampler
@@ -429,6 +442,12 @@ def main() -> None:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=2)
     t.add_argument("--fresh-action", action="store_true", help="a new action expert")
+    t.add_argument(
+        "--action-ffn",
+        type=int,
+        help="widen the action blocks' feed-forward layer to this many units, acting as before "
+        "(stages.widen_action_ffn)",
+    )
     t.add_argument("--views", default=None, help="another camera layout, e.g. head,wrist")
     t.add_argument("--windows", type=int, default=10, help="windows per episode and epoch")
     t.add_argument(
@@ -484,6 +503,12 @@ def main() -> None:
     e.add_argument("--policy", action="append", required=True, help="name=folder")
     e.add_argument("--out", required=True)
     e.add_argument("--trials", type=int, default=LEVER_TRIALS)
+    e.add_argument(
+        "--instructions",
+        choices=["held_out", "train"],
+        default="held_out",
+        help="the protocol's held-out phrasings, or the training ones (a diagnostic)",
+    )
     e.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
     e.add_argument("--workers", type=int, default=2)
     e.add_argument("--log", default="results/levers.jsonl")
@@ -508,6 +533,9 @@ def main() -> None:
     f.add_argument("--threads", type=int, default=2)
     f.add_argument("--out", default="results/open_loop.json")
     f.add_argument("--sampler", action="append", default=[], help="as for eval")
+    f.add_argument(
+        "--truth", action="store_true", help="a token policy reading the true target (recorded)"
+    )
     tb.add_argument("--log", default="results/levers.jsonl")
     tb.add_argument("--out", default="results/levers.md")
     tb.add_argument("--summary", default="", help="also write the rows into this summary.json")

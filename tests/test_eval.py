@@ -113,6 +113,26 @@ def test_open_loop_error_is_the_distance_to_the_demonstrated_chunks(tmp_path):
     far = np.abs(b["actions"][..., :7] - HOME_Q).mean(-1)[b["action_mask"]].mean()
     assert far > 0.1  # the demonstrations leave home: the test can tell
     assert abs(out["mae_rad"] - far) < 0.03
+    # truth=True: a token policy reads the recorded target instead of its estimate
+    from dataclasses import replace
+
+    import torch
+
+    from dwamlib.model import ModelConfig
+    from dwamlib.model.inputs import Normalizer
+
+    with pytest.raises(ValueError, match="target token"):
+        open_loop_error(policy, tmp_path / "d", "train", windows=2, truth=True)
+    cfg = replace(ModelConfig.tiny(variant="full"), aux_target_size=6, aux_target_mode="token")
+    token = Policy.untrained(cfg, seed=0, action_std=0.5)
+    torch.nn.init.normal_(token.model.action.target_in.weight, std=3.0)
+    token.meta["aux_norm"] = Normalizer(np.zeros(6), np.full(6, 0.01)).to_dict()
+    estimator = token.model.action.target_estimator
+    own = open_loop_error(token, tmp_path / "d", "train", windows=8, seed=3)
+    true = open_loop_error(token, tmp_path / "d", "train", windows=8, seed=3, truth=True)
+    assert true["truth"] and not own["truth"]
+    assert abs(true["mae_rad"] - own["mae_rad"]) > 1e-3  # the token moved the chunks
+    assert token.model.action.target_estimator is estimator  # and the estimator is back
 
 
 def test_grasp_timing_finds_a_policy_that_shuts_its_gripper_at_once(tmp_path):

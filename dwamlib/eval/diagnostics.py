@@ -37,12 +37,21 @@ from dwamlib.model.inputs import Normalizer
 
 
 def open_loop_error(
-    policy, data, split: str = "train", windows: int = 96, seed: int = 0, batch: int = 16
+    policy,
+    data,
+    split: str = "train",
+    windows: int = 96,
+    seed: int = 0,
+    batch: int = 16,
+    truth: bool = False,
 ) -> dict:
     """Mean absolute joint error (rad) of ``policy``'s sampled chunks against the demonstrated
     chunks at ``windows`` random boundaries of ``data``'s ``split`` (seeded; the policy's own
     VAE, layout and normalisation): over every valid step of the chunk and over its first 4
-    (what a 4-action protocol would execute). Joint 7 (the gripper) is left out."""
+    (what a 4-action protocol would execute). Joint 7 (the gripper) is left out. With
+    ``truth`` a token policy's estimate is replaced by the recorded true target (how precise is
+    the action expert when its token is right? The privileged references reach about 0.01
+    rad)."""
     import torch
 
     from dwamlib.dataset import DemoDataset
@@ -58,10 +67,21 @@ def open_loop_error(
     eps = rng.integers(0, len(ds), windows)
     items = [(int(e), int(rng.integers(0, lengths[e]))) for e in eps]
     err_all, err_first, n_all, n_first = 0.0, 0.0, 0, 0
+    action = policy.model.action
+    if truth and action.target_estimator is None:
+        raise ValueError("open_loop_error(truth=True) needs a policy with the target token")
+    estimator, given = action.target_estimator, torch.nn.Module()
+    given.forward = lambda *_inputs: given.value  # stands in for the estimator: the truth
     for i in range(0, len(items), batch):
         x, _, actions, mask = batcher.inputs(items[i : i + batch])
         g = torch.Generator().manual_seed(seed * 7919 + i)
-        a = predict(policy.model, x, None, True, generator=g)
+        if truth:
+            given.value = batcher.aux_targets(items[i : i + batch]).to(x.state)
+            action.target_estimator = given
+        try:
+            a = predict(policy.model, x, None, True, generator=g)
+        finally:
+            action.target_estimator = estimator
         pred = policy.action_norm.denormalise(a.numpy())[..., :7]
         true = policy.action_norm.denormalise(actions.numpy())[..., :7]
         e, m = np.abs(pred - true).mean(-1), mask.numpy()
@@ -72,6 +92,7 @@ def open_loop_error(
         )
     return {
         "split": split,
+        "truth": truth,
         "windows": len(items),
         "mae_rad": err_all / n_all,
         "mae_first4_rad": err_first / n_first,

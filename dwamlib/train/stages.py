@@ -389,6 +389,35 @@ def build_policy_model(
     return model
 
 
+def widen_action_ffn(model: DynamicWAM, hidden: int, seed: int = 0) -> DynamicWAM:
+    """``model`` with every action block's feed-forward hidden layer widened to ``hidden``
+    units, acting exactly as before (a lever of issue 15: capacity for the action expert
+    without losing what it learnt). The old units keep their weights; each new unit has fresh
+    input weights (``seed``) and a zero output column, so it adds nothing until trained."""
+    from dataclasses import replace
+
+    old = model.cfg.action_ffn
+    if hidden < old:
+        raise ValueError(f"widen_action_ffn: hidden={hidden} is narrower than the model's {old}")
+    torch.manual_seed(seed)
+    wide = DynamicWAM(replace(model.cfg, action_ffn=hidden))
+    state = model.state_dict()
+    own = wide.state_dict()
+    for k, v in state.items():
+        if own[k].shape == v.shape:
+            own[k] = v
+            continue
+        w = own[k].clone()  # ffn.0 (hidden, d) and its bias (hidden,); ffn.2 (d, hidden)
+        if k.endswith("ffn.2.weight"):
+            w.zero_()
+            w[:, :old] = v
+        else:
+            w[:old] = v
+        own[k] = w
+    wide.load_state_dict(own, strict=True)
+    return wide
+
+
 def train_policy(
     batcher: LatentBatcher,
     run: str | Path,

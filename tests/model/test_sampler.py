@@ -59,6 +59,26 @@ def test_with_sampler_changes_only_sampling_and_travels_with_the_checkpoint(tmp_
     assert back.cfg.action_noise_scale == 0.0
 
 
+def test_the_shift_spaces_the_euler_steps(tmp_path):
+    from dwamlib.model.flow_matching import sigma_schedule
+    from dwamlib.model.sampling import ActionField
+
+    policy = Policy.untrained(seed=0).with_sampler(shift=1.0)
+    cfg, steps = policy.cfg, policy.cfg.sampling_steps
+    x = random_inputs(cfg, 1)
+    field = ActionField(policy.model, x, steps, draw_video_noise(cfg, 1))
+    sig = field.sigmas.double()
+    torch.testing.assert_close(sig, sigma_schedule(steps, 1.0, cfg.train_timesteps).to(sig))
+    gaps = sig[:-2] - sig[1:-1]  # unshifted: equal steps from 1 down to the smallest sigma
+    torch.testing.assert_close(gaps, gaps[:1].expand_as(gaps), atol=1e-6, rtol=0)
+    # the paper's shift 5 crowds the steps at high noise: one step from sigma > 0.3 to < 0.03
+    paper = sigma_schedule(steps, 5.0, cfg.train_timesteps)
+    assert paper[-3] > 0.3 and paper[-2] < 0.03
+    assert Policy.load(policy.save(tmp_path / "p")).cfg.shift == 1.0
+    with pytest.raises(ValueError, match="shift"):
+        policy.with_sampler(shift=0.0)
+
+
 def test_a_held_start_travels_with_the_checkpoint(tmp_path):
     policy = Policy.untrained(seed=0)
     assert policy.hold_start == 0.0

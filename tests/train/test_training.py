@@ -263,3 +263,25 @@ def test_bf16_autocast_trains(batcher, tmp_path):
     hist = json.loads((tmp_path / "bf16" / "history.json").read_text())
     assert all(torch.isfinite(torch.tensor(h["loss"])) for h in hist)
     assert next(model.parameters()).dtype == torch.float32  # master weights stay float32
+
+
+def test_a_widened_action_ffn_acts_as_before_and_then_learns(batcher):
+    widen_action_ffn = stages.widen_action_ffn
+    torch.manual_seed(0)
+    base = DynamicWAM(batcher.cfg).eval()
+    torch.nn.init.normal_(base.action.head.weight, std=0.2)  # a head that is not silent
+    wide = widen_action_ffn(base, 4 * batcher.cfg.action_ffn).eval()
+    assert wide.cfg.action_ffn == 4 * batcher.cfg.action_ffn
+    assert wide.action.blocks[0].ffn[0].out_features == 4 * batcher.cfg.action_ffn
+    x, fut, act, mask = batcher.inputs([(0, 5), (1, 9)])
+    s = torch.full((2,), 0.5)
+    torch.testing.assert_close(wide(x, fut, s, act, s).u_action, base(x, fut, s, act, s).u_action)
+    torch.testing.assert_close(wide.video.state_dict(), base.video.state_dict())
+    # the new units start silent but not dead: one step of the action loss moves their outputs
+    wide.train()
+    out = wide.loss(x, fut, act, mask, lambda_v=0.0, generator=torch.Generator().manual_seed(0))
+    out["loss"].backward()
+    old = batcher.cfg.action_ffn
+    assert wide.action.blocks[0].ffn[2].weight.grad[:, old:].abs().sum() > 0
+    with pytest.raises(ValueError, match="narrower"):
+        widen_action_ffn(base, old // 2)

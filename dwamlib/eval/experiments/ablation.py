@@ -36,15 +36,25 @@ def paper_column(names) -> dict[str, str]:
 
 
 def run_sync(
-    policies: dict[str, Path], protocol: Protocol, file: str = "ablation.jsonl", desc: str = ""
+    policies: dict[str, Path],
+    protocol: Protocol,
+    file: str = "ablation.jsonl",
+    desc: str = "",
+    instructions: str = "held_out",
 ) -> dict:
     """The synchronous protocol on ``policies`` (trials kept in ``protocol.out / file``):
-    ``summarise``'s blocks per policy."""
+    ``summarise``'s blocks per policy. ``instructions="train"`` gives the training phrasings
+    instead of the held-out ones (a diagnostic: does the phrasing cost grasps?)."""
     rows = evaluate(
         policies,
         list(protocol.tasks),
         protocol.trials,
-        EvalConfig(clock="frozen", execution="sync", max_seconds=protocol.max_seconds),
+        EvalConfig(
+            clock="frozen",
+            execution="sync",
+            max_seconds=protocol.max_seconds,
+            instructions=instructions,
+        ),
         out=protocol.out / file,
         workers=protocol.workers,
         desc=desc or "ablation",
