@@ -6,11 +6,11 @@ evaluate any policies on the study's fixed small protocol.
     python scripts/lever.py eval --policy L1=runs/levers/L1/policy --policy \\
         shipped=data/policies/full --out runs/levers/eval
     python scripts/lever.py fit --policy L1=runs/levers/L1/policy --data runs/levers/demos200
-    python scripts/lever.py eval --policy L13_n05=data/levers/L13 --out runs/levers/eval \\
+    python scripts/lever.py eval --policy L18_n05=data/levers/L18 --out runs/levers/eval \\
         --sampler action_noise_scale=0.5          # the same weights, sampled otherwise
-    python scripts/lever.py grasp --policy L13=data/levers/L13  # where the gripper first shuts
+    python scripts/lever.py grasp --policy L18=data/levers/L18  # where the gripper first shuts
     python scripts/lever.py estimator --policy runs/levers/L8/policy --out runs/levers/L8e
-    python scripts/lever.py token --policy L13=data/levers/L13  # the estimate; the truth instead
+    python scripts/lever.py token --policy L18=data/levers/L18  # the estimate; the truth instead
 
 The protocol (README "Competent policies: the lever log"): the 12 tasks x 5 seeds
 (10000..10004), held-out instructions, the synchronous protocol (frozen clock, 16 actions per

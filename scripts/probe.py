@@ -12,7 +12,7 @@ Velocity needs two frames: the probe reads the frame at t and t - 4 (stacked alo
 The validation error (cm, cm/s) on unseen episodes says whether the VAE throws away what the
 policy needs to localise a 4 cm object (a head pixel is about 1.5 cm).
 
-    python scripts/probe.py --data runs/levers/demos200 --policy data/levers/L13 \
+    python scripts/probe.py --data runs/levers/demos200 --policy data/levers/L18 \
         --out results/probe.json
 """
 
