@@ -407,6 +407,8 @@ def widen_action_ffn(model: DynamicWAM, hidden: int, seed: int = 0) -> DynamicWA
         if own[k].shape == v.shape:
             own[k] = v
             continue
+        if ".ffn." not in k:  # nothing but the feed-forward layers may change shape
+            raise ValueError(f"widen_action_ffn: {k} changed shape {tuple(v.shape)}")
         w = own[k].clone()  # ffn.0 (hidden, d) and its bias (hidden,); ffn.2 (d, hidden)
         if k.endswith("ffn.2.weight"):
             w.zero_()
