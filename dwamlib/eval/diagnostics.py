@@ -67,21 +67,13 @@ def open_loop_error(
     eps = rng.integers(0, len(ds), windows)
     items = [(int(e), int(rng.integers(0, lengths[e]))) for e in eps]
     err_all, err_first, n_all, n_first = 0.0, 0.0, 0, 0
-    action = policy.model.action
-    if truth and action.target_estimator is None:
+    if truth and policy.model.action.target_estimator is None:
         raise ValueError("open_loop_error(truth=True) needs a policy with the target token")
-    estimator, given = action.target_estimator, torch.nn.Module()
-    given.forward = lambda *_inputs: given.value  # stands in for the estimator: the truth
     for i in range(0, len(items), batch):
         x, _, actions, mask = batcher.inputs(items[i : i + batch])
         g = torch.Generator().manual_seed(seed * 7919 + i)
-        if truth:
-            given.value = batcher.aux_targets(items[i : i + batch]).to(x.state)
-            action.target_estimator = given
-        try:
-            a = predict(policy.model, x, None, True, generator=g)
-        finally:
-            action.target_estimator = estimator
+        given = batcher.aux_targets(items[i : i + batch]).to(x.state) if truth else None
+        a = predict(policy.model, x, None, True, generator=g, token_target=given)
         pred = policy.action_norm.denormalise(a.numpy())[..., :7]
         true = policy.action_norm.denormalise(actions.numpy())[..., :7]
         e, m = np.abs(pred - true).mean(-1), mask.numpy()

@@ -40,7 +40,14 @@ class ActionField:
     """
 
     def __init__(
-        self, model, x: WAMInputs, num_steps, video_noise, cache=True, video_every_step=False
+        self,
+        model,
+        x: WAMInputs,
+        num_steps,
+        video_noise,
+        cache=True,
+        video_every_step=False,
+        token_target: torch.Tensor | None = None,
     ):
         cfg = model.cfg
         self.model, self.x, self.cache = model, x, cache
@@ -55,7 +62,7 @@ class ActionField:
         self._z = {0: video_noise.to(self.device, self.dtype)}  # step -> future latents
         self._kv, self._last_full = None, None
         self.video_estimate = None  # (B, C, Ff, h, w): x0 of the future at the last full step
-        self._ctx = model.action.context(x)
+        self._ctx = model.action.context(x, token_target)  # token_target: the token reads it
 
     def step_index(self, sigma) -> int:
         i = int(torch.argmin((self.sigmas[:-1] - sigma).abs()))
@@ -115,12 +122,16 @@ def action_field(
     video_noise: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
     video_every_step: bool = False,
+    token_target: torch.Tensor | None = None,
 ) -> ActionField:
     """The action velocity field of one query, ``field(a, sigma) -> u``, for a sampler
-    (``predict``, or ``dwamlib.rtc.guided_denoise``) that walks ``field.sigmas``."""
+    (``predict``, or ``dwamlib.rtc.guided_denoise``) that walks ``field.sigmas``.
+    ``token_target`` (B, 6, standardised): what a token policy's target token reads instead of
+    its estimate (``ActionExpert.context``; a diagnostic, e.g. the recorded true target)."""
     cfg = model.cfg
     z0 = video_noise if video_noise is not None else draw_video_noise(cfg, x.batch, generator)
-    return ActionField(model, x, num_steps or cfg.sampling_steps, z0, cache, video_every_step)
+    steps = num_steps or cfg.sampling_steps
+    return ActionField(model, x, steps, z0, cache, video_every_step, token_target)
 
 
 @torch.no_grad()
@@ -132,17 +143,26 @@ def sample(
     noise: tuple[torch.Tensor, torch.Tensor] | None = None,
     generator: torch.Generator | None = None,
     video_every_step: bool = False,
+    token_target: torch.Tensor | None = None,
 ) -> Prediction:
     """An action chunk and the imagined future latents: Euler steps along ``action_field``.
     ``noise`` = (video noise (B, C, Ff, h, w), action noise (B, H, A)); by default drawn from
-    ``generator``."""
+    ``generator``; ``token_target`` as for ``action_field``."""
     cfg = model.cfg
     if noise is None:
         noise = (
             draw_video_noise(cfg, x.batch, generator),
             draw_action_noise(cfg, x.batch, generator),
         )
-    field = action_field(model, x, num_steps, cache, noise[0], video_every_step=video_every_step)
+    field = action_field(
+        model,
+        x,
+        num_steps,
+        cache,
+        noise[0],
+        video_every_step=video_every_step,
+        token_target=token_target,
+    )
     a, sig = noise[1].to(field.device, field.dtype), field.sigmas  # a: (B, H, A)
     for i in range(field.num_steps):
         a = a + (sig[i + 1] - sig[i]) * field(a, sig[i])
