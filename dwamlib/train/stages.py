@@ -420,6 +420,51 @@ def widen_action_ffn(model: DynamicWAM, hidden: int, seed: int = 0) -> DynamicWA
     return wide
 
 
+def convert_variant(model: DynamicWAM, variant: str) -> DynamicWAM:
+    """``model``'s weights serving another ablation ``variant`` (a lever of issue 15: every
+    variant fine-tuned from one trained trunk, so that the ablation compares inputs, not
+    training budgets). The video and action experts carry over (the 3D RoPE takes any number
+    of condition frames); a variant without kinematic tokens drops the kinematic module, and
+    ``static``, which has no history, drops the past head frames from the pixel estimator's
+    input (``aux_target_past``: its first convolution keeps the current frame's and the
+    coordinates' channels). Gaining what the model lacks (a kinematic module, past frames) is
+    refused: that would be a fresh module, not a conversion."""
+    from dataclasses import replace
+
+    src = model.cfg
+    cfg = src.with_variant(variant)
+    if not cfg.uses_flow:  # no history: the estimator reads the current frame alone
+        cfg = replace(cfg, aux_target_past=False)
+    if cfg.uses_kinematic_tokens and not src.uses_kinematic_tokens:
+        raise ValueError(
+            f"convert_variant: {variant} reads kinematic tokens, the {src.variant} model has "
+            "no kinematic module to carry over"
+        )
+    if cfg.aux_target_latents and cfg.uses_flow != src.uses_flow:
+        raise ValueError(
+            "convert_variant: the estimator's latent branch reads every condition latent "
+            f"frame, whose number changes from {src.variant} to {variant}"
+        )
+    new = DynamicWAM(cfg)
+    own = new.state_dict()
+    state = {
+        k: v
+        for k, v in model.state_dict().items()
+        if not (k.startswith("action.kinematic.") and not cfg.uses_kinematic_tokens)
+    }
+    first = "action.target_estimator.pixel_net.0.weight"
+    if first in state and state[first].shape != own[first].shape:
+        # channels: the current frame (3), the K past frames (3 K), the two coordinates
+        w = state[first]
+        state[first] = torch.cat([w[:, :3], w[:, -2:]], dim=1)
+    for k, v in state.items():
+        if k not in own or own[k].shape != v.shape:
+            got = tuple(own[k].shape) if k in own else None
+            raise ValueError(f"convert_variant: {k} {tuple(v.shape)} does not fit {got}")
+    new.load_state_dict(state, strict=True)
+    return new
+
+
 def train_policy(
     batcher: LatentBatcher,
     run: str | Path,

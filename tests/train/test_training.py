@@ -285,3 +285,39 @@ def test_a_widened_action_ffn_acts_as_before_and_then_learns(batcher):
     assert wide.action.blocks[0].ffn[2].weight.grad[:, old:].abs().sum() > 0
     with pytest.raises(ValueError, match="narrower"):
         widen_action_ffn(base, old // 2)
+
+
+def test_convert_variant_carries_the_trunk_and_drops_what_the_variant_lacks(batcher):
+    from dataclasses import replace
+
+    cfg = replace(
+        batcher.cfg,
+        aux_target_size=6,
+        aux_target_mode="token",
+        aux_target_latents=False,
+        aux_target_pixels=True,
+        aux_target_past=True,
+    )
+    torch.manual_seed(0)
+    full = DynamicWAM(cfg).eval()
+    torch.nn.init.normal_(full.action.target_estimator.pixel_mlp[-1].weight, std=0.2)
+    static = stages.convert_variant(full, "static").eval()
+    assert static.cfg.variant == "static" and not static.cfg.aux_target_past
+    assert static.action.kinematic is None
+    torch.testing.assert_close(static.video.state_dict(), full.video.state_dict())
+    # the static estimator on the current frame = the full one with grey (zero after centring)
+    # past frames: the past channels were cut, nothing else
+    fh, fw = cfg.frame_size
+    cur = torch.rand(2, 3, fh, fw)
+    past = torch.full((2, 3 * cfg.history_count, fh, fw), 0.5)
+    state = torch.randn(2, cfg.state_size)
+    lat = torch.zeros(2, cfg.latent_channels, 1, *cfg.latent_grid)
+    want = full.action.target_estimator(lat, None, state, torch.cat([cur, past], 1))
+    got = static.action.target_estimator(lat, None, state, cur)
+    assert want.abs().sum() > 0
+    torch.testing.assert_close(got, want)
+    # kinematic_only keeps every weight; a module the model lacks is refused
+    kin = stages.convert_variant(full, "kinematic_only")
+    torch.testing.assert_close(kin.state_dict(), full.state_dict())
+    with pytest.raises(ValueError, match="kinematic"):
+        stages.convert_variant(static, "full")
