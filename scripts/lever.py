@@ -11,6 +11,8 @@ evaluate any policies on the study's fixed small protocol.
     python scripts/lever.py grasp --policy L18=data/levers/L18  # where the gripper first shuts
     python scripts/lever.py estimator --policy runs/levers/L8/policy --out runs/levers/L8e
     python scripts/lever.py token --policy L18=data/levers/L18  # the estimate; the truth instead
+    python scripts/lever.py execution --policy L18=data/levers/L18 --out runs/levers/exec \\
+        --latency 0.4 --executions sync,rtc     # realtime clock: synchronous vs RTC
 
 The protocol (README "Competent policies: the lever log"): the 12 tasks x 5 seeds
 (10000..10004), held-out instructions, the synchronous protocol (frozen clock, 16 actions per
@@ -44,6 +46,11 @@ def train(args) -> None:
     torch.set_num_threads(args.threads)
     init = Policy.load(args.init)
     ds = DemoDataset(args.data, "train")
+    args.variant = args.variant or init.cfg.variant
+    if args.variant != init.cfg.variant:  # the same trunk serving another ablation variant
+        print(f"{args.variant}: converted from the {init.cfg.variant} weights of {args.init}")
+        init = init.with_model(stages.convert_variant(init.model, args.variant))
+        init.meta["variant"] = args.variant
     cfg = init.cfg.with_variant(args.variant)
     model = init.model
     if args.views is not None:  # another camera layout: the weights carry over (3D RoPE)
@@ -354,8 +361,40 @@ def table(args) -> None:
     print(text)
 
 
+def execution(args) -> None:
+    """The execution ablation (``dwamlib.eval.experiments.execution``) on one lever policy: the
+    realtime clock, an injected latency, the lever protocol's seeds, instructions and 8 s cap."""
+    from dwamlib.eval import Protocol
+    from dwamlib.eval.experiments.execution import execution_ablation, summary
+    from dwamlib.eval.experiments.execution import table as execution_table
+    from dwamlib.utils.io import atomic_write_json
+
+    name, folder = args.policy.split("=", 1)
+    protocol = Protocol(
+        Path(args.out),
+        trials=args.trials,
+        max_seconds=args.max_seconds,
+        workers=args.workers,
+        latency=args.latency,
+    )
+    res = execution_ablation(folder, protocol, executions=tuple(args.executions.split(",")))
+    print(execution_table(res["execution"]))
+    path = Path(args.results)
+    kept = json.loads(path.read_text()) if path.exists() else {}
+    kept[f"{name}@{args.latency:g}s"] = {
+        "policy": folder,
+        "latency": args.latency,
+        "trials_per_task": args.trials,
+        "max_seconds": args.max_seconds,
+        "guided_cost": res["guided_cost"],
+        "execution": summary(res["execution"])["execution"],
+    }
+    atomic_write_json(path, kept)
+
+
 COMMANDS = {
     "estimator": estimator,
+    "execution": execution,
     "train": train,
     "eval": evaluate,
     "table": table,
@@ -434,7 +473,12 @@ def main() -> None:
     t.add_argument("--data", required=True)
     t.add_argument("--init", required=True, help="a policy folder to start from")
     t.add_argument("--out", required=True)
-    t.add_argument("--variant", default="full")
+    t.add_argument(
+        "--variant",
+        default=None,
+        help="the variant to train (default: the initial policy's; another one is converted "
+        "from its weights, stages.convert_variant)",
+    )
     t.add_argument("--stage", type=int, choices=[2, 3], default=3)
     t.add_argument("--steps", type=int, default=3000)
     t.add_argument("--batch", type=int, default=16)
@@ -525,6 +569,15 @@ def main() -> None:
     gr.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
     gr.add_argument("--out", default="results/grasp_timing.json")
     tb = sub.add_parser("table")
+    x = sub.add_parser("execution", help=execution.__doc__)
+    x.add_argument("--policy", required=True, help="name=folder")
+    x.add_argument("--out", required=True, help="folder for the trials (a rerun resumes)")
+    x.add_argument("--latency", type=float, default=0.1737, help="s injected per query")
+    x.add_argument("--executions", default="sync,realcore,rtc,rtc_paper")
+    x.add_argument("--trials", type=int, default=LEVER_TRIALS, help="seeds per task")
+    x.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
+    x.add_argument("--workers", type=int, default=2)
+    x.add_argument("--results", default="results/execution_levers.json")
     f = sub.add_parser("fit", help="open-loop error on training and validation windows")
     f.add_argument("--policy", action="append", required=True, help="name=folder")
     f.add_argument("--data", required=True)
