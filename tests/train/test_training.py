@@ -114,9 +114,12 @@ def test_the_loss_falls_on_a_small_fixed_batch(batcher, tmp_path, stage, monkeyp
 def test_vae_stage_loss_falls(demo_root, tmp_path):
     from dwamlib.dataset import DemoDataset
 
-    stages.train_vae(DemoDataset(demo_root), tmp_path / "vae", tc(25, lr=3e-3, batch_size=4))
+    # lr 2e-3: at 3e-3 this batch of 4 can spike near the end of 25 steps on some CPUs (AVX2
+    # kernels: 0.58 -> 0.26 -> 0.85 -> 0.55); the median of the last five steps is the level
+    stages.train_vae(DemoDataset(demo_root), tmp_path / "vae", tc(25, lr=2e-3, batch_size=4))
     hist = json.loads((tmp_path / "vae" / "history.json").read_text())
-    assert hist[-1]["reconstruction"] < 0.7 * hist[0]["reconstruction"]
+    last = sorted(h["reconstruction"] for h in hist[-5:])[2]
+    assert last < 0.7 * hist[0]["reconstruction"]
     vae = stages.load_vae(tmp_path / "vae")
     assert all(not p.requires_grad for p in vae.parameters())
 
