@@ -19,7 +19,7 @@ are written to ``<run>/final``.
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import torch
@@ -394,8 +394,6 @@ def widen_action_ffn(model: DynamicWAM, hidden: int, seed: int = 0) -> DynamicWA
     units, acting exactly as before (a lever of issue 15: capacity for the action expert
     without losing what it learnt). The old units keep their weights; each new unit has fresh
     input weights (``seed``) and a zero output column, so it adds nothing until trained."""
-    from dataclasses import replace
-
     old = model.cfg.action_ffn
     if hidden < old:
         raise ValueError(f"widen_action_ffn: hidden={hidden} is narrower than the model's {old}")
@@ -429,8 +427,6 @@ def convert_variant(model: DynamicWAM, variant: str) -> DynamicWAM:
     input (``aux_target_past``: its first convolution keeps the current frame's and the
     coordinates' channels). Gaining what the model lacks (a kinematic module, past frames) is
     refused: that would be a fresh module, not a conversion."""
-    from dataclasses import replace
-
     src = model.cfg
     cfg = src.with_variant(variant)
     if not cfg.uses_flow:  # no history: the estimator reads the current frame alone
