@@ -47,9 +47,10 @@ def train(args) -> None:
     init = Policy.load(args.init)
     ds = DemoDataset(args.data, "train")
     args.variant = args.variant or init.cfg.variant
-    if args.variant != init.cfg.variant:  # the same trunk serving another ablation variant
+    if args.variant != init.cfg.variant or args.no_past:  # the trunk serving another variant
         print(f"{args.variant}: converted from the {init.cfg.variant} weights of {args.init}")
-        init = init.with_model(stages.convert_variant(init.model, args.variant))
+        past = False if args.no_past else None
+        init = init.with_model(stages.convert_variant(init.model, args.variant, past=past))
         init.meta["variant"] = args.variant
     cfg = init.cfg.with_variant(args.variant)
     model = init.model
@@ -478,6 +479,12 @@ def main() -> None:
         default=None,
         help="the variant to train (default: the initial policy's; another one is converted "
         "from its weights, stages.convert_variant)",
+    )
+    t.add_argument(
+        "--no-past",
+        action="store_true",
+        help="the pixel estimator drops the past head frames (convert_variant(past=False)): "
+        "motion only through the flow frames and kinematic tokens",
     )
     t.add_argument("--stage", type=int, choices=[2, 3], default=3)
     t.add_argument("--steps", type=int, default=3000)

@@ -418,18 +418,25 @@ def widen_action_ffn(model: DynamicWAM, hidden: int, seed: int = 0) -> DynamicWA
     return wide
 
 
-def convert_variant(model: DynamicWAM, variant: str) -> DynamicWAM:
+def convert_variant(model: DynamicWAM, variant: str, *, past: bool | None = None) -> DynamicWAM:
     """``model``'s weights serving another ablation ``variant`` (a lever of issue 15: every
     variant fine-tuned from one trained trunk, so that the ablation compares inputs, not
     training budgets). The video and action experts carry over (the 3D RoPE takes any number
     of condition frames); a variant without kinematic tokens drops the kinematic module, and
     ``static``, which has no history, drops the past head frames from the pixel estimator's
     input (``aux_target_past``: its first convolution keeps the current frame's and the
-    coordinates' channels). Gaining what the model lacks (a kinematic module, past frames) is
-    refused: that would be a fresh module, not a conversion."""
+    coordinates' channels). ``past=False`` drops them for a variant with history too (its
+    motion then reaches the model only through the paper's flow frames and kinematic tokens);
+    ``None`` keeps what the model has. Gaining what the model lacks (a kinematic module, past
+    frames) is refused: that would be a fresh module, not a conversion."""
     src = model.cfg
     cfg = src.with_variant(variant)
-    if not cfg.uses_flow:  # no history: the estimator reads the current frame alone
+    if past and not (src.aux_target_past and cfg.uses_flow):
+        raise ValueError(
+            f"convert_variant: past=True, but the {src.variant} model's estimator reads no past "
+            f"frames or {variant} has no history"
+        )
+    if not cfg.uses_flow or past is False:  # the estimator reads the current frame alone
         cfg = replace(cfg, aux_target_past=False)
     if cfg.uses_kinematic_tokens and not src.uses_kinematic_tokens:
         raise ValueError(

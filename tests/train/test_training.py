@@ -322,5 +322,13 @@ def test_convert_variant_carries_the_trunk_and_drops_what_the_variant_lacks(batc
     # kinematic_only keeps every weight; a module the model lacks is refused
     kin = stages.convert_variant(full, "kinematic_only")
     torch.testing.assert_close(kin.state_dict(), full.state_dict())
+    # past=False: a variant with history whose estimator no longer reads the past frames
+    blind = stages.convert_variant(full, "full", past=False).eval()
+    assert blind.cfg.uses_flow and not blind.cfg.aux_target_past
+    assert blind.action.kinematic is not None
+    lat_h = torch.zeros(2, cfg.latent_channels, cfg.condition_latent_frames, *cfg.latent_grid)
+    torch.testing.assert_close(blind.action.target_estimator(lat_h, None, state, cur), want)
+    with pytest.raises(ValueError, match="past"):
+        stages.convert_variant(full, "static", past=True)
     with pytest.raises(ValueError, match="kinematic"):
         stages.convert_variant(static, "full")
