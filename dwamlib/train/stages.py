@@ -427,8 +427,9 @@ def convert_variant(model: DynamicWAM, variant: str, *, past: bool | None = None
     input (``aux_target_past``: its first convolution keeps the current frame's and the
     coordinates' channels). ``past=False`` drops them for a variant with history too (its
     motion then reaches the model only through the paper's flow frames and kinematic tokens);
-    ``None`` keeps what the model has. Gaining what the model lacks (a kinematic module, past
-    frames) is refused: that would be a fresh module, not a conversion."""
+    ``None`` keeps what the model has; ``True`` insists on keeping them and refuses a model or
+    variant without them. Gaining what the model lacks (a kinematic module, past frames) is
+    refused: that would be a fresh module, not a conversion."""
     src = model.cfg
     cfg = src.with_variant(variant)
     if past and not (src.aux_target_past and cfg.uses_flow):
