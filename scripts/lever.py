@@ -13,6 +13,8 @@ evaluate any policies on the study's fixed small protocol.
     python scripts/lever.py token --policy L18=data/levers/L18  # the estimate; the truth instead
     python scripts/lever.py execution --policy L18=data/levers/L18 --out runs/levers/exec \\
         --latency 0.4 --executions sync,rtc     # realtime clock: synchronous vs RTC
+    python scripts/lever.py latency --policy L18=data/levers/L18 --policy \
+        oracle_state=data/references/oracle_state --out runs/levers/latency --trials 10
 
 The protocol (README "Competent policies: the lever log"): the 12 tasks x 5 seeds
 (10000..10004), held-out instructions, the synchronous protocol (frozen clock, 16 actions per
@@ -30,6 +32,16 @@ from dataclasses import replace
 from pathlib import Path
 
 LEVER_TRIALS, LEVER_SECONDS = 5, 8.0
+# The ablation under L18's recipe (scripts/recipe_variant.sh): the lever row that stands for
+# each variant; ``full`` is L18 itself, ``full_nopast`` the full variant whose estimator reads
+# the current frame alone (motion only through the flow frames and the kinematic tokens).
+RECIPE_ROWS = {
+    "static": "static_240",
+    "flow_only": "flow_only_240",
+    "kinematic_only": "kinematic_only_240",
+    "full": "L18_240",
+    "full_nopast": "full_nopast_240",
+}
 
 
 def train(args) -> None:
@@ -332,7 +344,10 @@ def fit(args) -> None:
 
 
 def table(args) -> None:
-    """The newest row of every policy in ``--log`` as a markdown table (``--out`` .md)."""
+    """The newest row of every policy in ``--log`` as a markdown table (``--out`` .md); with
+    ``--summary``, the rows into that summary.json ("levers", "references") and the ablation
+    under L18's recipe (``RECIPE_ROWS``: "ablation_recipe", and ``ablation_recipe.md`` beside
+    ``--out``)."""
     from dwamlib.eval.tables import MS, SR, TRIALS, Column, name
     from dwamlib.eval.tables import table as md_table
     from dwamlib.utils.io import atomic_write_text
@@ -353,6 +368,19 @@ def table(args) -> None:
         keep = ("successes", "trials", "sr", "sr_ci95", "ms", "note")
         summary["levers"] = {n: {k: r[k] for k in keep} for n, r in rows.items()}
         summary["references"] = {n: {k: rows[n][k] for k in keep} for n in REFERENCES if n in rows}
+        recipe = {v: rows[r] for v, r in RECIPE_ROWS.items() if r in rows}
+        summary["ablation_recipe"] = {
+            v: {**{k: r[k] for k in keep}, "row": RECIPE_ROWS[v], "levels": r["levels"]}
+            for v, r in recipe.items()
+        }
+        if recipe:  # the paper's ablation table, on the competent policies
+            from dwamlib.eval.experiments.ablation import paper_column
+            from dwamlib.eval.tables import success_table
+
+            md = success_table(recipe, "variant", paper_column(recipe))
+            if args.out:
+                atomic_write_text(Path(args.out).with_name("ablation_recipe.md"), md + "\n")
+            print(md)
         summary["meta"]["levers_protocol"] = (
             f"12 tasks x {LEVER_TRIALS} seeds (10000..), held-out instructions, frozen clock, "
             f"sync execution, {LEVER_SECONDS:g} s episode cap; references trained on 200 "
@@ -393,9 +421,44 @@ def execution(args) -> None:
     atomic_write_json(path, kept)
 
 
+def latency(args) -> None:
+    """The latency study (``dwamlib.eval.experiments.latency``) on lever policies and
+    references: the realtime clock at each injected latency, synchronous execution and RTC (a
+    reference policy synchronously alone), the lever protocol's seeds, instructions and cap."""
+    from dwamlib.eval import Protocol
+    from dwamlib.eval.experiments.latency import figure, run
+    from dwamlib.eval.experiments.latency import table as latency_table
+    from dwamlib.eval.rollout import load_any_policy
+    from dwamlib.utils.io import atomic_write_json
+
+    policies = dict(p.split("=", 1) for p in args.policy)
+    executions = {}
+    for n, folder in policies.items():
+        if getattr(load_any_policy(folder), "guided_sampling", True) is False:
+            executions[n] = ("sync",)  # nothing to guide: RTC would be RealCore alone
+    lats = tuple(float(x) for x in args.latencies.split(","))
+    protocol = Protocol(
+        Path(args.out),
+        trials=args.trials,
+        max_seconds=args.max_seconds,
+        workers=args.workers,
+        latencies=lats,
+    )
+    res = run(protocol, {n: Path(f) for n, f in policies.items()}, executions)
+    print(latency_table(res))
+    path = Path(args.results)
+    kept = json.loads(path.read_text()) if path.exists() else {}
+    kept.update({n: {"policy": policies[n], "trials_per_task": args.trials, **res[n]} for n in res})
+    kept["protocol"] = {"trials_per_task": args.trials, "max_seconds": args.max_seconds}
+    atomic_write_json(path, kept)
+    fig = figure({n: v for n, v in res.items()})
+    fig.savefig(path.with_suffix(".png"), dpi=120, bbox_inches="tight")
+
+
 COMMANDS = {
     "estimator": estimator,
     "execution": execution,
+    "latency": latency,
     "train": train,
     "eval": evaluate,
     "table": table,
@@ -585,6 +648,14 @@ def main() -> None:
     x.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
     x.add_argument("--workers", type=int, default=2)
     x.add_argument("--results", default="results/execution_levers.json")
+    la = sub.add_parser("latency", help=latency.__doc__)
+    la.add_argument("--policy", action="append", required=True, help="name=folder")
+    la.add_argument("--out", required=True, help="folder for the trials (a rerun resumes)")
+    la.add_argument("--latencies", default="0,0.1,0.2,0.4", help="s injected per query")
+    la.add_argument("--trials", type=int, default=LEVER_TRIALS, help="seeds per task")
+    la.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
+    la.add_argument("--workers", type=int, default=2)
+    la.add_argument("--results", default="results/latency_levers.json")
     f = sub.add_parser("fit", help="open-loop error on training and validation windows")
     f.add_argument("--policy", action="append", required=True, help="name=folder")
     f.add_argument("--data", required=True)

@@ -89,3 +89,21 @@ def test_a_state_reference_refuses_to_run_without_the_privileged_state(demos, tm
     assert task_of_instruction("grasp the moving cube") == "line_cube"
     with pytest.raises(ValueError, match="not an instruction"):
         task_of_instruction("make coffee")
+
+
+def test_the_latency_study_runs_a_reference_synchronously_alone(demos, tmp_path):
+    from dwamlib.eval import Protocol
+    from dwamlib.eval.experiments import latency
+
+    cfg = TrainConfig(steps=10, batch_size=32, lr=2e-3, warmup=2, log_every=5, ckpt_every=10)
+    cfg.progress = False
+    train_reference("oracle_state", demos, tmp_path / "ref", cfg)
+    protocol = Protocol(tmp_path / "lat", tasks=("line_cube",), trials=1, workers=1)
+    protocol = protocol.with_(max_seconds=1.0, latencies=(0.0, 0.2))
+    folder = {"ref": tmp_path / "ref" / "policy"}
+    res = latency.run(protocol, folder, {"ref": ("sync",)})
+    assert set(res["ref"]) == {"sync"} and set(res["ref"]["sync"]) == {"0.0", "0.2"}
+    assert all(b["trials"] == 1 for b in res["ref"]["sync"].values())
+    assert not list((tmp_path / "lat").glob("*guided_cost*"))  # no RTC: nothing to measure
+    with pytest.raises(ValueError, match="unknown executions"):
+        latency.run(protocol, folder, {"ref": ("realcore",)})

@@ -25,12 +25,24 @@ def inputs(runs: Path) -> dict:
     return static_and_full(runs)
 
 
-def run(protocol: Protocol, policies: dict[str, Path]) -> dict:
-    """{policy: {execution: {latency (str, s): success block}}}."""
+def run(
+    protocol: Protocol,
+    policies: dict[str, Path],
+    executions: dict[str, tuple[str, ...]] | None = None,
+) -> dict:
+    """{policy: {execution: {latency (str, s): success block}}}. ``executions`` gives a policy
+    other executions than ``EXECUTIONS`` (a reference policy, which has no sampler to guide,
+    runs synchronously alone); the guided cost is measured only where RTC runs."""
+    unknown = {e for es in (executions or {}).values() for e in es} - set(EXECUTIONS)
+    if unknown:
+        raise ValueError(f"latency: unknown executions {sorted(unknown)}; known: {EXECUTIONS}")
     out = {}
     for pname, folder in policies.items():
-        cost = guided_cost_of(folder, protocol.out / f"latency_{pname}.guided_cost.json")
-        for e in EXECUTIONS:
+        modes = (executions or {}).get(pname, EXECUTIONS)
+        cost = None
+        if "rtc" in modes:
+            cost = guided_cost_of(folder, protocol.out / f"latency_{pname}.guided_cost.json")
+        for e in modes:
             for lat in protocol.latencies:
                 cfg = EvalConfig(
                     clock="realtime",
