@@ -426,7 +426,7 @@ def latency(args) -> None:
     references: the realtime clock at each injected latency, synchronous execution and RTC (a
     reference policy synchronously alone), the lever protocol's seeds, instructions and cap."""
     from dwamlib.eval import Protocol
-    from dwamlib.eval.experiments.latency import figure, run
+    from dwamlib.eval.experiments.latency import EXECUTIONS, figure, run
     from dwamlib.eval.experiments.latency import table as latency_table
     from dwamlib.eval.rollout import load_any_policy
     from dwamlib.utils.io import atomic_write_json
@@ -451,8 +451,9 @@ def latency(args) -> None:
     kept.update({n: {"policy": policies[n], "trials_per_task": args.trials, **res[n]} for n in res})
     kept["protocol"] = {"trials_per_task": args.trials, "max_seconds": args.max_seconds}
     atomic_write_json(path, kept)
-    fig = figure({n: v for n, v in res.items()})
-    fig.savefig(path.with_suffix(".png"), dpi=120, bbox_inches="tight")
+    kept.pop("protocol")  # every policy's curves, this run's and the earlier ones, in one figure
+    curves = {n: {e: v[e] for e in EXECUTIONS if e in v} for n, v in kept.items()}
+    figure(curves).savefig(path.with_suffix(".png"), dpi=120, bbox_inches="tight")
 
 
 COMMANDS = {
