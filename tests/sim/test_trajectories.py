@@ -64,6 +64,7 @@ def test_wilson_interval_exact_values():
     lo, hi = wilson_interval(5, 10)
     assert lo == pytest.approx(0.23659, abs=1e-4) and hi == pytest.approx(0.76341, abs=1e-4)
     assert wilson_interval(0, 0) == (0.0, 1.0)
+    assert wilson_interval(120, 120)[1] == 1.0 and wilson_interval(0, 120)[0] == 0.0  # exact
     with pytest.raises(ValueError):
         wilson_interval(3, 2)
     assert math.isclose(sum(wilson_interval(3, 10)) / 2, 0.3 + (0.5 - 0.3) * 0.2775, rel_tol=0.05)
