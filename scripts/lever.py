@@ -13,7 +13,7 @@ evaluate any policies on the study's fixed small protocol.
     python scripts/lever.py token --policy L18=data/levers/L18  # the estimate; the truth instead
     python scripts/lever.py execution --policy L18=data/levers/L18 --out runs/levers/exec \\
         --latency 0.4 --executions sync,rtc     # realtime clock: synchronous vs RTC
-    python scripts/lever.py latency --policy L18=data/levers/L18 --policy \
+    python scripts/lever.py latency --policy L18=data/levers/L18 --policy \\
         oracle_state=data/references/oracle_state --out runs/levers/latency --trials 10
 
 The protocol (README "Competent policies: the lever log"): the 12 tasks x 5 seeds
