@@ -428,14 +428,9 @@ def latency(args) -> None:
     from dwamlib.eval import Protocol
     from dwamlib.eval.experiments.latency import EXECUTIONS, figure, run
     from dwamlib.eval.experiments.latency import table as latency_table
-    from dwamlib.eval.rollout import load_any_policy
     from dwamlib.utils.io import atomic_write_json
 
     policies = dict(p.split("=", 1) for p in args.policy)
-    executions = {}
-    for n, folder in policies.items():
-        if getattr(load_any_policy(folder), "guided_sampling", True) is False:
-            executions[n] = ("sync",)  # nothing to guide: RTC would be RealCore alone
     lats = tuple(float(x) for x in args.latencies.split(","))
     protocol = Protocol(
         Path(args.out),
@@ -444,7 +439,7 @@ def latency(args) -> None:
         workers=args.workers,
         latencies=lats,
     )
-    res = run(protocol, {n: Path(f) for n, f in policies.items()}, executions)
+    res = run(protocol, {n: Path(f) for n, f in policies.items()})  # references: sync alone
     print(latency_table(res))
     path = Path(args.results)
     kept = json.loads(path.read_text()) if path.exists() else {}

@@ -105,5 +105,6 @@ def test_the_latency_study_runs_a_reference_synchronously_alone(demos, tmp_path)
     assert set(res["ref"]) == {"sync"} and set(res["ref"]["sync"]) == {"0.0", "0.2"}
     assert all(b["trials"] == 1 for b in res["ref"]["sync"].values())
     assert not list((tmp_path / "lat").glob("*guided_cost*"))  # no RTC: nothing to measure
+    assert latency.run(protocol, folder) == res  # a reference's default: synchronous alone
     with pytest.raises(ValueError, match="unknown executions"):
         latency.run(protocol, folder, {"ref": ("realcore",)})

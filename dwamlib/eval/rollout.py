@@ -65,10 +65,16 @@ class EvalConfig:
         return json.dumps(d, sort_keys=True)
 
 
+def is_reference(folder: str | Path) -> bool:
+    """Whether the policy in ``folder`` is a reference policy (``dwamlib.baselines``), by its
+    metadata alone (nothing is loaded)."""
+    meta = json.loads((Path(folder) / "meta.json").read_text())
+    return meta.get("kind") == "dwamlib-reference"
+
+
 def load_any_policy(folder: str | Path):
     """A DynamicWAM policy or a reference policy (``dwamlib.baselines``), by its metadata."""
-    meta = json.loads((Path(folder) / "meta.json").read_text())
-    if meta.get("kind") == "dwamlib-reference":
+    if is_reference(folder):
         from dwamlib.baselines import ReferencePolicy
 
         return ReferencePolicy.load(folder)

@@ -14,7 +14,7 @@ import numpy as np
 from dwamlib.eval.experiments.ablation import static_and_full, strip
 from dwamlib.eval.experiments.execution import guided_cost_of
 from dwamlib.eval.protocol import Protocol
-from dwamlib.eval.rollout import EvalConfig, evaluate, summarise
+from dwamlib.eval.rollout import EvalConfig, evaluate, is_reference, summarise
 from dwamlib.eval.tables import SR, TRIALS, name
 from dwamlib.eval.tables import table as _table
 
@@ -31,14 +31,16 @@ def run(
     executions: dict[str, tuple[str, ...]] | None = None,
 ) -> dict:
     """{policy: {execution: {latency (str, s): success block}}}. ``executions`` gives a policy
-    other executions than ``EXECUTIONS`` (a reference policy, which has no sampler to guide,
-    runs synchronously alone); the guided cost is measured only where RTC runs."""
+    other executions than its default: ``EXECUTIONS``, or synchronous alone for a reference
+    policy (it has no sampler to guide, so RTC would be RealCore); the guided cost is measured
+    only where RTC runs."""
     unknown = {e for es in (executions or {}).values() for e in es} - set(EXECUTIONS)
     if unknown:
         raise ValueError(f"latency: unknown executions {sorted(unknown)}; known: {EXECUTIONS}")
     out = {}
     for pname, folder in policies.items():
-        modes = (executions or {}).get(pname, EXECUTIONS)
+        default = ("sync",) if is_reference(folder) else EXECUTIONS
+        modes = (executions or {}).get(pname, default)
         cost = None
         if "rtc" in modes:
             cost = guided_cost_of(folder, protocol.out / f"latency_{pname}.guided_cost.json")
