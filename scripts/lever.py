@@ -15,6 +15,8 @@ evaluate any policies on the study's fixed small protocol.
         --latency 0.4 --executions sync,rtc     # realtime clock: synchronous vs RTC
     python scripts/lever.py latency --policy L18=data/levers/L18 --policy \\
         oracle_state=data/references/oracle_state --out runs/levers/latency --trials 10
+    python scripts/lever.py visual --policy L18=data/levers/L18 --out runs/levers/visual \\
+        --trials 20                             # background, object colour, lighting shifts
 
 The protocol (README "Competent policies: the lever log"): the 12 tasks x 5 seeds
 (10000..10004), held-out instructions, the synchronous protocol (frozen clock, 16 actions per
@@ -451,7 +453,43 @@ def latency(args) -> None:
     figure(curves).savefig(path.with_suffix(".png"), dpi=120, bbox_inches="tight")
 
 
+def visual(args) -> None:
+    """The visual shifts (``dwamlib.eval.experiments.visual``) on lever policies: each shift of
+    background, object colour and lighting beside the unshifted scene, the synchronous protocol
+    on the lever protocol's seeds, instructions and cap (the level-1 tasks, as ``reproduce``,
+    unless ``--tasks all``)."""
+    from dwamlib.eval import Protocol
+    from dwamlib.eval.experiments.visual import LEVEL1, run
+    from dwamlib.eval.experiments.visual import table as visual_table
+    from dwamlib.sim.tasks import TASKS
+    from dwamlib.utils.io import atomic_write_json, atomic_write_text
+
+    policies = dict(p.split("=", 1) for p in args.policy)
+    tasks = tuple(TASKS) if args.tasks == "all" else LEVEL1
+    protocol = Protocol(
+        Path(args.out),
+        tasks=tasks,
+        trials=args.trials,
+        max_seconds=args.max_seconds,
+        workers=args.workers,
+    )
+    res = run(protocol, {n: Path(f) for n, f in policies.items()})
+    path = Path(args.results)
+    kept = json.loads(path.read_text()) if path.exists() else {}
+    kept.update({n: {"policy": policies[n], **res[n]} for n in res})
+    kept["protocol"] = {
+        "tasks": list(tasks),
+        "trials_per_task": args.trials,
+        "max_seconds": args.max_seconds,
+    }
+    atomic_write_json(path, kept)
+    md = visual_table({n: v for n, v in kept.items() if n != "protocol"})
+    atomic_write_text(path.with_suffix(".md"), md + "\n")
+    print(md)
+
+
 COMMANDS = {
+    "visual": visual,
     "estimator": estimator,
     "execution": execution,
     "latency": latency,
@@ -652,6 +690,14 @@ def main() -> None:
     la.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
     la.add_argument("--workers", type=int, default=2)
     la.add_argument("--results", default="results/latency_levers.json")
+    vi = sub.add_parser("visual", help=visual.__doc__)
+    vi.add_argument("--policy", action="append", required=True, help="name=folder")
+    vi.add_argument("--out", required=True, help="folder for the trials (a rerun resumes)")
+    vi.add_argument("--tasks", choices=("level1", "all"), default="level1")
+    vi.add_argument("--trials", type=int, default=20, help="seeds per task")
+    vi.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
+    vi.add_argument("--workers", type=int, default=2)
+    vi.add_argument("--results", default="results/visual_levers.json")
     f = sub.add_parser("fit", help="open-loop error on training and validation windows")
     f.add_argument("--policy", action="append", required=True, help="name=folder")
     f.add_argument("--data", required=True)
