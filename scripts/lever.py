@@ -44,6 +44,8 @@ RECIPE_ROWS = {
     "full": "L18_240",
     "full_nopast": "full_nopast_240",
 }
+# The RGB control under the same recipe: past head frames in place of flow_only's renderings.
+RGB_ROWS = {"flow_only": "flow_only_240", "rgb_history": "rgb_history_240"}
 
 
 def train(args) -> None:
@@ -347,9 +349,9 @@ def fit(args) -> None:
 
 def table(args) -> None:
     """The newest row of every policy in ``--log`` as a markdown table (``--out`` .md); with
-    ``--summary``, the rows into that summary.json ("levers", "references") and the ablation
-    under L18's recipe (``RECIPE_ROWS``: "ablation_recipe", and ``ablation_recipe.md`` beside
-    ``--out``)."""
+    ``--summary``, the rows into that summary.json ("levers", "references"), the ablation under
+    L18's recipe (``RECIPE_ROWS``: "ablation_recipe", and ``ablation_recipe.md`` beside
+    ``--out``) and the RGB control under it (``RGB_ROWS``: "rgb_control_recipe", its .md)."""
     from dwamlib.eval.tables import MS, SR, TRIALS, Column, name
     from dwamlib.eval.tables import table as md_table
     from dwamlib.utils.io import atomic_write_text
@@ -370,19 +372,20 @@ def table(args) -> None:
         keep = ("successes", "trials", "sr", "sr_ci95", "ms", "note")
         summary["levers"] = {n: {k: r[k] for k in keep} for n, r in rows.items()}
         summary["references"] = {n: {k: rows[n][k] for k in keep} for n in REFERENCES if n in rows}
-        recipe = {v: rows[r] for v, r in RECIPE_ROWS.items() if r in rows}
-        summary["ablation_recipe"] = {
-            v: {**{k: r[k] for k in keep}, "row": RECIPE_ROWS[v], "levels": r["levels"]}
-            for v, r in recipe.items()
-        }
-        if recipe:  # the paper's ablation table, on the competent policies
-            from dwamlib.eval.experiments.ablation import paper_column
-            from dwamlib.eval.tables import success_table
+        from dwamlib.eval.experiments.ablation import paper_column
+        from dwamlib.eval.tables import success_table
 
-            md = success_table(recipe, "variant", paper_column(recipe))
-            if args.out:
-                atomic_write_text(Path(args.out).with_name("ablation_recipe.md"), md + "\n")
-            print(md)
+        for block, names in (("ablation_recipe", RECIPE_ROWS), ("rgb_control_recipe", RGB_ROWS)):
+            recipe = {v: rows[r] for v, r in names.items() if r in rows}
+            summary[block] = {
+                v: {**{k: r[k] for k in keep}, "row": names[v], "levels": r["levels"]}
+                for v, r in recipe.items()
+            }
+            if recipe:  # the paper's tables, on the competent policies
+                md = success_table(recipe, "variant", paper_column(recipe))
+                if args.out:
+                    atomic_write_text(Path(args.out).with_name(f"{block}.md"), md + "\n")
+                print(md)
         summary["meta"]["levers_protocol"] = (
             f"12 tasks x {LEVER_TRIALS} seeds (10000..), held-out instructions, frozen clock, "
             f"sync execution, {LEVER_SECONDS:g} s episode cap; references trained on 200 "
