@@ -9,10 +9,11 @@
 #   THREADS=1 sh scripts/recipe_variant.sh flow_only &  # two variants side by side, one core
 #   THREADS=1 sh scripts/recipe_variant.sh kinematic_only &  # each (after the collection)
 #   PAST=0 sh scripts/recipe_variant.sh full  # full_nopast: the estimator without past frames
+#   sh scripts/recipe_variant.sh rgb_history  # the RGB control: past frames in place of flow
 # The variant gets all of L18's training and its own on top: the ablation compares inputs,
 # and a budget difference, if any, favours the variant.
 set -e
-V=${1:?usage: sh scripts/recipe_variant.sh static|flow_only|kinematic_only|full}
+V=${1:?usage: sh scripts/recipe_variant.sh static|flow_only|kinematic_only|full|rgb_history}
 N=$V; X=""
 if [ "${PAST:-1}" = 0 ]; then N=${V}_nopast; X=--no-past; fi  # motion via flow and tokens only
 export MUJOCO_GL=egl HF_HUB_OFFLINE=1
