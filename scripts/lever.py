@@ -479,12 +479,9 @@ def visual(args) -> None:
     res = run(protocol, {n: Path(f) for n, f in policies.items()})
     path = Path(args.results)
     kept = json.loads(path.read_text()) if path.exists() else {}
-    kept.update({n: {"policy": policies[n], **res[n]} for n in res})
-    kept["protocol"] = {
-        "tasks": list(tasks),
-        "trials_per_task": args.trials,
-        "max_seconds": args.max_seconds,
-    }
+    run_protocol = {"tasks": list(tasks), "trials_per_task": args.trials}
+    kept.update({n: {"policy": policies[n], **run_protocol, **res[n]} for n in res})
+    kept["protocol"] = {**run_protocol, "max_seconds": args.max_seconds}  # this run's
     atomic_write_json(path, kept)
     md = visual_table({n: v for n, v in kept.items() if n != "protocol"})
     atomic_write_text(path.with_suffix(".md"), md + "\n")
