@@ -395,13 +395,27 @@ def table(args) -> None:
     print(text)
 
 
+def keep_results(path: str | Path, entries: dict, protocol: dict | None = None) -> dict:
+    """Merge ``entries`` into the results JSON at ``path`` (the entries of earlier runs stay;
+    ``protocol``, if given, replaces the file's "protocol"), write it atomically, and return
+    every entry but the protocol: this run's and the earlier ones."""
+    from dwamlib.utils.io import atomic_write_json
+
+    path = Path(path)
+    kept = json.loads(path.read_text()) if path.exists() else {}
+    kept.update(entries)
+    if protocol is not None:
+        kept["protocol"] = protocol
+    atomic_write_json(path, kept)
+    return {n: v for n, v in kept.items() if n != "protocol"}
+
+
 def execution(args) -> None:
     """The execution ablation (``dwamlib.eval.experiments.execution``) on one lever policy: the
     realtime clock, an injected latency, the lever protocol's seeds, instructions and 8 s cap."""
     from dwamlib.eval import Protocol
     from dwamlib.eval.experiments.execution import execution_ablation, summary
     from dwamlib.eval.experiments.execution import table as execution_table
-    from dwamlib.utils.io import atomic_write_json
 
     name, folder = args.policy.split("=", 1)
     protocol = Protocol(
@@ -413,9 +427,7 @@ def execution(args) -> None:
     )
     res = execution_ablation(folder, protocol, executions=tuple(args.executions.split(",")))
     print(execution_table(res["execution"]))
-    path = Path(args.results)
-    kept = json.loads(path.read_text()) if path.exists() else {}
-    kept[f"{name}@{args.latency:g}s"] = {
+    entry = {
         "policy": folder,
         "latency": args.latency,
         "trials_per_task": args.trials,
@@ -423,7 +435,7 @@ def execution(args) -> None:
         "guided_cost": res["guided_cost"],
         "execution": summary(res["execution"])["execution"],
     }
-    atomic_write_json(path, kept)
+    keep_results(args.results, {f"{name}@{args.latency:g}s": entry})
 
 
 def latency(args) -> None:
@@ -433,7 +445,6 @@ def latency(args) -> None:
     from dwamlib.eval import Protocol
     from dwamlib.eval.experiments.latency import EXECUTIONS, figure, run
     from dwamlib.eval.experiments.latency import table as latency_table
-    from dwamlib.utils.io import atomic_write_json
 
     policies = dict(p.split("=", 1) for p in args.policy)
     lats = tuple(float(x) for x in args.latencies.split(","))
@@ -446,14 +457,13 @@ def latency(args) -> None:
     )
     res = run(protocol, {n: Path(f) for n, f in policies.items()})  # references: sync alone
     print(latency_table(res))
-    path = Path(args.results)
-    kept = json.loads(path.read_text()) if path.exists() else {}
-    kept.update({n: {"policy": policies[n], "trials_per_task": args.trials, **res[n]} for n in res})
-    kept["protocol"] = {"trials_per_task": args.trials, "max_seconds": args.max_seconds}
-    atomic_write_json(path, kept)
-    kept.pop("protocol")  # every policy's curves, this run's and the earlier ones, in one figure
+    kept = keep_results(
+        args.results,
+        {n: {"policy": policies[n], "trials_per_task": args.trials, **res[n]} for n in res},
+        {"trials_per_task": args.trials, "max_seconds": args.max_seconds},
+    )  # every policy's curves, this run's and the earlier ones, in one figure
     curves = {n: {e: v[e] for e in EXECUTIONS if e in v} for n, v in kept.items()}
-    figure(curves).savefig(path.with_suffix(".png"), dpi=120, bbox_inches="tight")
+    figure(curves).savefig(Path(args.results).with_suffix(".png"), dpi=120, bbox_inches="tight")
 
 
 def visual(args) -> None:
@@ -465,7 +475,7 @@ def visual(args) -> None:
     from dwamlib.eval.experiments.visual import LEVEL1, run
     from dwamlib.eval.experiments.visual import table as visual_table
     from dwamlib.sim.tasks import TASKS
-    from dwamlib.utils.io import atomic_write_json, atomic_write_text
+    from dwamlib.utils.io import atomic_write_text
 
     policies = dict(p.split("=", 1) for p in args.policy)
     tasks = tuple(TASKS) if args.tasks == "all" else LEVEL1
@@ -477,22 +487,22 @@ def visual(args) -> None:
         workers=args.workers,
     )
     res = run(protocol, {n: Path(f) for n, f in policies.items()})
-    path = Path(args.results)
-    kept = json.loads(path.read_text()) if path.exists() else {}
     run_protocol = {"tasks": list(tasks), "trials_per_task": args.trials}
-    kept.update({n: {"policy": policies[n], **run_protocol, **res[n]} for n in res})
-    kept["protocol"] = {**run_protocol, "max_seconds": args.max_seconds}  # this run's
-    atomic_write_json(path, kept)
-    md = visual_table({n: v for n, v in kept.items() if n != "protocol"})
-    atomic_write_text(path.with_suffix(".md"), md + "\n")
+    kept = keep_results(
+        args.results,
+        {n: {"policy": policies[n], **run_protocol, **res[n]} for n in res},
+        {**run_protocol, "max_seconds": args.max_seconds},  # this run's
+    )
+    md = visual_table(kept)
+    atomic_write_text(Path(args.results).with_suffix(".md"), md + "\n")
     print(md)
 
 
 COMMANDS = {
-    "visual": visual,
     "estimator": estimator,
     "execution": execution,
     "latency": latency,
+    "visual": visual,
     "train": train,
     "eval": evaluate,
     "table": table,
