@@ -425,7 +425,9 @@ def execution(args) -> None:
         workers=args.workers,
         latency=args.latency,
     )
-    res = execution_ablation(folder, protocol, executions=tuple(args.executions.split(",")))
+    res = execution_ablation(
+        folder, protocol, executions=tuple(args.executions.split(",")), guided_cost=args.guided_cost
+    )
     print(execution_table(res["execution"]))
     entry = {
         "policy": folder,
@@ -688,6 +690,13 @@ def main() -> None:
     x.add_argument("--out", required=True, help="folder for the trials (a rerun resumes)")
     x.add_argument("--latency", type=float, default=0.1737, help="s injected per query")
     x.add_argument("--executions", default="sync,realcore,rtc,rtc_paper")
+    x.add_argument(
+        "--guided-cost",
+        type=float,
+        default=None,
+        help="a guided query's latency over an unguided one (default: measured once, kept "
+        "beside the trials); give an earlier run's to compare with it on a busy machine",
+    )
     x.add_argument("--trials", type=int, default=LEVER_TRIALS, help="seeds per task")
     x.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
     x.add_argument("--workers", type=int, default=2)

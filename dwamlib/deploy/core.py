@@ -110,13 +110,35 @@ class ChunkExecutor:
         self.queue = ActionQueue()
         self.obs_steps: list[int] = []  # per delivered chunk (its id): its observation's step
         self.switch_gaps: dict[int, float] = {}  # chunk id -> |first executed - old plan| (rad)
+        self.modes: list[str] = []  # per delivered chunk: how it joined (``mode``)
         self.refused = self.stale = 0
         self._where: dict[int, tuple[int, int]] = {}  # step -> (chunk id, index)
+        self._query_modes: dict[int, str] = {}  # observation step -> mode of its query
 
     # what the next query is ------------------------------------------------------------------
+    def mode(self) -> str:
+        """How the next query joins the plan: ``sync`` (requested on an empty queue, its whole
+        chunk executed from the step it arrives) or the execution's join (``JOINS``: ``switch``,
+        ``blend``, ``hard``, ``guided``). With ``rtc.fallback`` a join whose expected delay does
+        not fit (``RTCConfig.fits``) degrades to ``switch``, an unguided query, while that one
+        fits, else to ``sync``."""
+        if self.execution == "sync" or not self.rtc.fallback:
+            return self.own_mode
+        own = "guided" if self.join == "guided" and len(self.queue) else "plain"
+        if self.rtc.fits(self.delay(own, self.latency_margin)):
+            return self.join
+        if self.rtc.fits(self.delay("plain", self.latency_margin)):
+            return "switch"
+        return "sync"
+
+    @property
+    def own_mode(self) -> str:
+        """The execution's own mode, ``mode`` without a fallback."""
+        return "sync" if self.execution == "sync" else self.join
+
     def next_kind(self) -> str:
         """``guided`` when the next query will be guided (an old plan exists), else ``plain``."""
-        return "guided" if self.join == "guided" and len(self.queue) else "plain"
+        return "guided" if self.mode() == "guided" and len(self.queue) else "plain"
 
     def expected_latency(self, kind: str | None = None) -> float | None:
         """The latency (s) a query of ``kind`` (default: the next one) is expected to take."""
@@ -138,21 +160,27 @@ class ChunkExecutor:
         return self.rtc.request_at(self.delay(margin=self.latency_margin))
 
     def wants_query(self) -> bool:
-        if self.execution == "sync":
+        if self.mode() == "sync":
             return len(self.queue) == 0
         return self.queue.needs_query(self.request_at())
 
     def query_kwargs(self) -> dict:
         """Keyword arguments of ``Policy.query`` for a query from the current step's
-        observation (before this step's action is popped): the RTC prefix where there is one."""
-        if self.join not in ("guided", "hard"):
+        observation (before this step's action is popped): the RTC prefix where there is one.
+        Fixes the query's mode (``mode``), which its ``ready_step`` and ``deliver`` follow."""
+        mode = self._query_modes[self.queue.step] = self.mode()
+        if mode not in ("guided", "hard"):
             return {}
-        prefix = make_prefix(self.queue.remaining(), self.delay(), self.rtc, self.join)
+        prefix = make_prefix(self.queue.remaining(), self.delay(), self.rtc, mode)
         return {} if prefix is None else {"prefix": prefix}
+
+    def _mode_of(self, obs_step: int) -> str:
+        """The mode fixed for the query from ``obs_step`` (the execution's own without one)."""
+        return self._query_modes.get(obs_step, self.own_mode)
 
     def ready_step(self, obs_step: int, latency: float) -> int:
         """The first step at which a chunk computed in ``latency`` seconds can be used."""
-        if self.execution == "sync":  # the loop waits: usable as soon as it is there
+        if self._mode_of(obs_step) == "sync":  # the loop waits: usable as soon as it is there
             return obs_step + math.ceil(latency / self.dt - 1e-9)
         return obs_step + delay_steps(latency, self.dt)
 
@@ -162,6 +190,8 @@ class ChunkExecutor:
     ) -> int | None:
         """Enter a finished chunk; returns its id, or None when it is refused (non-finite: it
         must never become the next query's guidance target) or stale (older than ``max_age``)."""
+        mode = self._mode_of(obs_step)
+        self._query_modes.pop(obs_step, None)
         if latency is not None:
             self.latency[kind].record(latency)
         chunk = np.asarray(chunk, dtype=np.float64)
@@ -174,12 +204,12 @@ class ChunkExecutor:
             return None
         old = self.queue.remaining()
         cid = len(self.obs_steps)
-        if self.execution == "sync":
+        if mode == "sync":
             self.queue.push(chunk, now)
             shift = 0
         else:
             blend = None
-            if self.join == "blend":
+            if mode == "blend":
                 blend = (self.rtc.blend_overlap, self.rtc.blend_max_weight)
             self.queue.push(chunk, obs_step, blend=blend)
             shift = now - obs_step
@@ -187,6 +217,7 @@ class ChunkExecutor:
         if len(old) and len(new):  # the switch: what runs now against what the old plan had
             self.switch_gaps[cid] = float(np.linalg.norm(new[0, :7] - old[0, :7]))
         self.obs_steps.append(obs_step)
+        self.modes.append(mode)
         for i in range(len(chunk) - shift):
             self._where[now + i] = (cid, i + shift)
         return cid
@@ -222,6 +253,8 @@ def execution_metrics(trace: Trace) -> dict:
       steps where the executed chunk changes; ``jerk`` the same over all steps.
     - ``switch_gap``: per chunk that replaced a plan, the distance (rad, 7 joints) between its
       first executed action and the old plan's action for the same step: what RTC reduces.
+    - ``fallback_queries``: chunks whose query degraded from the execution's own join
+      (``RTCConfig.fallback``: to naive switching or synchronous execution).
     """
     dt, n = trace.dt, len(trace.steps)
     executed = np.asarray(trace.executed, bool)
@@ -260,6 +293,7 @@ def execution_metrics(trace: Trace) -> dict:
         "timeouts": trace.timeouts,
         "refused_chunks": trace.refused_chunks,
         "stale_chunks": trace.stale_chunks,
+        "fallback_queries": sum(c.get("fallback", False) for c in trace.chunks),
     }
 
 
@@ -457,6 +491,8 @@ def _deliver(ex, trace, chunk, obs_step, arrival, latency, kind, **extra) -> int
                 arrival=arrival,
                 latency=latency,
                 kind=kind,
+                mode=ex.modes[cid],
+                fallback=ex.modes[cid] != ex.own_mode,
                 switch_gap=ex.switch_gaps.get(cid),
                 chunk=np.asarray(chunk),
                 **extra,

@@ -4,7 +4,8 @@
         --execution rtc_paper --viewer
 
 ``--execution`` is one of ``dwamlib.rtc.EXECUTIONS`` (sync, realcore, blend, rtc_hard, rtc,
-rtc_paper) and ``--execution-horizon`` its s (request the next chunk with H - s actions left).
+rtc_paper, rtc_fallback) and ``--execution-horizon`` its s (request the next chunk with H - s
+actions left).
 ``--clock wall`` (default) runs ``RealCore`` on the wall clock with the policy in its own process;
 ``--clock sim`` runs the same execution logic on the simulator's clock (``simulate_execution``),
 with ``--latency`` injecting an inference latency (s). A live line shows the latency, the queue

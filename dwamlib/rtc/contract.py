@@ -22,6 +22,16 @@ guide and an idle tick per chunk. When the measured delay no longer fits (d >= H
 request moves earlier (``adaptive``) to d + 1 actions left, so the queue never runs dry while the
 latency allows it, and at least one action stays soft.
 
+Beyond the soft region the contract degrades. With d close to H each new chunk contributes one or
+two fresh actions after d frozen ones taken from plans that were themselves sampled a delay ago:
+the executed plan becomes a chain of stale actions (on the lever log's competent policy RTC falls
+from 51 % at 200 ms to 0 % at 400 ms, where a guided query's 667 ms make d = 14 of 16).
+``fallback`` degrades instead to the cheapest join whose delay fits (``RTCConfig.fits``: d < H - s,
+the contract's own condition for a non-empty soft region): a guided query whose delay does not fit
+becomes an unguided one spliced by naive switching (it costs no vector-Jacobian product, so its d
+is smaller), and when even that does not fit, the query runs synchronously (the robot holds until
+its chunk arrives, then executes all of it).
+
 One execution enum names the whole behaviour (``EXECUTIONS``):
 
 - ``sync``: query when the queue is empty and execute all H actions (the robot holds meanwhile);
@@ -34,7 +44,9 @@ One execution enum names the whole behaviour (``EXECUTIONS``):
   region guided);
 - ``rtc_paper``: guided inpainting as on the paper's robot: the guidance weight capped at
   gamma_max = 0.5 (``max_guidance_weight``) over a 4-step overlap (``overlap``: the soft region is
-  cut to the 4 actions after the frozen d).
+  cut to the 4 actions after the frozen d);
+- ``rtc_fallback``: ``rtc`` with ``fallback``: guided while the guided delay fits, naive switching
+  while an unguided one fits, synchronous beyond.
 
 ``make_prefix`` is the one place that aligns the previous plan with the new chunk and computes its
 weights; the simulated-clock executor, ``RealCore`` and ``Policy.query`` all go through it.
@@ -56,6 +68,7 @@ EXECUTIONS: dict[str, str] = {
     "rtc_hard": "RealCore + hard masking",
     "rtc": "RealCore + RTC (reference)",
     "rtc_paper": "RealCore + RTC (paper)",
+    "rtc_fallback": "RealCore + RTC, degrading to switching or sync",
 }
 # how each execution joins a new chunk to the plan it replaces
 JOINS: dict[str, str] = {
@@ -65,6 +78,7 @@ JOINS: dict[str, str] = {
     "rtc_hard": "hard",
     "rtc": "guided",
     "rtc_paper": "guided",
+    "rtc_fallback": "guided",
 }
 
 
@@ -83,7 +97,8 @@ class RTCConfig:
     173.7 ms at 20 Hz: 4); ``adaptive``: request earlier (d + 1 left) when the measured delay
     reaches H - s; ``schedule`` of the soft weights; ``max_guidance_weight`` beta (reference 5);
     ``overlap``: soft actions guided after the frozen d (None: all that the old plan still has);
-    ``blend_overlap`` / ``blend_max_weight``: the ``blend`` baseline.
+    ``blend_overlap`` / ``blend_max_weight``: the ``blend`` baseline; ``fallback``: degrade
+    to the cheapest join whose delay fits (module docstring; ``ChunkExecutor.mode``).
     """
 
     horizon: int = 16
@@ -95,6 +110,7 @@ class RTCConfig:
     overlap: int | None = None
     blend_overlap: int = 4
     blend_max_weight: float = 0.5
+    fallback: bool = False
 
     def __post_init__(self):
         h, s, d = self.horizon, self.execution_horizon, self.inference_delay
@@ -124,10 +140,19 @@ class RTCConfig:
 
     @classmethod
     def for_execution(cls, execution: str, **kw) -> RTCConfig:
-        """The default numbers of an execution: ``paper()`` for ``rtc_paper``, else
-        ``reference()``."""
+        """The default numbers of an execution: ``paper()`` for ``rtc_paper``, ``reference()``
+        with ``fallback`` for ``rtc_fallback``, else ``reference()``."""
         check_execution(execution)
-        return cls.paper(**kw) if execution == "rtc_paper" else cls.reference(**kw)
+        if execution == "rtc_paper":
+            return cls.paper(**kw)
+        if execution == "rtc_fallback":
+            return cls.reference(**{"fallback": True, **kw})
+        return cls.reference(**kw)
+
+    def fits(self, delay: int) -> bool:
+        """Whether a query of ``delay`` control steps leaves the contract's soft region
+        non-empty when requested at H - s actions left: d < H - s."""
+        return delay < self.horizon - self.execution_horizon
 
     def request_at(self, delay: int | None = None) -> int:
         """Request the next chunk when at most this many actions are left: H - s, or d + 1 when

@@ -122,8 +122,21 @@ def test_paper_variant_caps_the_weight_and_guides_exactly_its_overlap():
 
 
 def test_one_enum_names_every_execution():
-    assert list(EXECUTIONS) == ["sync", "realcore", "blend", "rtc_hard", "rtc", "rtc_paper"]
+    assert list(EXECUTIONS) == [
+        "sync", "realcore", "blend", "rtc_hard", "rtc", "rtc_paper", "rtc_fallback"
+    ]  # fmt: skip
     assert set(JOINS) == set(EXECUTIONS)
     assert len(set(EXECUTIONS.values())) == len(EXECUTIONS)  # no two names for one thing
     with pytest.raises(ValueError, match="execution must be one of"):
         RTCConfig.for_execution("naive")
+
+
+def test_the_fallback_is_rtc_whose_delay_must_leave_a_soft_region():
+    rtc = RTCConfig.for_execution("rtc_fallback")
+    assert rtc == RTCConfig(fallback=True) and not RTCConfig().fallback
+    assert JOINS["rtc_fallback"] == "guided"
+    # H = 16, s = 6: requested with 10 left, a delay of 9 leaves one soft action, 10 none
+    assert rtc.fits(9) and not rtc.fits(10)
+    assert make_prefix(np.ones((10, 8)), 9, rtc).soft == 1
+    assert make_prefix(np.ones((10, 8)), 10, rtc).soft == 0
+    assert RTCConfig(execution_horizon=4).fits(11) and not RTCConfig(execution_horizon=4).fits(12)
