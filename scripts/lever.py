@@ -36,13 +36,15 @@ from pathlib import Path
 LEVER_TRIALS, LEVER_SECONDS = 5, 8.0
 # The ablation under L18's recipe (scripts/recipe_variant.sh): the lever row that stands for
 # each variant; ``full`` is L18 itself, ``full_nopast`` the full variant whose estimator reads
-# the current frame alone (motion only through the flow frames and the kinematic tokens).
+# the current frame alone (motion only through the flow frames and the kinematic tokens),
+# ``flow_only_nopast`` the same for flow_only (motion only through the flow frames).
 RECIPE_ROWS = {
     "static": "static_240",
     "flow_only": "flow_only_240",
     "kinematic_only": "kinematic_only_240",
     "full": "L18_240",
     "full_nopast": "full_nopast_240",
+    "flow_only_nopast": "flow_only_nopast_240",
 }
 # The RGB control under the same recipe: past head frames in place of flow_only's renderings.
 RGB_ROWS = {"flow_only": "flow_only_240", "rgb_history": "rgb_history_240"}

@@ -120,16 +120,13 @@ class ChunkExecutor:
         """How the next query joins the plan: ``sync`` (requested on an empty queue, its whole
         chunk executed from the step it arrives) or the execution's join (``JOINS``: ``switch``,
         ``blend``, ``hard``, ``guided``). With ``rtc.fallback`` a join whose expected delay does
-        not fit (``RTCConfig.fits``) degrades to ``switch``, an unguided query, while that one
-        fits, else to ``sync``."""
+        not fit (``RTCConfig.fits``) degrades to ``sync``: the delay of the join's own kind of
+        query (guided for a guided join, even on an empty queue, where the query has nothing to
+        guide), so the regime holds from the first query on."""
         if self.execution == "sync" or not self.rtc.fallback:
             return self.own_mode
-        own = "guided" if self.join == "guided" and len(self.queue) else "plain"
-        if self.rtc.fits(self.delay(own, self.latency_margin)):
-            return self.join
-        if self.rtc.fits(self.delay("plain", self.latency_margin)):
-            return "switch"
-        return "sync"
+        own = "guided" if self.join == "guided" else "plain"
+        return self.join if self.rtc.fits(self.delay(own, self.latency_margin)) else "sync"
 
     @property
     def own_mode(self) -> str:
@@ -253,8 +250,8 @@ def execution_metrics(trace: Trace) -> dict:
       steps where the executed chunk changes; ``jerk`` the same over all steps.
     - ``switch_gap``: per chunk that replaced a plan, the distance (rad, 7 joints) between its
       first executed action and the old plan's action for the same step: what RTC reduces.
-    - ``fallback_queries``: chunks whose query degraded from the execution's own join
-      (``RTCConfig.fallback``: to naive switching or synchronous execution).
+    - ``fallback_queries``: chunks whose query degraded from the execution's own join to
+      synchronous execution (``RTCConfig.fallback``).
     """
     dt, n = trace.dt, len(trace.steps)
     executed = np.asarray(trace.executed, bool)

@@ -26,11 +26,11 @@ Beyond the soft region the contract degrades. With d close to H each new chunk c
 two fresh actions after d frozen ones taken from plans that were themselves sampled a delay ago:
 the executed plan becomes a chain of stale actions (on the lever log's competent policy RTC falls
 from 51 % at 200 ms to 0 % at 400 ms, where a guided query's 667 ms make d = 14 of 16).
-``fallback`` degrades instead to the cheapest join whose delay fits (``RTCConfig.fits``: d < H - s,
-the contract's own condition for a non-empty soft region): a guided query whose delay does not fit
-becomes an unguided one spliced by naive switching (it costs no vector-Jacobian product, so its d
-is smaller), and when even that does not fit, the query runs synchronously (the robot holds until
-its chunk arrives, then executes all of it).
+``fallback`` degrades instead: a query whose expected delay does not fit (``RTCConfig.fits``:
+d < H - s, the contract's own condition for a non-empty soft region) runs synchronously (the robot
+holds until its chunk arrives, then executes all of it). Naive switching is no better rung: an
+unguided query's smaller delay (no vector-Jacobian product) may still fit at 400 ms (d = 9), but
+RealCore there grasps 8 / 240 where synchronous execution grasps 27 / 240 (lever log).
 
 One execution enum names the whole behaviour (``EXECUTIONS``):
 
@@ -45,8 +45,8 @@ One execution enum names the whole behaviour (``EXECUTIONS``):
 - ``rtc_paper``: guided inpainting as on the paper's robot: the guidance weight capped at
   gamma_max = 0.5 (``max_guidance_weight``) over a 4-step overlap (``overlap``: the soft region is
   cut to the 4 actions after the frozen d);
-- ``rtc_fallback``: ``rtc`` with ``fallback``: guided while the guided delay fits, naive switching
-  while an unguided one fits, synchronous beyond.
+- ``rtc_fallback``: ``rtc`` with ``fallback``: guided while the guided delay fits, synchronous
+  beyond.
 
 ``make_prefix`` is the one place that aligns the previous plan with the new chunk and computes its
 weights; the simulated-clock executor, ``RealCore`` and ``Policy.query`` all go through it.
@@ -68,7 +68,7 @@ EXECUTIONS: dict[str, str] = {
     "rtc_hard": "RealCore + hard masking",
     "rtc": "RealCore + RTC (reference)",
     "rtc_paper": "RealCore + RTC (paper)",
-    "rtc_fallback": "RealCore + RTC, degrading to switching or sync",
+    "rtc_fallback": "RealCore + RTC, synchronous beyond the soft region",
 }
 # how each execution joins a new chunk to the plan it replaces
 JOINS: dict[str, str] = {
@@ -97,8 +97,8 @@ class RTCConfig:
     173.7 ms at 20 Hz: 4); ``adaptive``: request earlier (d + 1 left) when the measured delay
     reaches H - s; ``schedule`` of the soft weights; ``max_guidance_weight`` beta (reference 5);
     ``overlap``: soft actions guided after the frozen d (None: all that the old plan still has);
-    ``blend_overlap`` / ``blend_max_weight``: the ``blend`` baseline; ``fallback``: degrade
-    to the cheapest join whose delay fits (module docstring; ``ChunkExecutor.mode``).
+    ``blend_overlap`` / ``blend_max_weight``: the ``blend`` baseline; ``fallback``: run a
+    query synchronously when its delay does not fit (module docstring; ``ChunkExecutor.mode``).
     """
 
     horizon: int = 16

@@ -172,29 +172,30 @@ def test_guided_switch_lands_nearer_the_old_plan_than_a_naive_one(policy):
     assert guided["switch_gap"] < 0.5 * naive["switch_gap"]
 
 
-def test_rtc_fallback_degrades_to_switching_then_to_sync(policy):
-    """``rtc_fallback``: guided while the guided delay fits (d < H - s = 10), an unguided query
-    spliced naively while its own delay fits, synchronous execution beyond."""
+def test_rtc_fallback_runs_synchronously_beyond_the_soft_region(policy):
+    """``rtc_fallback``: guided while the guided delay fits (d < H - s = 10), synchronous
+    execution beyond (naive switching, whose unguided delay may still fit, is no better rung)."""
     # 174 ms, guided 1.9x: d = 7 fits, so the fallback is exactly RTC
     rtc, tr_rtc = _run(policy, "rtc", PAPER, seconds=3.0, guided_cost=1.9)
     fb, tr_fb = _run(policy, "rtc_fallback", PAPER, seconds=3.0, guided_cost=1.9)
     np.testing.assert_array_equal(np.asarray(tr_fb.q), np.asarray(tr_rtc.q))
     assert fb["fallback_queries"] == 0 and {c["mode"] for c in tr_fb.chunks} == {"guided"}
-    # 400 ms, guided 1.67x: the guided d = 14 does not fit, the unguided d = 9 does
+    # 400 ms, guided 1.67x: the guided d = 14 does not fit (the unguided d = 9 would):
+    # synchronous from the first query on, exactly as ``sync``
     rec = _Recording(policy)
     fb, tr_fb = _run(rec, "rtc_fallback", 0.4, seconds=3.0, guided_cost=1.67)
-    real, tr_real = _run(policy, "realcore", 0.4, seconds=3.0)
+    sync, tr_sync = _run(policy, "sync", 0.4, seconds=3.0)
     assert all(p is None for p in rec.prefixes)  # no query was guided
-    assert [c["kind"] for c in tr_fb.chunks] == ["plain"] * len(tr_fb.chunks)
-    assert [c["mode"] for c in tr_fb.chunks[1:]] == ["switch"] * (len(tr_fb.chunks) - 1)
-    assert fb["fallback_queries"] == len(tr_fb.chunks) - 1 >= 2
-    assert [c["arrival"] - c["obs_step"] for c in tr_fb.chunks] == [9] * len(tr_fb.chunks)
-    np.testing.assert_array_equal(np.asarray(tr_fb.q), np.asarray(tr_real.q))  # RealCore's
-    # 600 ms: the unguided d = 13 does not fit either: synchronous execution, as ``sync``
+    assert [c["mode"] for c in tr_fb.chunks] == ["sync"] * len(tr_fb.chunks)
+    assert fb["fallback_queries"] == len(tr_fb.chunks) >= 2
+    assert [c["arrival"] - c["obs_step"] for c in tr_fb.chunks] == [8] * len(tr_fb.chunks)
+    assert tr_fb.executed == tr_sync.executed
+    np.testing.assert_array_equal(np.asarray(tr_fb.q), np.asarray(tr_sync.q))
+    # 600 ms: the same
     fb, tr_fb = _run(policy, "rtc_fallback", 0.6, seconds=3.0, guided_cost=1.67)
     sync, tr_sync = _run(policy, "sync", 0.6, seconds=3.0)
     assert {c["mode"] for c in tr_fb.chunks} == {"sync"}
-    assert tr_fb.executed == tr_sync.executed and fb["idle_ticks"] == sync["idle_ticks"]
+    assert fb["idle_ticks"] == sync["idle_ticks"]
     np.testing.assert_array_equal(np.asarray(tr_fb.q), np.asarray(tr_sync.q))
     # the same 600 ms without the fallback: RTC idles less but runs actions 13 steps stale
     rtc, _ = _run(policy, "rtc", 0.6, seconds=3.0, guided_cost=1.67)
