@@ -85,6 +85,13 @@ def _parser() -> argparse.ArgumentParser:
         default=0.0,
         help="s the expert first holds its start pose, watching the target (default 0)",
     )
+    col.add_argument(
+        "--visual-shift",
+        default=None,
+        choices=("background", "object_color", "lighting", "randomised"),
+        help="a scene shift (background, object_color, lighting) or 'randomised': each "
+        "episode's colours and lights drawn from its seed (default: the clean scene)",
+    )
 
     view = sub.add_parser("view", help="serve the viser 3D viewer on localhost")
     view.add_argument("--task", default="tt_cube")
@@ -243,6 +250,7 @@ def main(argv: list[str] | None = None) -> int:
             trajectory=args.trajectory,
             start_jitter=args.start_jitter,
             hold_start=args.hold_start,
+            visual_shift=args.visual_shift,
         )
         summary = collect(
             tasks, episodes, args.out, cfg=cfg, workers=args.workers, seed_offset=args.seed_offset

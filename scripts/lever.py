@@ -45,9 +45,16 @@ RECIPE_ROWS = {
     "full": "L18_240",
     "full_nopast": "full_nopast_240",
     "flow_only_nopast": "flow_only_nopast_240",
+    "kinematic_only_nopast": "kinematic_only_nopast_240",
 }
-# The RGB control under the same recipe: past head frames in place of flow_only's renderings.
-RGB_ROWS = {"flow_only": "flow_only_240", "rgb_history": "rgb_history_240"}
+# The RGB control under the same recipe: past head frames in place of flow_only's renderings
+# (with PAST=0 too, where the condition frames are the policy's only view of the past).
+RGB_ROWS = {
+    "flow_only": "flow_only_240",
+    "rgb_history": "rgb_history_240",
+    "flow_only_nopast": "flow_only_nopast_240",
+    "rgb_history_nopast": "rgb_history_nopast_240",
+}
 
 
 def train(args) -> None:
@@ -309,7 +316,12 @@ def estimator(args) -> None:
             recs = EstimatorRecords.load(recs_path).for_estimator(policy.cfg)
             info = report.get(f"rollouts{r}", {})
         else:
-            recs, info = collect(policy, list(TASKS), range(first, first + args.seeds))
+            recs, info = collect(
+                policy,
+                list(TASKS),
+                range(first, first + args.seeds),
+                visual_shift=args.visual_shift,
+            )
             recs.save(recs_path)
             report[f"rollouts{r}"] = info
             atomic_write_json(report_path, report)
@@ -559,6 +571,11 @@ def main() -> None:
         help="the pixel branch also reads the K past head frames (ModelConfig.aux_target_past)",
     )
     e.add_argument("--shift", type=int, default=4, help="random-shift augmentation (pixels)")
+    e.add_argument(
+        "--visual-shift",
+        choices=["randomised"],
+        help="drive the rollouts in randomised scenes (colours and lights per episode)",
+    )
     e.add_argument(
         "--hold-start",
         type=float,

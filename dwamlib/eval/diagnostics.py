@@ -92,18 +92,31 @@ def open_loop_error(
 
 
 def _sync_episode(
-    policy, task: str, seed: int, max_seconds: float, on_tick=None, on_env=None
+    policy,
+    task: str,
+    seed: int,
+    max_seconds: float,
+    on_tick=None,
+    on_env=None,
+    visual_shift: str | None = None,
 ) -> tuple[dict, list]:
     """One trial of the synchronous protocol (frozen clock, no latency, held-out instructions,
-    the trial's seeded generator) calling ``on_env(env)`` once the environment exists and
-    ``on_tick(k, env)`` after every tick; returns the result and the environment's
-    ``close_events``."""
+    the trial's seeded generator; the scene ``visual_shift`` changes, by default none) calling
+    ``on_env(env)`` once the environment exists and ``on_tick(k, env)`` after every tick;
+    returns the result and the environment's ``close_events``."""
     import torch
 
     from dwamlib.deploy.core import simulate_execution
     from dwamlib.sim import make_env
 
-    env = make_env(task, seed=seed, clock="frozen", cameras=policy.cameras, instructions="held_out")
+    env = make_env(
+        task,
+        seed=seed,
+        clock="frozen",
+        cameras=policy.cameras,
+        instructions="held_out",
+        visual_shift=visual_shift,
+    )
     if on_env is not None:
         on_env(env)
     try:
@@ -393,16 +406,28 @@ class EstimateProbe:
         }
 
 
-def run_with_probe(policy, probe: EstimateProbe, tasks, seeds, max_seconds: float) -> tuple:
-    """Synchronous-protocol episodes of ``policy`` on ``tasks`` x ``seeds`` with ``probe``
-    installed: (successes, trials)."""
+def run_with_probe(
+    policy,
+    probe: EstimateProbe,
+    tasks,
+    seeds,
+    max_seconds: float,
+    visual_shift: str | None = None,
+) -> tuple:
+    """Synchronous-protocol episodes of ``policy`` on ``tasks`` x ``seeds`` (in scenes changed
+    by ``visual_shift``) with ``probe`` installed: (successes, trials)."""
     wins = trials = 0
     probe.install()
     try:
         for task in tasks:
             for seed in seeds:
                 res, _ = _sync_episode(
-                    policy, task, seed, max_seconds, on_env=lambda e: setattr(probe, "env", e)
+                    policy,
+                    task,
+                    seed,
+                    max_seconds,
+                    on_env=lambda e: setattr(probe, "env", e),
+                    visual_shift=visual_shift,
                 )
                 wins += bool(res["success"])
                 trials += 1

@@ -38,10 +38,12 @@ from dwamlib.sim.robot import FINGER_MAX, GRIP_SITE, joint_ids
 from dwamlib.sim.scene import (
     CARRIER_JOINTS,
     DISC_JOINT,
+    RANDOMISED,
     TARGET_KINDS,
     TIMESTEP,
     VISUAL_SHIFTS,
     build_scene,
+    random_style,
 )
 from dwamlib.sim.tasks import TaskParams, TaskSpec, get_task, sample_params
 from dwamlib.sim.trajectories import Workspace
@@ -118,9 +120,9 @@ class MovingTargetEnv:
     ):
         self.task = task if isinstance(task, TaskSpec) else get_task(task)
         clock = check_clock(clock)
-        if visual_shift not in VISUAL_SHIFTS:
+        if visual_shift not in VISUAL_SHIFTS and visual_shift != RANDOMISED:
             raise ValueError(
-                f"visual_shift must be one of {list(VISUAL_SHIFTS)}, got {visual_shift!r}"
+                f"visual_shift must be one of {[*VISUAL_SHIFTS, RANDOMISED]}, got {visual_shift!r}"
             )
         if instructions not in ("train", "held_out"):
             raise ValueError(f"instructions must be 'train' or 'held_out', got {instructions!r}")
@@ -152,11 +154,14 @@ class MovingTargetEnv:
 
     def _build(self, params: TaskParams) -> None:
         props = self.task.props(params)
-        key = repr(props)
+        if self.visual_shift == RANDOMISED:  # the episode's own scene, from its seed
+            style = random_style(np.random.default_rng([len(self.task.name), self._seed, 23]))
+        else:
+            style = VISUAL_SHIFTS[self.visual_shift]
+        key = repr((props, style))
         if self.model is not None and key == self._model_for_props:
             return
         self.close()
-        style = VISUAL_SHIFTS[self.visual_shift]
         self.model, self.carrier_top = build_scene(
             self.task.target, self.task.carrier, style, props, wrist_camera=self._wrist
         )
@@ -579,7 +584,9 @@ def make_env(
     wrist_camera: bool = False,
 ) -> MovingTargetEnv:
     """Create the simulator of one task (see ``dwamlib.sim.TASKS``). ``trajectory``
-    ``"domino-1|2|3"`` replaces the task's carrier path by a DOMINO-style one."""
+    ``"domino-1|2|3"`` replaces the task's carrier path by a DOMINO-style one. ``visual_shift``
+    names a style of ``scene.VISUAL_SHIFTS`` (the evaluation's shifts) or is ``"randomised"``:
+    each episode's colours and lights drawn from its seed (``scene.random_style``)."""
     return MovingTargetEnv(
         task,
         seed=seed,

@@ -69,6 +69,27 @@ VISUAL_SHIFTS = {
 }
 
 
+RANDOMISED = "randomised"  # a visual_shift: a new style per episode, drawn from its seed
+
+
+def random_style(rng: np.random.Generator) -> VisualStyle:
+    """A randomised scene (domain randomisation, as the paper's randomised training episodes;
+    a lever of issue 15, not DESIGN's protocol): table, floor and wall colours uniform in
+    [0.1, 0.9] per channel, the key light's colour in [0.4, 1.0] per channel, its direction
+    anywhere from above (x, y in [-0.7, 0.7], z in [-1, -0.6]), the ambient light grey-ish in
+    [0.08, 0.45]. The target keeps its kind's colour (the instruction names the object). Every
+    style of ``VISUAL_SHIFTS`` lies inside these ranges."""
+    u = rng.uniform
+    return VisualStyle(
+        table_rgba=(*u(0.1, 0.9, 3), 1.0),
+        floor_rgba=(*u(0.1, 0.9, 3), 1.0),
+        wall_rgba=(*u(0.1, 0.9, 3), 1.0),
+        light_diffuse=tuple(u(0.4, 1.0, 3)),
+        light_dir=(u(-0.7, 0.7), u(-0.7, 0.7), u(-1.0, -0.6)),
+        ambient=tuple(np.clip(u(0.08, 0.45) + u(-0.03, 0.03, 3), 0.08, 0.45)),
+    )
+
+
 def _lookat_quat(pos, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     """Quaternion of a MuJoCo camera at ``pos`` looking at ``target`` (camera looks along -z)."""
     pos, target, up = (np.asarray(v, float) for v in (pos, target, up))

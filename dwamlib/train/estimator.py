@@ -147,12 +147,15 @@ def collect(
     *,
     norm: Normalizer | None = None,
     max_seconds: float = 8.0,
+    visual_shift: str | None = None,
     progress: bool = True,
 ) -> tuple[EstimatorRecords, dict]:
     """Let a token ``policy`` drive ``tasks`` x ``seeds`` (synchronous protocol, held-out
     instructions) and keep every query's estimator inputs with the true target state
     (standardised with ``norm``, by default the policy's ``meta["aux_norm"]``): (the records,
-    {"successes", "trials" and the estimate's errors as ``target_token_study`` reports them})."""
+    {"successes", "trials" and the estimate's errors as ``target_token_study`` reports them}).
+    ``visual_shift="randomised"`` drives in randomised scenes (``dwamlib.sim.scene
+    .random_style``): records that teach the estimator to ignore colours and lights."""
     from tqdm.auto import tqdm
 
     from dwamlib.eval.diagnostics import EstimateProbe, run_with_probe, target_norm_of
@@ -164,7 +167,7 @@ def collect(
     jobs = [(t, s) for t in tasks for s in seeds]
     for i, (task, seed) in enumerate(tqdm(jobs, desc="estimator rollouts", disable=not progress)):
         before = len(probe.rows)
-        w, n = run_with_probe(policy, probe, [task], [seed], max_seconds)
+        w, n = run_with_probe(policy, probe, [task], [seed], max_seconds, visual_shift)
         wins, trials = wins + w, trials + n
         episode += [i] * (len(probe.rows) - before)
     frames = [i[1] for i in probe.inputs]

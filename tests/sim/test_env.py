@@ -123,6 +123,36 @@ def test_visual_shifts_change_pixels_not_physics(shift):
     np.testing.assert_array_equal(base.data.qpos, shifted.data.qpos)
 
 
+def test_randomised_scenes_change_per_seed_not_physics():
+    """Domain randomisation: each episode's colours and lights come from its seed (the same
+    seed, the same scene, on a reset and in a new environment), the physics never changes, and
+    the evaluation's shifts lie inside the randomised ranges."""
+    from dataclasses import fields
+
+    from dwamlib.sim.scene import VISUAL_SHIFTS, random_style
+
+    base, rnd = make_env("line_cube"), make_env("line_cube", visual_shift="randomised")
+    heads = {s: rnd.reset(s).images["head"].astype(int) for s in (4, 5)}
+    again = make_env("line_cube", visual_shift="randomised").reset(4).images["head"]
+    np.testing.assert_array_equal(heads[4], again)  # a scene is its seed's
+    assert (np.abs(heads[4] - heads[5]).max(-1) > 20).mean() > 0.3  # seeds differ widely
+    rnd.reset(4)
+    base.reset(4)
+    for _ in range(6):
+        base.step(HOLD)
+        rnd.step(HOLD)
+    np.testing.assert_array_equal(base.data.qpos, rnd.data.qpos)
+    # the ranges of random_style cover every evaluation shift, field by field
+    styles = [random_style(np.random.default_rng(i)) for i in range(400)]
+    for shift, style in VISUAL_SHIFTS.items():
+        for f in fields(style):
+            if f.name == "target_rgba":
+                continue
+            got = np.array([getattr(s, f.name) for s in styles])
+            v = np.asarray(getattr(style, f.name))
+            assert (got.min(0) - 0.02 <= v).all() and (v <= got.max(0) + 0.02).all(), (shift, f)
+
+
 def test_commands_are_clipped_to_the_limits():
     env = make_env("tt_cube", cameras=())
     env.reset(0)

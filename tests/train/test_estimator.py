@@ -145,3 +145,21 @@ def test_an_estimator_of_the_pixels_alone_reads_nothing_else(token_policy):
         grow(alone, aux_target_latents=True)
     with pytest.raises(ValueError, match="needs a branch"):
         grow(policy, aux_target_latents=False)
+
+
+def test_rollouts_in_randomised_scenes_see_the_scene_and_keep_the_truth(token_policy):
+    """collect(visual_shift="randomised"): the records' frames are the randomised scene's, the
+    truth is the clean scene's (colours and lights change no physics)."""
+    policy, _ = token_policy
+    grown = grow(policy, aux_target_pixels=True)
+    clean, _ = collect(grown, ["line_cube"], [20003], max_seconds=0.1, progress=False)
+    rnd, _ = collect(
+        grown, ["line_cube"], [20003], max_seconds=0.1, visual_shift="randomised", progress=False
+    )
+    torch.testing.assert_close(rnd.truth, clean.truth)
+    env = make_env("line_cube", seed=20003, cameras=grown.cameras, visual_shift="randomised")
+    env.reset(20003)
+    want = grown.encoder.frame_image(np.asarray(env.render("head"))[None])
+    env.close()
+    torch.testing.assert_close(rnd.pixels()[:1], want, atol=1 / 255, rtol=0)
+    assert (rnd.pixels()[:1] - clean.pixels()[:1]).abs().amax(1).gt(0.1).float().mean() > 0.3
