@@ -221,6 +221,7 @@ def token(args) -> None:
     import torch
 
     from dwamlib.eval.diagnostics import target_norm_of, target_token_study
+    from dwamlib.eval.experiments.visual import LEVEL1
     from dwamlib.policy import Policy
     from dwamlib.sim import TASKS
     from dwamlib.utils.io import atomic_write_json
@@ -245,13 +246,16 @@ def token(args) -> None:
         noises = tuple(float(x) for x in args.noises.split(",") if x.strip())
         r = target_token_study(
             policy,
-            list(TASKS),
+            list(TASKS) if args.tasks == "all" else list(LEVEL1),
             args.seeds,
             noises,
             target_norm=norm,
             max_seconds=args.max_seconds,
             partial=args.partial,
+            visual_shift=args.visual_shift,
         )
+        if args.visual_shift or args.tasks != "all":
+            r = {"visual_shift": args.visual_shift, "tasks": args.tasks, **r}
         results[n] = {"folder": folder, **r}
         print(n, json.dumps(r), flush=True)
         atomic_write_json(out, results)
@@ -539,6 +543,12 @@ def main() -> None:
     k.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
     k.add_argument("--threads", type=int, default=2)
     k.add_argument("--out", default="results/target_token.json")
+    k.add_argument("--tasks", choices=("all", "level1"), default="all")
+    k.add_argument(
+        "--visual-shift",
+        choices=("background", "object_color", "lighting", "randomised"),
+        help="run the study in shifted scenes (the visual experiment's shifts)",
+    )
     k.add_argument(
         "--partial",
         action="store_true",

@@ -445,10 +445,12 @@ def target_token_study(
     target_norm: Normalizer | None = None,
     max_seconds: float = 8.0,
     partial: bool = False,
+    visual_shift: str | None = None,
 ) -> dict:
     """A token policy's learned estimate in closed loop against the truth, and its success with
     the estimate replaced by the truth (+ N(0, sigma^2) standardised, per ``noises``), on
-    ``seeds`` evaluation seeds per task (synchronous protocol, held-out instructions).
+    ``seeds`` evaluation seeds per task (synchronous protocol, held-out instructions; in scenes
+    changed by ``visual_shift``: does a shift cost the estimate or the action expert?).
 
     Returns {"learned": block, "oracle": {sigma (str): block}}, with ``partial`` also
     {"partial": {"position": block, "velocity": block, "velocity_first": block}}: the estimate
@@ -478,7 +480,7 @@ def target_token_study(
             truth_fields=fields,
             truth_queries=queries,
         )
-        wins, trials = run_with_probe(policy, probe, tasks, seeds_, max_seconds)
+        wins, trials = run_with_probe(policy, probe, tasks, seeds_, max_seconds, visual_shift)
         return {"successes": wins, "trials": trials, "sr": wins / max(trials, 1), **probe.errors()}
 
     out = {"learned": run(False, 0.0), "oracle": {str(s): run(True, s) for s in noises}}
