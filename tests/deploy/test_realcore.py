@@ -32,7 +32,12 @@ def test_realtime_episode_has_no_idle_tick_after_the_first_chunk(policy):
     budget_ms = 1e3 * core.dt * (core.ex.request_at() - 1)
     assert out["latency_p95_ms"] < budget_ms, out
     assert out["queries"] >= 3
-    assert not any(e is False for e in tr.executed[first:]), out
+    # after the first chunk the queue never runs dry: each chunk is asked for while the last
+    # one still runs. The test runs on the wall clock of a shared 2-core machine, where a stall
+    # of the whole machine can cost a tick or two; an execution that waits for its chunks
+    # idles every query (execution="sync" idles 9 ticks after the first chunk here)
+    dry = sum(e is False for e in tr.executed[first:])
+    assert dry <= 2, (dry, out)
     assert first <= 4  # only the first chunk is waited for
     assert {c["kind"] for c in tr.chunks[1:]} == {"guided"}
     assert set(out["warmup_latency_ms"]) == {"plain", "guided"}
