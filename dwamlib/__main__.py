@@ -45,6 +45,8 @@ SECONDS = NON_NEGATIVE
 
 
 def _parser() -> argparse.ArgumentParser:
+    from dwamlib.sim.scene import RANDOMISED, SCENE_CHOICES, SHIFT_NAMES  # the scene's own names
+
     p = argparse.ArgumentParser(
         prog="python -m dwamlib",
         description=__doc__,
@@ -88,9 +90,9 @@ def _parser() -> argparse.ArgumentParser:
     col.add_argument(
         "--visual-shift",
         default=None,
-        choices=("background", "object_color", "lighting", "randomised"),
-        help="a scene shift (background, object_color, lighting) or 'randomised': each "
-        "episode's colours and lights drawn from its seed (default: the clean scene)",
+        choices=SCENE_CHOICES,
+        help=f"a scene shift ({', '.join(SHIFT_NAMES)}) or {RANDOMISED!r}: each episode's "
+        "colours and lights drawn from its seed (default: the clean scene)",
     )
 
     view = sub.add_parser("view", help="serve the viser 3D viewer on localhost")

@@ -533,6 +533,8 @@ COMMANDS = {
 
 
 def main() -> None:
+    from dwamlib.sim.scene import RANDOMISED, SCENE_CHOICES  # the scene's own names
+
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     k = sub.add_parser("token", help=token.__doc__)
@@ -546,7 +548,7 @@ def main() -> None:
     k.add_argument("--tasks", choices=("all", "level1"), default="all")
     k.add_argument(
         "--visual-shift",
-        choices=("background", "object_color", "lighting", "randomised"),
+        choices=SCENE_CHOICES,
         help="run the study in shifted scenes (the visual experiment's shifts)",
     )
     k.add_argument(
@@ -583,7 +585,7 @@ def main() -> None:
     e.add_argument("--shift", type=int, default=4, help="random-shift augmentation (pixels)")
     e.add_argument(
         "--visual-shift",
-        choices=["randomised"],
+        choices=[RANDOMISED],
         help="drive the rollouts in randomised scenes (colours and lights per episode)",
     )
     e.add_argument(

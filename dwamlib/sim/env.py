@@ -39,6 +39,7 @@ from dwamlib.sim.scene import (
     CARRIER_JOINTS,
     DISC_JOINT,
     RANDOMISED,
+    SCENE_CHOICES,
     TARGET_KINDS,
     TIMESTEP,
     VISUAL_SHIFTS,
@@ -120,9 +121,9 @@ class MovingTargetEnv:
     ):
         self.task = task if isinstance(task, TaskSpec) else get_task(task)
         clock = check_clock(clock)
-        if visual_shift not in VISUAL_SHIFTS and visual_shift != RANDOMISED:
+        if visual_shift is not None and visual_shift not in SCENE_CHOICES:
             raise ValueError(
-                f"visual_shift must be one of {[*VISUAL_SHIFTS, RANDOMISED]}, got {visual_shift!r}"
+                f"visual_shift must be None or one of {list(SCENE_CHOICES)}, got {visual_shift!r}"
             )
         if instructions not in ("train", "held_out"):
             raise ValueError(f"instructions must be 'train' or 'held_out', got {instructions!r}")

@@ -70,6 +70,8 @@ VISUAL_SHIFTS = {
 
 
 RANDOMISED = "randomised"  # a visual_shift: a new style per episode, drawn from its seed
+SHIFT_NAMES = tuple(k for k in VISUAL_SHIFTS if k is not None)  # the evaluation's shifts
+SCENE_CHOICES = (*SHIFT_NAMES, RANDOMISED)  # every visual_shift but None (the clean scene)
 
 
 def random_style(rng: np.random.Generator) -> VisualStyle:

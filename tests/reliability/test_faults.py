@@ -41,6 +41,21 @@ def test_zero_or_non_finite_options_are_refused_by_name(argv, option, capsys):
     assert option in err and "finite number" in err
 
 
+def test_collect_offers_exactly_the_scenes_visual_shifts(capsys):
+    """``collect --visual-shift`` takes its choices from the scene module: every evaluation
+    shift and 'randomised', and a wrong name is refused with the list."""
+    from dwamlib.sim.scene import RANDOMISED, SCENE_CHOICES, VISUAL_SHIFTS
+
+    assert set(SCENE_CHOICES) == {k for k in VISUAL_SHIFTS if k is not None} | {RANDOMISED}
+    for shift in SCENE_CHOICES:
+        args = _parser().parse_args(["collect", "--out", "x", "--visual-shift", shift])
+        assert args.visual_shift == shift
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["collect", "--out", "x", "--visual-shift", "fog"])
+    err = capsys.readouterr().err
+    assert "fog" in err and all(repr(s) in err for s in SCENE_CHOICES)
+
+
 # --------------------------------------------------------------------------------------------
 # bad data: non-finite demonstrations, damaged episodes
 

@@ -16,9 +16,10 @@ from dwamlib.eval.protocol import Protocol
 from dwamlib.eval.rollout import EvalConfig, evaluate, summarise
 from dwamlib.eval.tables import Column, name, number
 from dwamlib.eval.tables import table as _table
+from dwamlib.sim.scene import SHIFT_NAMES
 from dwamlib.sim.tasks import TASKS
 
-SHIFTS = ("background", "object_color", "lighting")
+SHIFTS = SHIFT_NAMES  # background, object_color, lighting (scene.VISUAL_SHIFTS)
 LEVEL1 = tuple(t for t, spec in TASKS.items() if spec.level == 1)
 
 
