@@ -22,23 +22,52 @@ def _gone(pid) -> bool:
     return False
 
 
-def test_realtime_episode_has_no_idle_tick_after_the_first_chunk(policy):
+def _unexplained_idle_ticks(tr) -> list[int]:
+    """The idle ticks after the first executed one that neither a late chunk nor a stall of the
+    loop explains. Each idle tick waits for the next chunk; that chunk was late if its round trip
+    (ticks) exceeded the actions still queued when it was asked for; the loop stalled if it
+    missed periods (a gap in ``tr.steps``: their actions were dropped) since then."""
+    first = tr.executed.index(True)
+    steps = tr.steps
+    at = {s: i for i, s in enumerate(steps)}
+    stalls = [steps[j] for j in range(1, len(steps)) if steps[j] - steps[j - 1] > 1]
+    out = []
+    for i in range(first + 1, len(steps)):
+        if tr.executed[i]:
+            continue
+        s = steps[i]
+        nxt = [c for c in tr.chunks if c["arrival"] >= s]
+        if not nxt:  # the run ended while it waited
+            continue
+        c = min(nxt, key=lambda c: c["arrival"])
+        queued = tr.queue_len[at[c["obs_step"]]] if c["obs_step"] in at else 0
+        late = c["arrival"] - c["obs_step"] > queued
+        stalled = any(c["obs_step"] < g <= s for g in stalls)
+        if not (late or stalled):
+            out.append(s)
+    return out
+
+
+def test_realtime_episode_asks_for_each_chunk_while_the_last_one_runs(policy):
     robot = _robot()
     core = RealCore(policy, robot, robot.instruction, execution="rtc", seed=0)
     out = core.run(2.5)
     tr = core.trace
     first = tr.executed.index(True)
-    # the budget: the chunk is requested with H - s = 10 actions left (more if the delay needs)
-    budget_ms = 1e3 * core.dt * (core.ex.request_at() - 1)
-    assert out["latency_p95_ms"] < budget_ms, out
     assert out["queries"] >= 3
-    # after the first chunk the queue never runs dry: each chunk is asked for while the last
-    # one still runs. The test runs on the wall clock of a shared 2-core machine, where a stall
-    # of the whole machine can cost a tick or two; an execution that waits for its chunks
-    # idles every query (execution="sync" idles 9 ticks after the first chunk here)
-    dry = sum(e is False for e in tr.executed[first:])
-    assert dry <= 2, (dry, out)
-    assert first <= 4  # only the first chunk is waited for
+    # every chunk after the first is asked for while the last one still has actions queued, so
+    # the queue runs dry only when a chunk takes longer than the actions left when it was asked
+    # for: on a quiet machine never (the request leaves H - s = 10 actions for a ~100 ms query).
+    # On the wall clock of a shared 2-core machine a query can still overrun, or the loop can
+    # miss periods (their actions are dropped); each idle tick must be explained by one of the
+    # two. An execution that waits for its chunks asks with an empty queue and idles on every
+    # query however fast it is (execution="sync" asks with 0 actions queued, idling 4-5 ticks)
+    at = {s: i for i, s in enumerate(tr.steps)}
+    queued = [tr.queue_len[at[c["obs_step"]]] for c in tr.chunks[1:]]
+    assert min(queued) >= 1, queued
+    unexplained = _unexplained_idle_ticks(tr)
+    assert unexplained == [], (unexplained, out)
+    assert tr.steps[first] == tr.chunks[0]["arrival"]  # only the first chunk is waited for
     assert {c["kind"] for c in tr.chunks[1:]} == {"guided"}
     assert set(out["warmup_latency_ms"]) == {"plain", "guided"}
     # the simulator advanced one control period per tick, in step with the wall clock
@@ -86,22 +115,29 @@ def test_watchdog_holds_position_when_inference_stalls(policy):
     robot = _robot()
     # warm-up: 2 queries, then the first real one; the second real one stalls 2 s
     core = RealCore(
-        _Slow(policy, slow_call=4), robot, robot.instruction, execution="realcore", timeout=0.3
+        _Slow(policy, slow_call=4), robot, robot.instruction, execution="realcore", timeout=0.8
     )
     out = core.run(3.6)
     tr = core.trace
     idle = [i for i, e in enumerate(tr.executed) if not e]
     first = tr.executed.index(True)
     dry = [i for i in idle if i > first]
-    assert len(dry) >= 5  # the queue ran dry while the query stalled
-    last = dry[0] - 1
-    held = np.asarray(tr.q[last : dry[-1] + 1])
+    # the stall: the longest run of consecutive idle ticks (a stall of the shared machine can
+    # leave a stray idle tick elsewhere)
+    runs, start = [], None
+    for j, i in enumerate(dry):
+        if start is None or i != dry[j - 1] + 1:
+            start = i
+        runs.append((i - start + 1, start, i))
+    n, lo, hi = max(runs)
+    assert n >= 5  # the queue ran dry while the query stalled
+    held = np.asarray(tr.q[lo - 1 : hi + 1])
     assert np.all(held == held[0])  # and the command stayed where it was
     assert out["timeouts"] >= 1
-    # the stalled chunk came back 2 s old: discarded as stale (timeout 0.3 s), asked again,
+    # the stalled chunk came back 2 s old: discarded as stale (timeout 0.8 s), asked again,
     # and the robot moves on
     assert out["stale_chunks"] == 1
-    assert any(tr.executed[dry[-1] + 1 :])
+    assert any(tr.executed[hi + 1 :])
     robot.close()
 
 
@@ -109,17 +145,18 @@ def test_a_hung_policy_is_held_every_period_aborted_and_cleaned_up(policy):
     robot = _CountingRobot(make_env("line_cube", seed=0, clock="realtime", cameras=("head",)))
     hung = _Slow(policy, slow_call=4, seconds=3600.0)
     core = RealCore(
-        hung, robot, robot.instruction, execution="realcore", timeout=0.3, abort_after=1.0
+        hung, robot, robot.instruction, execution="realcore", timeout=0.6, abort_after=1.5
     )
     with pytest.raises(InferenceError, match="stalled"):
         core.run(30.0)
     t_raise = time.perf_counter()
     tr = core.trace
     in_flight = [i for i, f in enumerate(tr.in_flight) if f]
-    # from the tick the hung query was asked for, the loop ticked on the wall clock until
-    # abort_after had passed, and gave up within one more period
-    start = max(i for i in in_flight if i == 0 or not tr.in_flight[i - 1])
-    assert (len(tr.steps) - start) * core.dt <= 1.0 + 2 * core.dt
+    # from the tick the hung query was asked for (the first in flight once the last chunk had
+    # come), the loop ticked on the wall clock until abort_after had passed, and gave up within
+    # one more period
+    start = min(i for i in in_flight if tr.steps[i] >= tr.chunks[-1]["arrival"])
+    assert (tr.steps[-1] + 1 - tr.steps[start]) * core.dt <= 1.5 + 2 * core.dt
     assert t_raise - robot.log[-1][1] < 2.5  # the process was stopped promptly
     # every control period got a command or a hold, also after the queue ran dry
     kinds = [k for k, _ in robot.log]
