@@ -17,6 +17,7 @@ import math
 import sys
 
 from dwamlib import quick_mode
+from dwamlib.choices import EXPERIMENT_NAMES, RANDOMISED, SCENE_CHOICES, SHIFT_NAMES
 from dwamlib.rtc.contract import EXECUTIONS
 
 
@@ -45,8 +46,6 @@ SECONDS = NON_NEGATIVE
 
 
 def _parser() -> argparse.ArgumentParser:
-    from dwamlib.sim.scene import RANDOMISED, SCENE_CHOICES, SHIFT_NAMES  # the scene's own names
-
     p = argparse.ArgumentParser(
         prog="python -m dwamlib",
         description=__doc__,
@@ -196,9 +195,7 @@ def _parser() -> argparse.ArgumentParser:
     )
 
     exp = sub.add_parser("experiment", help="one experiment on trained policies")
-    from dwamlib.eval.experiments import EXPERIMENTS
-
-    exp.add_argument("name", choices=list(EXPERIMENTS))
+    exp.add_argument("name", choices=EXPERIMENT_NAMES)
     exp.add_argument("--runs", required=True, help="a pipeline run folder (<variant>_s3/policy)")
     exp.add_argument("--out", required=True, help="folder for <name>.json / .md and the trials")
     exp.add_argument("--trials", type=POSITIVE_INT, default=10, help="trials per task")

@@ -533,7 +533,7 @@ COMMANDS = {
 
 
 def main() -> None:
-    from dwamlib.sim.scene import RANDOMISED, SCENE_CHOICES  # the scene's own names
+    from dwamlib.choices import RANDOMISED, SCENE_CHOICES  # the scene's own names
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)

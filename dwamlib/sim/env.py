@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from dwamlib.choices import RANDOMISED, SCENE_CHOICES
 from dwamlib.fr3 import (  # noqa: F401
     CONTROL_DT,
     CONTROL_HZ,
@@ -38,8 +39,6 @@ from dwamlib.sim.robot import FINGER_MAX, GRIP_SITE, joint_ids
 from dwamlib.sim.scene import (
     CARRIER_JOINTS,
     DISC_JOINT,
-    RANDOMISED,
-    SCENE_CHOICES,
     TARGET_KINDS,
     TIMESTEP,
     VISUAL_SHIFTS,

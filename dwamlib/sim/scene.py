@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from dwamlib.choices import SHIFT_NAMES, check_names
 from dwamlib.sim.robot import fr3_with_hand
 
 TIMESTEP = 0.002  # s, physics
@@ -69,9 +70,9 @@ VISUAL_SHIFTS = {
 }
 
 
-RANDOMISED = "randomised"  # a visual_shift: a new style per episode, drawn from its seed
-SHIFT_NAMES = tuple(k for k in VISUAL_SHIFTS if k is not None)  # the evaluation's shifts
-SCENE_CHOICES = (*SHIFT_NAMES, RANDOMISED)  # every visual_shift but None (the clean scene)
+# the evaluation's shifts and the CLI's choices (dwamlib.choices, which the parsers import
+# without MuJoCo) are these styles' names
+check_names("sim.scene.VISUAL_SHIFTS", (k for k in VISUAL_SHIFTS if k is not None), SHIFT_NAMES)
 
 
 def random_style(rng: np.random.Generator) -> VisualStyle:

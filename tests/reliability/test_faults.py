@@ -42,9 +42,11 @@ def test_zero_or_non_finite_options_are_refused_by_name(argv, option, capsys):
 
 
 def test_collect_offers_exactly_the_scenes_visual_shifts(capsys):
-    """``collect --visual-shift`` takes its choices from the scene module: every evaluation
-    shift and 'randomised', and a wrong name is refused with the list."""
-    from dwamlib.sim.scene import RANDOMISED, SCENE_CHOICES, VISUAL_SHIFTS
+    """``collect --visual-shift`` offers ``dwamlib.choices.SCENE_CHOICES``, which are the scene's
+    own styles (``sim.scene.VISUAL_SHIFTS``) and 'randomised'; a wrong name is refused with the
+    list."""
+    from dwamlib.choices import RANDOMISED, SCENE_CHOICES
+    from dwamlib.sim.scene import VISUAL_SHIFTS
 
     assert set(SCENE_CHOICES) == {k for k in VISUAL_SHIFTS if k is not None} | {RANDOMISED}
     for shift in SCENE_CHOICES:
@@ -54,6 +56,22 @@ def test_collect_offers_exactly_the_scenes_visual_shifts(capsys):
         _parser().parse_args(["collect", "--out", "x", "--visual-shift", "fog"])
     err = capsys.readouterr().err
     assert "fog" in err and all(repr(s) in err for s in SCENE_CHOICES)
+
+
+def test_cli_offers_exactly_the_registrys_experiments(capsys):
+    """``experiment NAME`` offers ``dwamlib.choices.EXPERIMENT_NAMES``, the registry's names in
+    its order (checked again when the registry is imported), and refuses another name."""
+    from dwamlib.choices import EXPERIMENT_NAMES, check_names
+    from dwamlib.eval.experiments import EXPERIMENTS
+
+    assert tuple(EXPERIMENTS) == EXPERIMENT_NAMES
+    for name in EXPERIMENT_NAMES:
+        assert _parser().parse_args(["experiment", name, "--runs", "r", "--out", "o"]).name == name
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["experiment", "ablations", "--runs", "r", "--out", "o"])
+    assert "ablations" in capsys.readouterr().err
+    with pytest.raises(RuntimeError, match="dwamlib/choices.py"):
+        check_names("a registry", ("ablation", "extra"), ("ablation",))
 
 
 # --------------------------------------------------------------------------------------------

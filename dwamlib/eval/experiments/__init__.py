@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from types import ModuleType
 
+from dwamlib.choices import EXPERIMENT_NAMES, check_names
 from dwamlib.eval.experiments import (
     ablation,
     execution,
@@ -97,6 +98,7 @@ EXPERIMENTS: dict[str, Experiment] = {
         Experiment("sweep", sweep, "motion-setting sweep", "sweep", "sweep_trials", "sweep_tasks"),
     )
 }
+check_names("eval.experiments.EXPERIMENTS", EXPERIMENTS, EXPERIMENT_NAMES)  # the CLI's choices
 
 
 def get_experiment(name: str) -> Experiment:
