@@ -136,7 +136,11 @@ def test_train_pipeline_quick_runs_every_stage_and_resumes(tmp_path):
     assert verify(tmp_path / "data") == ["vae/weights.safetensors"]
 
 
-def test_bench_train_quick_prints_every_stage():
-    res = run("bench", "train", "--quick")
+def test_bench_train_quick_prints_every_stage(tmp_path):
+    """Every stage is timed, in a scratch folder that is gone afterwards."""
+    import os
+
+    res = run("bench", "train", "--quick", env={**os.environ, "TMPDIR": str(tmp_path)})
+    assert not list(tmp_path.glob("dwam_*")), list(tmp_path.iterdir())
     for stage in ("vae", "teacher", "distill", "stage2", "stage3"):
         assert f"| {stage} |" in res.stdout

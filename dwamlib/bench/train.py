@@ -77,15 +77,12 @@ def _video_state():
     return DynamicWAM(ModelConfig.tiny()).video.state_dict()
 
 
-def run(steps: int = 20, batch: int = 16, quick: bool = False) -> dict:
+def _measure(root: str, steps: int, batch: int, quick: bool) -> dict:
     from dwamlib.model import ModelConfig
     from dwamlib.model.dynamicwam import VideoExpert
     from dwamlib.train import stages
     from dwamlib.train.workbench import small_setup
 
-    if quick:
-        steps, batch = 3, 4
-    root = tempfile.mkdtemp(prefix="dwam_bench_train_")
     ds, vae, batcher = small_setup(root, quick=True)
     res = {}
 
@@ -139,6 +136,16 @@ def run(steps: int = 20, batch: int = 16, quick: bool = False) -> dict:
             p.join()
         if os.path.exists(out):
             res["stage3_two_processes"] = {"samples_per_s": float(open(out).read())}
+    return res
+
+
+def run(steps: int = 20, batch: int = 16, quick: bool = False) -> dict:
+    """Time every training stage (and Stage 3 in two processes unless ``quick``) in a scratch
+    folder that is removed afterwards; prints and returns samples/s and peak memory."""
+    if quick:
+        steps, batch = 3, 4
+    with tempfile.TemporaryDirectory(prefix="dwam_bench_train_") as root:
+        res = _measure(root, steps, batch, quick)
     print(
         f"training throughput, tiny preset, batch {batch}, {steps} timed steps, "
         f"{torch.get_num_threads()} threads:"
