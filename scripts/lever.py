@@ -9,6 +9,8 @@ evaluate any policies on the study's fixed small protocol.
     python scripts/lever.py eval --policy L18_n05=data/levers/L18 --out runs/levers/eval \\
         --sampler action_noise_scale=0.5          # the same weights, sampled otherwise
     python scripts/lever.py grasp --policy L18=data/levers/L18  # where the gripper first shuts
+    python scripts/lever.py derive --data runs/levers/hold200 --setting D8 \\
+        --out runs/levers/hold200_D8            # the motion sweep's stride 8 on the same episodes
     python scripts/lever.py estimator --policy runs/levers/L8/policy --out runs/levers/L8e
     python scripts/lever.py token --policy L18=data/levers/L18  # the estimate; the truth instead
     python scripts/lever.py execution --policy L18=data/levers/L18 --out runs/levers/exec \\
@@ -102,6 +104,22 @@ def train(args) -> None:
         if cfg != init.cfg:
             raise SystemExit("--keep-norm trains the policy as it is: no new branch or layout")
         batcher = LatentBatcher.for_policy(ds, init, **kw)
+        if ds.motion_cfg != init.motion_cfg:  # derived data: the policy takes its motion setting
+            if ds.motion_cfg.history_count != init.motion_cfg.history_count:
+                raise SystemExit(
+                    f"{args.data} has K = {ds.motion_cfg.history_count} history intervals, "
+                    f"{args.init} K = {init.motion_cfg.history_count}: another K is another "
+                    "model (python -m dwamlib train --sweep)"
+                )
+            if ds.descriptor_stats is None:
+                raise SystemExit(f"{args.data} has no descriptor_stats.json")
+            # the descriptors of another stride or scale have statistics of their own
+            batcher.descriptor_stats = ds.descriptor_stats
+            print(
+                f"the motion setting of {args.data}: Delta {ds.motion_cfg.policy_stride}, "
+                f"{ds.motion_cfg.scale_label} (was Delta {init.motion_cfg.policy_stride}, "
+                f"{init.motion_cfg.scale_label}); its descriptor statistics"
+            )
     else:
         batcher = LatentBatcher(ds, init.vae, cfg, **kw)
     cached = len(batcher.latents)
@@ -145,6 +163,26 @@ def train(args) -> None:
         trained = Policy.load(Path(args.out) / "policy").with_hold_start(init.hold_start)
         trained.save(Path(args.out) / "policy")
     print(f"trained {args.out} in {(time.time() - t0) / 60:.1f} min")
+
+
+# the motion sweep's settings a trained policy can take without another model (the same K)
+DERIVABLE = ("D2", "D8", "p95", "fixed")
+
+
+def derive(args) -> None:
+    """The dataset with its history flow recomputed under one setting of the motion sweep
+    (``pipeline.sweep_settings`` around the data's own: stride D2 / D8, rendering scale p95 or
+    fixed at the data's mean p99 displacement); the episodes are linked. ``train --keep-norm``
+    on it gives the policy that setting and the new descriptor statistics. Resumable."""
+    from dwamlib.dataset import DemoDataset, derive_motion
+    from dwamlib.train.pipeline import default_fixed_scale, sweep_settings
+
+    base = DemoDataset(args.data, "train")
+    if base.descriptor_stats is None:
+        raise SystemExit(f"{args.data} has no descriptor_stats.json")
+    mcfg = sweep_settings(base.motion_cfg, default_fixed_scale(base.descriptor_stats))[args.setting]
+    out = derive_motion(args.data, args.out, mcfg, workers=args.workers)
+    print(f"{args.setting}: Delta {mcfg.policy_stride}, {mcfg.scale_label} -> {args.out}: {out}")
 
 
 def sampler_fields(specs: list[str]) -> dict:
@@ -529,6 +567,7 @@ COMMANDS = {
     "fit": fit,
     "grasp": grasp,
     "token": token,
+    "derive": derive,
 }
 
 
@@ -610,6 +649,11 @@ def main() -> None:
         action="store_true",
         help="drop the latent and frame branches (ModelConfig.aux_target_latents)",
     )
+    d = sub.add_parser("derive", help=derive.__doc__)
+    d.add_argument("--data", required=True, help="a dataset from collect")
+    d.add_argument("--setting", required=True, choices=DERIVABLE)
+    d.add_argument("--out", required=True)
+    d.add_argument("--workers", type=int, default=2)
     t = sub.add_parser("train")
     t.add_argument("--data", required=True)
     t.add_argument("--init", required=True, help="a policy folder to start from")
