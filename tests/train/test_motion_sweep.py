@@ -96,3 +96,39 @@ def test_fixed_scale_is_the_mean_p99_displacement(demo_root):
 def test_sweep_needs_a_trained_video_expert(demo_root, tmp_path):
     with pytest.raises(FileNotFoundError, match="distill"):
         run_motion_sweep(demo_root, tmp_path)
+
+
+def test_lever_derive_gives_a_trained_policy_the_datas_motion_setting(demo_root, tmp_path):
+    """``lever.py derive`` recomputes the flow under D8; ``train --keep-norm`` on it gives the
+    policy stride 8 and the derived descriptor statistics, and keeps its state normalisation."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from dwamlib.dataset import DemoDataset
+
+    lever = Path(__file__).resolve().parents[2] / "scripts" / "lever.py"
+    init = Policy.untrained(seed=0).save(tmp_path / "init")
+
+    def run(*args):
+        res = subprocess.run(
+            [sys.executable, str(lever), *args], capture_output=True, text=True, timeout=600
+        )
+        assert res.returncode == 0, res.stderr[-3000:]
+        return res.stdout
+
+    d8 = tmp_path / "d8"
+    run("derive", "--data", str(demo_root), "--setting", "D8", "--out", str(d8), "--workers", "1")
+    base, derived = DemoDataset(demo_root, "train"), DemoDataset(d8, "train")
+    assert (base.motion_cfg.policy_stride, derived.motion_cfg.policy_stride) == (4, 8)
+    assert not np.allclose(base.descriptor_stats.mean, derived.descriptor_stats.mean)
+    out = run(
+        "train", "--data", str(d8), "--init", str(init), "--out", str(tmp_path / "run"),
+        "--stage", "3", "--steps", "2", "--batch", "2", "--keep-norm", "--fixed-windows",
+        "--windows", "1", "--cache-dir", "", "--threads", "1",
+    )  # fmt: skip
+    assert "Delta 8" in out
+    trained, before = Policy.load(tmp_path / "run" / "policy"), Policy.load(init)
+    assert trained.motion_cfg == derived.motion_cfg
+    np.testing.assert_allclose(trained.descriptor_stats.mean, derived.descriptor_stats.mean)
+    np.testing.assert_allclose(trained.state_norm.mean, before.state_norm.mean)
