@@ -8,6 +8,7 @@ import pytest
 
 from dwamlib.baselines import REFERENCES
 from dwamlib.eval.artefacts import BUDGET_BYTES, verify
+from dwamlib.eval.experiments.visual import LEVEL1
 
 VARIANTS = ["static", "flow_only", "kinematic_only", "full"]
 
@@ -30,17 +31,18 @@ def test_reproduce_quick_writes_the_results_and_resumes(tmp_path):
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=1500)
     assert res.returncode == 0, res.stderr[-3000:]
     s = json.loads((results / "summary.json").read_text())
+    N = len(LEVEL1)  # quick mode: one trial on each level-1 task
     assert sorted(s["ablation"]) == sorted(VARIANTS)  # (JSON keys are written sorted)
     for v in VARIANTS:
         b = s["ablation"][v]
         assert set(b) == {"successes", "trials", "sr", "sr_ci95", "ms"}
-        assert b["trials"] == 12 and 0 <= b["successes"] <= 12
-        assert b["sr"] == 100 * b["successes"] / 12
+        assert b["trials"] == N and 0 <= b["successes"] <= N
+        assert b["sr"] == 100 * b["successes"] / N
         lo, hi = b["sr_ci95"]
         assert 0 <= lo <= b["sr"] <= hi <= 100
     refs = s["references"]  # trained on the same demonstrations, the same protocol
     assert sorted(refs) == sorted(REFERENCES)
-    assert all(b["trials"] == 12 for b in refs.values())
+    assert all(b["trials"] == N for b in refs.values())
     assert sorted(s["execution"]) == ["realcore", "rtc", "rtc_paper", "sync"]
     assert s["execution"]["rtc"]["guided_cost"] > 1  # the guided rows paid for their VJP
     assert s["execution"]["sync"]["timing_offset_ms"] > s["execution"]["rtc"]["timing_offset_ms"]
@@ -53,7 +55,7 @@ def test_reproduce_quick_writes_the_results_and_resumes(tmp_path):
     assert s["reconstruction"]["steps"] == 10 and s["query_latency"]["total"]["mean_ms"] > 0
     # the rgb control reuses the ablation's flow_only trials (same seeds and protocol)
     assert s["rgb_control"]["flow_only"] == s["ablation"]["flow_only"]
-    assert s["rgb_control"]["rgb_history"]["trials"] == 12
+    assert s["rgb_control"]["rgb_history"]["trials"] == N
     sweep = s["history_sweep"]
     assert sorted(sweep) == sorted(["base", "K2", "K8", "D2", "D8", "p95", "fixed"])
     assert (sweep["K8"]["K"], sweep["D2"]["Delta"], sweep["p95"]["scale"]) == (8, 2, "p95")

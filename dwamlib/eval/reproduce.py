@@ -51,6 +51,7 @@ class ReproduceConfig:
             sweep_trials=1,
             sweep_tasks=("line_cube",),
             max_seconds=6.0,
+            tasks=LEVEL1,  # the four level-1 tasks: every row, reference and demonstration
         )
 
     @property
