@@ -59,6 +59,13 @@ RGB_ROWS = {
 }
 
 
+def descriptor_stats(ds, path):
+    """The dataset's descriptor statistics, or an exit that names the folder without them."""
+    if ds.descriptor_stats is None:
+        raise SystemExit(f"{path} has no descriptor_stats.json")
+    return ds.descriptor_stats
+
+
 def train(args) -> None:
     import torch
 
@@ -111,10 +118,8 @@ def train(args) -> None:
                     f"{args.init} K = {init.motion_cfg.history_count}: another K is another "
                     "model (python -m dwamlib train --sweep)"
                 )
-            if ds.descriptor_stats is None:
-                raise SystemExit(f"{args.data} has no descriptor_stats.json")
             # the descriptors of another stride or scale have statistics of their own
-            batcher.descriptor_stats = ds.descriptor_stats
+            batcher.descriptor_stats = descriptor_stats(ds, args.data)
             print(
                 f"the motion setting of {args.data}: Delta {ds.motion_cfg.policy_stride}, "
                 f"{ds.motion_cfg.scale_label} (was Delta {init.motion_cfg.policy_stride}, "
@@ -178,9 +183,8 @@ def derive(args) -> None:
     from dwamlib.train.pipeline import default_fixed_scale, sweep_settings
 
     base = DemoDataset(args.data, "train")
-    if base.descriptor_stats is None:
-        raise SystemExit(f"{args.data} has no descriptor_stats.json")
-    mcfg = sweep_settings(base.motion_cfg, default_fixed_scale(base.descriptor_stats))[args.setting]
+    fixed = default_fixed_scale(descriptor_stats(base, args.data))
+    mcfg = sweep_settings(base.motion_cfg, fixed)[args.setting]
     out = derive_motion(args.data, args.out, mcfg, workers=args.workers)
     print(f"{args.setting}: Delta {mcfg.policy_stride}, {mcfg.scale_label} -> {args.out}: {out}")
 

@@ -1,5 +1,6 @@
 """The wall-clock runtime: the policy in its own process, watchdog, hung and failing policies."""
 
+import itertools
 import os
 import time
 
@@ -22,6 +23,12 @@ def _gone(pid) -> bool:
     return False
 
 
+def _queued_when_asked(tr, chunk) -> int:
+    """The actions still queued at the tick ``chunk`` was asked for (0 if that tick was missed)."""
+    at = {s: i for i, s in enumerate(tr.steps)}
+    return tr.queue_len[at[chunk["obs_step"]]] if chunk["obs_step"] in at else 0
+
+
 def _unexplained_idle_ticks(tr) -> list[int]:
     """The idle ticks after the first executed one that neither a late chunk nor a stall of the
     loop explains. Each idle tick waits for the next chunk; that chunk was late if its round trip
@@ -29,7 +36,6 @@ def _unexplained_idle_ticks(tr) -> list[int]:
     missed periods (a gap in ``tr.steps``: their actions were dropped) since then."""
     first = tr.executed.index(True)
     steps = tr.steps
-    at = {s: i for i, s in enumerate(steps)}
     stalls = [steps[j] for j in range(1, len(steps)) if steps[j] - steps[j - 1] > 1]
     out = []
     for i in range(first + 1, len(steps)):
@@ -40,8 +46,7 @@ def _unexplained_idle_ticks(tr) -> list[int]:
         if not nxt:  # the run ended while it waited
             continue
         c = min(nxt, key=lambda c: c["arrival"])
-        queued = tr.queue_len[at[c["obs_step"]]] if c["obs_step"] in at else 0
-        late = c["arrival"] - c["obs_step"] > queued
+        late = c["arrival"] - c["obs_step"] > _queued_when_asked(tr, c)
         stalled = any(c["obs_step"] < g <= s for g in stalls)
         if not (late or stalled):
             out.append(s)
@@ -62,8 +67,7 @@ def test_realtime_episode_asks_for_each_chunk_while_the_last_one_runs(policy):
     # miss periods (their actions are dropped); each idle tick must be explained by one of the
     # two. An execution that waits for its chunks asks with an empty queue and idles on every
     # query however fast it is (execution="sync" asks with 0 actions queued, idling 4-5 ticks)
-    at = {s: i for i, s in enumerate(tr.steps)}
-    queued = [tr.queue_len[at[c["obs_step"]]] for c in tr.chunks[1:]]
+    queued = [_queued_when_asked(tr, c) for c in tr.chunks[1:]]
     assert min(queued) >= 1, queued
     unexplained = _unexplained_idle_ticks(tr)
     assert unexplained == [], (unexplained, out)
@@ -124,13 +128,10 @@ def test_watchdog_holds_position_when_inference_stalls(policy):
     dry = [i for i in idle if i > first]
     # the stall: the longest run of consecutive idle ticks (a stall of the shared machine can
     # leave a stray idle tick elsewhere)
-    runs, start = [], None
-    for j, i in enumerate(dry):
-        if start is None or i != dry[j - 1] + 1:
-            start = i
-        runs.append((i - start + 1, start, i))
-    n, lo, hi = max(runs)
-    assert n >= 5  # the queue ran dry while the query stalled
+    runs = [[i for _, i in g] for _, g in itertools.groupby(enumerate(dry), lambda p: p[1] - p[0])]
+    stall = max(runs, key=len)
+    lo, hi = stall[0], stall[-1]
+    assert len(stall) >= 5  # the queue ran dry while the query stalled
     held = np.asarray(tr.q[lo - 1 : hi + 1])
     assert np.all(held == held[0])  # and the command stayed where it was
     assert out["timeouts"] >= 1
