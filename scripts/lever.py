@@ -57,6 +57,15 @@ RGB_ROWS = {
     "flow_only_nopast": "flow_only_nopast_240",
     "rgb_history_nopast": "rgb_history_nopast_240",
 }
+# The motion sweep under the same recipe (scripts/recipe_sweep.sh SETTING): L18 is the base
+# setting (K 4, Delta 4, p99); every other setting keeps K.
+SWEEP_ROWS = {
+    "base": "L18_240",
+    "D2": "sweep_D2_240",
+    "D8": "sweep_D8_240",
+    "p95": "sweep_p95_240",
+    "fixed": "sweep_fixed_240",
+}
 
 
 def descriptor_stats(ds, path):
@@ -411,7 +420,9 @@ def table(args) -> None:
     """The newest row of every policy in ``--log`` as a markdown table (``--out`` .md); with
     ``--summary``, the rows into that summary.json ("levers", "references"), the ablation under
     L18's recipe (``RECIPE_ROWS``: "ablation_recipe", and ``ablation_recipe.md`` beside
-    ``--out``) and the RGB control under it (``RGB_ROWS``: "rgb_control_recipe", its .md)."""
+    ``--out``), the RGB control under it (``RGB_ROWS``: "rgb_control_recipe", its .md) and the
+    motion sweep under it (``SWEEP_ROWS``: "sweep_recipe", its .md, once a setting beside the
+    base is measured)."""
     from dwamlib.eval.tables import MS, SR, TRIALS, Column, name
     from dwamlib.eval.tables import table as md_table
     from dwamlib.utils.io import atomic_write_text
@@ -435,14 +446,22 @@ def table(args) -> None:
         from dwamlib.eval.experiments.ablation import paper_column
         from dwamlib.eval.tables import success_table
 
-        for block, names in (("ablation_recipe", RECIPE_ROWS), ("rgb_control_recipe", RGB_ROWS)):
+        blocks = (
+            ("ablation_recipe", RECIPE_ROWS, "variant"),
+            ("rgb_control_recipe", RGB_ROWS, "variant"),
+            ("sweep_recipe", SWEEP_ROWS, "setting"),
+        )
+        for block, names, label in blocks:
             recipe = {v: rows[r] for v, r in names.items() if r in rows}
-            summary[block] = {
-                v: {**{k: r[k] for k in keep}, "row": names[v], "levels": r["levels"]}
-                for v, r in recipe.items()
-            }
+            if block == "sweep_recipe" and set(recipe) <= {"base"}:
+                recipe = {}  # no setting measured beside the base
+            summary.pop(block, None)
             if recipe:  # the paper's tables, on the competent policies
-                md = success_table(recipe, "variant", paper_column(recipe))
+                summary[block] = {
+                    v: {**{k: r[k] for k in keep}, "row": names[v], "levels": r["levels"]}
+                    for v, r in recipe.items()
+                }
+                md = success_table(recipe, label, paper_column(recipe))
                 if args.out:
                     atomic_write_text(Path(args.out).with_name(f"{block}.md"), md + "\n")
                 print(md)

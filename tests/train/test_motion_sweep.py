@@ -132,3 +132,42 @@ def test_lever_derive_gives_a_trained_policy_the_datas_motion_setting(demo_root,
     assert trained.motion_cfg == derived.motion_cfg
     np.testing.assert_allclose(trained.descriptor_stats.mean, derived.descriptor_stats.mean)
     np.testing.assert_allclose(trained.state_norm.mean, before.state_norm.mean)
+
+
+def test_lever_table_sets_the_motion_sweep_beside_its_base(tmp_path):
+    """``lever.py table --summary`` gives the sweep under L18's recipe its own block (L18 as the
+    base setting) once a setting beside the base is measured, and not before."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    lever = Path(__file__).resolve().parents[2] / "scripts" / "lever.py"
+
+    def row(policy, successes):
+        block = {"successes": successes, "trials": 240, "sr": successes / 2.4,
+                 "sr_ci95": [0.0, 100.0], "ms": 50.0}  # fmt: skip
+        levels = {str(k): {**block, "successes": successes // 3, "trials": 80} for k in (1, 2, 3)}
+        return {"policy": policy, "note": policy, **block, "levels": levels}
+
+    log, summary = tmp_path / "log.jsonl", tmp_path / "summary.json"
+    summary.write_text(json.dumps({"meta": {}}))
+
+    def table(*rows):
+        log.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        res = subprocess.run(
+            [sys.executable, str(lever), "table", "--log", str(log), "--summary", str(summary),
+             "--out", str(tmp_path / "levers.md")],
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert res.returncode == 0, res.stderr[-3000:]
+        return json.loads(summary.read_text())
+
+    assert "sweep_recipe" not in table(row("L18_240", 131))
+    sweep = table(row("L18_240", 131), row("sweep_D8_240", 100))["sweep_recipe"]
+    assert {k: (v["row"], v["successes"]) for k, v in sweep.items()} == {
+        "base": ("L18_240", 131),
+        "D8": ("sweep_D8_240", 100),
+    }
+    md = (tmp_path / "sweep_recipe.md").read_text()
+    assert "| setting |" in md and "| D8 | 41.7" in md
