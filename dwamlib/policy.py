@@ -203,16 +203,17 @@ class Policy:
             self.meta.pop("hold_start", None)
         return self
 
-    def with_model(self, model: DynamicWAM) -> Policy:
+    def with_model(self, model: DynamicWAM, motion_cfg: MotionConfig | None = None) -> Policy:
         """A policy serving ``model`` with this one's VAE, statistics, normalisation, motion
-        configuration, text encoder, camera and metadata (e.g. a grown estimator)."""
+        configuration (or ``motion_cfg``, e.g. for a model converted to another K), text
+        encoder, camera and metadata (e.g. a grown estimator)."""
         return Policy(
             model,
             self.vae,
             descriptor_stats=self.descriptor_stats,
             state_norm=self.state_norm,
             action_norm=self.action_norm,
-            motion_cfg=self.motion_cfg,
+            motion_cfg=motion_cfg or self.motion_cfg,
             text_encoder=self.text,
             camera=self.camera,
             meta=dict(self.meta),

@@ -58,9 +58,11 @@ RGB_ROWS = {
     "rgb_history_nopast": "rgb_history_nopast_240",
 }
 # The motion sweep under the same recipe (scripts/recipe_sweep.sh SETTING): L18 is the base
-# setting (K 4, Delta 4, p99); every other setting keeps K.
+# setting (K 4, Delta 4, p99); K2 / K8 convert L18's weights to another K (convert_history).
 SWEEP_ROWS = {
     "base": "L18_240",
+    "K2": "sweep_K2_240",
+    "K8": "sweep_K8_240",
     "D2": "sweep_D2_240",
     "D8": "sweep_D8_240",
     "p95": "sweep_p95_240",
@@ -90,6 +92,11 @@ def train(args) -> None:
     init = Policy.load(args.init)
     ds = DemoDataset(args.data, "train")
     args.variant = args.variant or init.cfg.variant
+    k = ds.motion_cfg.history_count
+    if args.keep_norm and k != init.cfg.history_count:  # derived data of another K (K2, K8)
+        print(f"K {init.cfg.history_count} -> {k}: converted from the weights of {args.init}")
+        model = stages.convert_history(init.model, k)
+        init = init.with_model(model, replace(init.motion_cfg, history_count=k))
     if args.variant != init.cfg.variant or args.no_past:  # the trunk serving another variant
         print(f"{args.variant}: converted from the {init.cfg.variant} weights of {args.init}")
         past = False if args.no_past else None
@@ -121,16 +128,10 @@ def train(args) -> None:
             raise SystemExit("--keep-norm trains the policy as it is: no new branch or layout")
         batcher = LatentBatcher.for_policy(ds, init, **kw)
         if ds.motion_cfg != init.motion_cfg:  # derived data: the policy takes its motion setting
-            if ds.motion_cfg.history_count != init.motion_cfg.history_count:
-                raise SystemExit(
-                    f"{args.data} has K = {ds.motion_cfg.history_count} history intervals, "
-                    f"{args.init} K = {init.motion_cfg.history_count}: another K is another "
-                    "model (python -m dwamlib train --sweep)"
-                )
-            # the descriptors of another stride or scale have statistics of their own
+            # the descriptors of another K, stride or scale have statistics of their own
             batcher.descriptor_stats = descriptor_stats(ds, args.data)
             print(
-                f"the motion setting of {args.data}: Delta {ds.motion_cfg.policy_stride}, "
+                f"the motion setting of {args.data}: K {k}, Delta {ds.motion_cfg.policy_stride}, "
                 f"{ds.motion_cfg.scale_label} (was Delta {init.motion_cfg.policy_stride}, "
                 f"{init.motion_cfg.scale_label}); its descriptor statistics"
             )
@@ -179,15 +180,16 @@ def train(args) -> None:
     print(f"trained {args.out} in {(time.time() - t0) / 60:.1f} min")
 
 
-# the motion sweep's settings a trained policy can take without another model (the same K)
-DERIVABLE = ("D2", "D8", "p95", "fixed")
+# the motion sweep's settings a trained policy can take: K2 / K8 through stages.convert_history
+DERIVABLE = ("K2", "K8", "D2", "D8", "p95", "fixed")
 
 
 def derive(args) -> None:
     """The dataset with its history flow recomputed under one setting of the motion sweep
-    (``pipeline.sweep_settings`` around the data's own: stride D2 / D8, rendering scale p95 or
-    fixed at the data's mean p99 displacement); the episodes are linked. ``train --keep-norm``
-    on it gives the policy that setting and the new descriptor statistics. Resumable."""
+    (``pipeline.sweep_settings`` around the data's own: history length K2 / K8, stride D2 /
+    D8, rendering scale p95 or fixed at the data's mean p99 displacement); the episodes are
+    linked. ``train --keep-norm`` on it gives the policy that setting (another K converts its
+    weights, ``stages.convert_history``) and the new descriptor statistics. Resumable."""
     from dwamlib.dataset import DemoDataset, derive_motion
     from dwamlib.train.pipeline import default_fixed_scale, sweep_settings
 
@@ -195,7 +197,10 @@ def derive(args) -> None:
     fixed = default_fixed_scale(descriptor_stats(base, args.data))
     mcfg = sweep_settings(base.motion_cfg, fixed)[args.setting]
     out = derive_motion(args.data, args.out, mcfg, workers=args.workers)
-    print(f"{args.setting}: Delta {mcfg.policy_stride}, {mcfg.scale_label} -> {args.out}: {out}")
+    print(
+        f"{args.setting}: K {mcfg.history_count}, Delta {mcfg.policy_stride}, "
+        f"{mcfg.scale_label} -> {args.out}: {out}"
+    )
 
 
 def sampler_fields(specs: list[str]) -> dict:

@@ -1,16 +1,17 @@
 #!/bin/sh
 # The motion sweep on the competent policies (README "Competent policies: the lever log"): L18
-# under one motion setting of the paper's sensitivity study that keeps its K (stride D2 / D8,
-# rendering scale p95 or fixed; pipeline.sweep_settings): hold200's history flow recomputed
+# under one motion setting of the paper's sensitivity study (history length K2 / K8, stride
+# D2 / D8, rendering scale p95 or fixed; pipeline.sweep_settings): hold200's history flow recomputed
 # under the setting (lever.py derive: the episodes linked), then L18's recipe on it as for a
 # variant (scripts/recipe_variant.sh): 2,500 Stage-3 steps with L18's normalisation and the
 # derived data's descriptor statistics (train --keep-norm adopts the data's motion setting),
 # two rounds of the pixel estimator refitted on the policy's own rollouts, 240 trials.
 #   sh scripts/recipe_sweep.sh D8     # about 2 h 20 min on 2 cores (D8 measured); resumes
-# K2 and K8 change the model's input (another number of flow frames and kinematic tokens):
-# the tiny pipeline's sweep trains them from scratch (python -m dwamlib train --sweep).
+# K2 and K8 change the model's input (another number of flow frames, kinematic tokens and past
+# head frames): train --keep-norm converts L18's weights (stages.convert_history: the newest
+# intervals keep theirs; K8's older frames start at zero weight in the estimator).
 set -e
-S=${1:?usage: sh scripts/recipe_sweep.sh D2|D8|p95|fixed}
+S=${1:?usage: sh scripts/recipe_sweep.sh K2|K8|D2|D8|p95|fixed}
 N=sweep_$S
 export MUJOCO_GL=egl HF_HUB_OFFLINE=1
 R=${RUNS:-runs/levers}

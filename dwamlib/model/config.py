@@ -290,6 +290,11 @@ class ModelConfig:
         """The same model on another camera layout (its latent grid follows the frame size)."""
         return replace(self, **_fit_views(self.vae, tuple(views)))
 
+    def with_history(self, history_count: int) -> ModelConfig:
+        """The same model on K = ``history_count`` history intervals (the motion sweep's K2 /
+        K8, DESIGN section 8): its condition latent frame count follows K (K 8 -> 3)."""
+        return replace(self, **_fit_condition({"vae": self.vae}, {"history_count": history_count}))
+
     @property
     def tokens_per_latent_frame(self) -> int:
         return (self.latent_grid[0] // self.patch[1]) * (self.latent_grid[1] // self.patch[2])

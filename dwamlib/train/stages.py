@@ -469,6 +469,52 @@ def convert_variant(model: DynamicWAM, variant: str, *, past: bool | None = None
     return new
 
 
+def convert_history(model: DynamicWAM, history_count: int) -> DynamicWAM:
+    """``model``'s weights on K = ``history_count`` history intervals at the same stride (the
+    motion sweep's K2 / K8 on a trained policy, issue 15: another K without training from
+    scratch). Only two tensors depend on K; both index the intervals oldest first, so the K'
+    newest intervals keep their weights: the kinematic tokens' interval-position embeddings
+    (the intervals a longer history adds, further back, start from the oldest one's) and, with
+    ``aux_target_past``, the pixel estimator's first convolution over the past head frames
+    (a longer history's extra frames start at zero weight, so the estimator reads exactly what
+    it read before; a shorter one drops the oldest frames' channels, as if they were grey). The
+    3D RoPE takes the other number of condition latent frames (K 8 -> 3). An estimator branch
+    on every condition latent frame (``aux_target_latents``) is refused when that number
+    changes: its input layer would be another layer."""
+    src = model.cfg
+    if not src.uses_flow:
+        raise ValueError(f"convert_history: the {src.variant} model has no history to resize")
+    if history_count < 1:
+        raise ValueError(f"convert_history: history_count must be >= 1, got {history_count}")
+    cfg = src.with_history(history_count)
+    latents = src.aux_target_size and src.aux_target_latents  # an estimator with that branch
+    if latents and cfg.condition_latent_frames != src.condition_latent_frames:
+        raise ValueError(
+            "convert_history: the estimator's latent branch reads every condition latent frame, "
+            f"{src.condition_latent_frames} at K {src.history_count}, "
+            f"{cfg.condition_latent_frames} at K {history_count}"
+        )
+    k0, k1 = src.history_count, history_count
+    new = DynamicWAM(cfg)
+    state = model.state_dict()
+    pos = "action.kinematic.position"
+    if pos in state:
+        p = state[pos]  # (K, d), oldest first
+        state[pos] = torch.cat([p[:1].expand(max(0, k1 - k0), -1), p[max(0, k0 - k1) :]])
+    first = "action.target_estimator.pixel_net.0.weight"
+    if first in state and src.aux_target_past:
+        # channels: the current frame (3), the K past frames (3 K, oldest first), two coordinates
+        w = state[first]
+        past = w[:, 3 : 3 + 3 * k0]
+        if k1 > k0:
+            past = torch.cat([past.new_zeros(w.shape[0], 3 * (k1 - k0), *w.shape[2:]), past], 1)
+        else:
+            past = past[:, 3 * (k0 - k1) :]
+        state[first] = torch.cat([w[:, :3], past, w[:, -2:]], dim=1)
+    new.load_state_dict(state, strict=True)
+    return new
+
+
 def train_policy(
     batcher: LatentBatcher,
     run: str | Path,

@@ -100,7 +100,8 @@ def test_sweep_needs_a_trained_video_expert(demo_root, tmp_path):
 
 def test_lever_derive_gives_a_trained_policy_the_datas_motion_setting(demo_root, tmp_path):
     """``lever.py derive`` recomputes the flow under D8; ``train --keep-norm`` on it gives the
-    policy stride 8 and the derived descriptor statistics, and keeps its state normalisation."""
+    policy stride 8 and the derived descriptor statistics, and keeps its state normalisation;
+    under K8 it converts the policy's weights to 8 history intervals."""
     import subprocess
     import sys
     from pathlib import Path
@@ -132,6 +133,19 @@ def test_lever_derive_gives_a_trained_policy_the_datas_motion_setting(demo_root,
     assert trained.motion_cfg == derived.motion_cfg
     np.testing.assert_allclose(trained.descriptor_stats.mean, derived.descriptor_stats.mean)
     np.testing.assert_allclose(trained.state_norm.mean, before.state_norm.mean)
+    # K8: another number of flow frames and kinematic tokens; the weights are converted
+    k8 = tmp_path / "k8"
+    run("derive", "--data", str(demo_root), "--setting", "K8", "--out", str(k8), "--workers", "1")
+    out = run(
+        "train", "--data", str(k8), "--init", str(init), "--out", str(tmp_path / "run8"),
+        "--stage", "3", "--steps", "2", "--batch", "2", "--keep-norm", "--fixed-windows",
+        "--windows", "1", "--cache-dir", "", "--threads", "1",
+    )  # fmt: skip
+    assert "K 4 -> 8" in out
+    eight = Policy.load(tmp_path / "run8" / "policy")
+    assert eight.cfg.history_count == eight.motion_cfg.history_count == 8
+    assert eight.cfg.condition_latent_frames == 3
+    assert eight.motion_cfg == DemoDataset(k8, "train").motion_cfg
 
 
 def test_lever_table_sets_the_motion_sweep_beside_its_base(tmp_path):

@@ -332,3 +332,65 @@ def test_convert_variant_carries_the_trunk_and_drops_what_the_variant_lacks(batc
         stages.convert_variant(full, "static", past=True)
     with pytest.raises(ValueError, match="kinematic"):
         stages.convert_variant(static, "full")
+
+
+def test_convert_history_keeps_the_newest_intervals_weights(batcher):
+    from dataclasses import replace
+
+    cfg = replace(
+        batcher.cfg,
+        aux_target_size=6,
+        aux_target_mode="token",
+        aux_target_latents=False,
+        aux_target_pixels=True,
+        aux_target_past=True,
+    )
+    torch.manual_seed(0)
+    four = DynamicWAM(cfg).eval()
+    torch.nn.init.normal_(four.action.target_estimator.pixel_mlp[-1].weight, std=0.2)
+    eight = stages.convert_history(four, 8).eval()
+    two = stages.convert_history(four, 2).eval()
+    assert (eight.cfg.history_count, eight.cfg.condition_latent_frames) == (8, 3)
+    assert (two.cfg.history_count, two.cfg.condition_latent_frames, two.cfg.condition_pad) == (
+        2,
+        2,
+        2,
+    )
+    pos = four.action.kinematic.position.detach()  # (K, d), oldest first
+    torch.testing.assert_close(eight.action.kinematic.position[4:].detach(), pos)
+    torch.testing.assert_close(eight.action.kinematic.position[:4].detach(), pos[:1].expand(4, -1))
+    torch.testing.assert_close(two.action.kinematic.position.detach(), pos[2:])
+    # the estimator: K 8 reads the 4 newest past frames as before whatever the 4 older ones
+    # show; K 2 reads the 2 newest as K 4 did with the 2 oldest grey (zero after centring)
+    fh, fw = cfg.frame_size
+    cur, past = torch.rand(2, 3, fh, fw), torch.rand(2, 3 * 4, fh, fw)
+    state = torch.randn(2, cfg.state_size)
+    lat = torch.zeros(2, cfg.latent_channels, 1, *cfg.latent_grid)
+
+    def est(model, *frames):
+        return model.action.target_estimator(lat, None, state, torch.cat(frames, 1))
+
+    want = est(four, cur, past)
+    assert want.abs().sum() > 0
+    torch.testing.assert_close(est(eight, cur, torch.rand(2, 3 * 4, fh, fw), past), want)
+    grey = torch.full((2, 3 * 2, fh, fw), 0.5)
+    torch.testing.assert_close(est(two, cur, past[:, 6:]), est(four, cur, grey, past[:, 6:]))
+    # there and back: K 4 -> 8 -> 4 is the model it started from
+    torch.testing.assert_close(stages.convert_history(eight, 4).state_dict(), four.state_dict())
+    # the converted model runs on K 8 inputs: 3 condition latent frames, 8 kinematic tokens
+    x, fut, act, _ = batcher.inputs([(0, 5), (1, 9)])
+    b = x.batch
+    x8 = replace(
+        x,
+        cond_latents=torch.cat([x.cond_latents, x.cond_latents[:, :, -1:]], dim=2),
+        features=torch.cat([x.features, x.features], dim=1),
+        interval_valid=torch.cat([x.interval_valid, x.interval_valid], dim=1),
+        acceleration_valid=torch.cat([x.acceleration_valid, x.acceleration_valid], dim=1),
+        image=torch.rand(b, 3 * 9, fh, fw),
+    )
+    s = torch.full((b,), 0.5)
+    assert torch.isfinite(eight(x8, fut, s, act, s).u_action).all()
+    with pytest.raises(ValueError, match="no history"):
+        stages.convert_history(stages.convert_variant(four, "static"), 8)
+    with pytest.raises(ValueError, match="latent branch"):
+        stages.convert_history(DynamicWAM(replace(cfg, aux_target_latents=True)), 8)
