@@ -118,16 +118,19 @@ def test_lever_derive_gives_a_trained_policy_the_datas_motion_setting(demo_root,
         assert res.returncode == 0, res.stderr[-3000:]
         return res.stdout
 
+    def train(data, out):  # two steps of L18's recipe on derived data, from ``init``
+        return run(
+            "train", "--data", str(data), "--init", str(init), "--out", str(out),
+            "--stage", "3", "--steps", "2", "--batch", "2", "--keep-norm", "--fixed-windows",
+            "--windows", "1", "--cache-dir", "", "--threads", "1",
+        )  # fmt: skip
+
     d8 = tmp_path / "d8"
     run("derive", "--data", str(demo_root), "--setting", "D8", "--out", str(d8), "--workers", "1")
     base, derived = DemoDataset(demo_root, "train"), DemoDataset(d8, "train")
     assert (base.motion_cfg.policy_stride, derived.motion_cfg.policy_stride) == (4, 8)
     assert not np.allclose(base.descriptor_stats.mean, derived.descriptor_stats.mean)
-    out = run(
-        "train", "--data", str(d8), "--init", str(init), "--out", str(tmp_path / "run"),
-        "--stage", "3", "--steps", "2", "--batch", "2", "--keep-norm", "--fixed-windows",
-        "--windows", "1", "--cache-dir", "", "--threads", "1",
-    )  # fmt: skip
+    out = train(d8, tmp_path / "run")
     assert "Delta 8" in out
     trained, before = Policy.load(tmp_path / "run" / "policy"), Policy.load(init)
     assert trained.motion_cfg == derived.motion_cfg
@@ -136,11 +139,7 @@ def test_lever_derive_gives_a_trained_policy_the_datas_motion_setting(demo_root,
     # K8: another number of flow frames and kinematic tokens; the weights are converted
     k8 = tmp_path / "k8"
     run("derive", "--data", str(demo_root), "--setting", "K8", "--out", str(k8), "--workers", "1")
-    out = run(
-        "train", "--data", str(k8), "--init", str(init), "--out", str(tmp_path / "run8"),
-        "--stage", "3", "--steps", "2", "--batch", "2", "--keep-norm", "--fixed-windows",
-        "--windows", "1", "--cache-dir", "", "--threads", "1",
-    )  # fmt: skip
+    out = train(k8, tmp_path / "run8")
     assert "K 4 -> 8" in out
     eight = Policy.load(tmp_path / "run8" / "policy")
     assert eight.cfg.history_count == eight.motion_cfg.history_count == 8

@@ -290,17 +290,23 @@ def test_a_widened_action_ffn_acts_as_before_and_then_learns(batcher):
         widen_action_ffn(base, old // 2)
 
 
-def test_convert_variant_carries_the_trunk_and_drops_what_the_variant_lacks(batcher):
+def pixel_estimator_cfg(cfg):
+    """``cfg`` with L18's target estimator: a token from the pixels and the K past head frames."""
     from dataclasses import replace
 
-    cfg = replace(
-        batcher.cfg,
+    return replace(
+        cfg,
         aux_target_size=6,
         aux_target_mode="token",
         aux_target_latents=False,
         aux_target_pixels=True,
         aux_target_past=True,
     )
+
+
+def test_convert_variant_carries_the_trunk_and_drops_what_the_variant_lacks(batcher):
+
+    cfg = pixel_estimator_cfg(batcher.cfg)
     torch.manual_seed(0)
     full = DynamicWAM(cfg).eval()
     torch.nn.init.normal_(full.action.target_estimator.pixel_mlp[-1].weight, std=0.2)
@@ -337,14 +343,7 @@ def test_convert_variant_carries_the_trunk_and_drops_what_the_variant_lacks(batc
 def test_convert_history_keeps_the_newest_intervals_weights(batcher):
     from dataclasses import replace
 
-    cfg = replace(
-        batcher.cfg,
-        aux_target_size=6,
-        aux_target_mode="token",
-        aux_target_latents=False,
-        aux_target_pixels=True,
-        aux_target_past=True,
-    )
+    cfg = pixel_estimator_cfg(batcher.cfg)
     torch.manual_seed(0)
     four = DynamicWAM(cfg).eval()
     torch.nn.init.normal_(four.action.target_estimator.pixel_mlp[-1].weight, std=0.2)
