@@ -458,9 +458,7 @@ def convert_variant(model: DynamicWAM, variant: str, *, past: bool | None = None
     }
     first = "action.target_estimator.pixel_net.0.weight"
     if first in state and state[first].shape != own[first].shape:
-        # channels: the current frame (3), the K past frames (3 K), the two coordinates
-        w = state[first]
-        state[first] = torch.cat([w[:, :3], w[:, -2:]], dim=1)
+        state[first] = _resize_past_channels(state[first], src.history_count, 0)
     for k, v in state.items():
         if k not in own or own[k].shape != v.shape:
             got = tuple(own[k].shape) if k in own else None
@@ -503,16 +501,21 @@ def convert_history(model: DynamicWAM, history_count: int) -> DynamicWAM:
         state[pos] = torch.cat([p[:1].expand(max(0, k1 - k0), -1), p[max(0, k0 - k1) :]])
     first = "action.target_estimator.pixel_net.0.weight"
     if first in state and src.aux_target_past:
-        # channels: the current frame (3), the K past frames (3 K, oldest first), two coordinates
-        w = state[first]
-        past = w[:, 3 : 3 + 3 * k0]
-        if k1 > k0:
-            past = torch.cat([past.new_zeros(w.shape[0], 3 * (k1 - k0), *w.shape[2:]), past], 1)
-        else:
-            past = past[:, 3 * (k0 - k1) :]
-        state[first] = torch.cat([w[:, :3], past, w[:, -2:]], dim=1)
+        state[first] = _resize_past_channels(state[first], k0, k1)
     new.load_state_dict(state, strict=True)
     return new
+
+
+def _resize_past_channels(w: torch.Tensor, k0: int, k1: int) -> torch.Tensor:
+    """The pixel estimator's first convolution ``w`` over k0 past head frames, on k1: its input
+    channels are the current frame (3), the K past frames (3 K, oldest first) and the two
+    coordinates; the k1 newest frames keep their weights, older ones added start at zero."""
+    past = w[:, 3 : 3 + 3 * k0]
+    if k1 > k0:
+        past = torch.cat([past.new_zeros(w.shape[0], 3 * (k1 - k0), *w.shape[2:]), past], 1)
+    else:
+        past = past[:, 3 * (k0 - k1) :]
+    return torch.cat([w[:, :3], past, w[:, -2:]], dim=1)
 
 
 def train_policy(

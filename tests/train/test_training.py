@@ -305,7 +305,6 @@ def pixel_estimator_cfg(cfg):
 
 
 def test_convert_variant_carries_the_trunk_and_drops_what_the_variant_lacks(batcher):
-
     cfg = pixel_estimator_cfg(batcher.cfg)
     torch.manual_seed(0)
     full = DynamicWAM(cfg).eval()
