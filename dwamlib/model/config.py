@@ -281,6 +281,13 @@ class ModelConfig:
         return self.variant in ("kinematic_only", "full")
 
     @property
+    def estimator_reads_latents(self) -> bool:
+        """Whether the model has a target estimator with its branch on every condition latent
+        frame (``aux_target_size`` and ``aux_target_latents``): that branch's input layer fixes
+        the number of condition latent frames, so a conversion that changes it is refused."""
+        return bool(self.aux_target_size) and self.aux_target_latents
+
+    @property
     def frame_size(self) -> tuple[int, int]:
         """(H, W) of the frames the VAE encodes: the head view at ``vae.image_size`` alone, or
         with the other views in a row of half-size tiles below it (``compose_views``)."""

@@ -444,7 +444,7 @@ def convert_variant(model: DynamicWAM, variant: str, *, past: bool | None = None
             f"convert_variant: {variant} reads kinematic tokens, the {src.variant} model has "
             "no kinematic module to carry over"
         )
-    if cfg.aux_target_latents and cfg.uses_flow != src.uses_flow:
+    if cfg.estimator_reads_latents and cfg.uses_flow != src.uses_flow:
         raise ValueError(
             "convert_variant: the estimator's latent branch reads every condition latent "
             f"frame, whose number changes from {src.variant} to {variant}"
@@ -485,8 +485,7 @@ def convert_history(model: DynamicWAM, history_count: int) -> DynamicWAM:
     if history_count < 1:
         raise ValueError(f"convert_history: history_count must be >= 1, got {history_count}")
     cfg = src.with_history(history_count)
-    latents = src.aux_target_size and src.aux_target_latents  # an estimator with that branch
-    if latents and cfg.condition_latent_frames != src.condition_latent_frames:
+    if src.estimator_reads_latents and cfg.condition_latent_frames != src.condition_latent_frames:
         raise ValueError(
             "convert_history: the estimator's latent branch reads every condition latent frame, "
             f"{src.condition_latent_frames} at K {src.history_count}, "

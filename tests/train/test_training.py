@@ -337,6 +337,21 @@ def test_convert_variant_carries_the_trunk_and_drops_what_the_variant_lacks(batc
         stages.convert_variant(full, "static", past=True)
     with pytest.raises(ValueError, match="kinematic"):
         stages.convert_variant(static, "full")
+    # the latent branch fixes the number of condition latent frames: refused across history,
+    # but a model with no estimator at all converts whatever its aux_target_latents flag says
+    from dataclasses import replace
+
+    with pytest.raises(ValueError, match="latent branch"):
+        stages.convert_variant(DynamicWAM(replace(cfg, aux_target_latents=True)), "static")
+    bare = replace(
+        cfg,
+        aux_target_size=0,
+        aux_target_latents=True,
+        aux_target_pixels=False,
+        aux_target_past=False,
+    )
+    assert bare.aux_target_latents and not bare.estimator_reads_latents
+    assert stages.convert_variant(DynamicWAM(bare), "static").cfg.variant == "static"
 
 
 def test_convert_history_keeps_the_newest_intervals_weights(batcher):
