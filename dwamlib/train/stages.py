@@ -456,9 +456,8 @@ def convert_variant(model: DynamicWAM, variant: str, *, past: bool | None = None
         for k, v in model.state_dict().items()
         if not (k.startswith("action.kinematic.") and not cfg.uses_kinematic_tokens)
     }
-    first = "action.target_estimator.pixel_net.0.weight"
-    if first in state and state[first].shape != own[first].shape:
-        state[first] = _resize_past_channels(state[first], src.history_count, 0)
+    if _PAST_CONV in state and state[_PAST_CONV].shape != own[_PAST_CONV].shape:
+        state[_PAST_CONV] = _resize_past_channels(state[_PAST_CONV], src.history_count, 0)
     for k, v in state.items():
         if k not in own or own[k].shape != v.shape:
             got = tuple(own[k].shape) if k in own else None
@@ -498,11 +497,14 @@ def convert_history(model: DynamicWAM, history_count: int) -> DynamicWAM:
     if pos in state:
         p = state[pos]  # (K, d), oldest first
         state[pos] = torch.cat([p[:1].expand(max(0, k1 - k0), -1), p[max(0, k0 - k1) :]])
-    first = "action.target_estimator.pixel_net.0.weight"
-    if first in state and src.aux_target_past:
-        state[first] = _resize_past_channels(state[first], k0, k1)
+    if _PAST_CONV in state and src.aux_target_past:
+        state[_PAST_CONV] = _resize_past_channels(state[_PAST_CONV], k0, k1)
     new.load_state_dict(state, strict=True)
     return new
+
+
+# The pixel estimator's first convolution: the one tensor whose input channels count past frames.
+_PAST_CONV = "action.target_estimator.pixel_net.0.weight"
 
 
 def _resize_past_channels(w: torch.Tensor, k0: int, k1: int) -> torch.Tensor:
