@@ -7,7 +7,7 @@
 # derived data's descriptor statistics (train --keep-norm adopts the data's motion setting),
 # two rounds of the pixel estimator refitted on the policy's own rollouts, 240 trials.
 #   sh scripts/recipe_sweep.sh K8     # about 2 h 20 min on 2 cores, 2 h with hold200 already
-#                                     # collected; resumes (K2, D2, D8, p95, fixed measured)
+#                                     # collected; resumes (all six measured)
 # K2 and K8 change the model's input (another number of flow frames, kinematic tokens and past
 # head frames): train --keep-norm converts L18's weights (stages.convert_history: the newest
 # intervals keep theirs; K8's older frames start at zero weight in the estimator).
