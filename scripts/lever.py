@@ -151,6 +151,14 @@ def train(args) -> None:
         model = stages.build_policy_model(cfg, init.model.video.state_dict(), None)
     if args.action_ffn:  # more capacity, the same function to start from
         model = stages.widen_action_ffn(model, args.action_ffn, seed=args.seed)
+    if args.direct_path:  # the mean chunk from the state and the token, the flow its residual
+        model = stages.add_direct_path(model, args.direct_path, seed=args.seed)
+    if args.direct_fit:  # fitted alone first, then fixed: the flow learns a residual that stays
+        if not args.direct_path:
+            raise SystemExit("--direct-fit fits the direct path: add --direct-path")
+        rep = stages.fit_direct_path(model, batcher, steps=args.direct_fit, seed=args.seed)
+        print(f"direct path fitted alone: {json.dumps(rep)}", flush=True)
+        model.action.direct.requires_grad_(False)
     tcfg = TrainConfig(
         steps=args.steps,
         batch_size=args.batch,
@@ -710,6 +718,19 @@ def main() -> None:
         type=int,
         help="widen the action blocks' feed-forward layer to this many units, acting as before "
         "(stages.widen_action_ffn)",
+    )
+    t.add_argument(
+        "--direct-path",
+        type=int,
+        help="add a direct path of this width from the state and the target token to the mean "
+        "chunk, the flow modelling the residual, acting as before (stages.add_direct_path)",
+    )
+    t.add_argument(
+        "--direct-fit",
+        type=int,
+        default=0,
+        help="fit the direct path alone for this many steps first (batch 256, the true target; "
+        "stages.fit_direct_path), then keep it fixed while the rest trains",
     )
     t.add_argument("--views", default=None, help="another camera layout, e.g. head,wrist")
     t.add_argument("--windows", type=int, default=10, help="windows per episode and epoch")

@@ -133,6 +133,18 @@ def test_open_loop_error_is_the_distance_to_the_demonstrated_chunks(tmp_path):
     assert true["truth"] and not own["truth"]
     assert abs(true["mae_rad"] - own["mae_rad"]) > 1e-3  # the token moved the chunks
     assert token.model.action.target_estimator is estimator  # and the estimator is back
+    assert "direct_mae_rad" not in own
+    # the direct path: with the flow's head at zero and sampling from the origin the chunk is the
+    # direct path's mean chunk, so both errors agree; they are reported apart
+    direct = Policy.untrained(replace(cfg, action_direct=32), seed=0, action_std=0.5)
+    direct.meta["aux_norm"] = token.meta["aux_norm"]
+    torch.nn.init.normal_(direct.model.action.direct.net[-1].weight, std=1.0)
+    torch.nn.init.zeros_(direct.model.action.head.weight)  # the flow's residual velocity: 0
+    direct.with_sampler(action_noise_scale=0.0)
+    both = open_loop_error(direct, tmp_path / "d", "train", windows=8, seed=3)
+    assert both["direct_mae_rad"] == pytest.approx(both["mae_rad"], rel=1e-4)
+    assert both["direct_mae_first4_rad"] == pytest.approx(both["mae_first4_rad"], rel=1e-4)
+    assert abs(both["mae_rad"] - own["mae_rad"]) > 1e-3  # the direct chunk is what moved
 
 
 def test_grasp_timing_finds_a_policy_that_shuts_its_gripper_at_once(tmp_path):

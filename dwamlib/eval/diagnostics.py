@@ -51,7 +51,9 @@ def open_loop_error(
     (what a 4-action protocol would execute). Joint 7 (the gripper) is left out. With
     ``truth`` a token policy's estimate is replaced by the recorded true target (how precise is
     the action expert when its token is right? The privileged references reach about 0.01
-    rad)."""
+    rad). A policy with the direct path (``ModelConfig.action_direct``) also reports its mean
+    chunk's own error (``direct_mae_rad``, ``direct_mae_first4_rad``): the flow's residual
+    sample against the regressor alone."""
     import torch
 
     from dwamlib.dataset import DemoDataset
@@ -67,6 +69,8 @@ def open_loop_error(
     eps = rng.integers(0, len(ds), windows)
     items = [(int(e), int(rng.integers(0, lengths[e]))) for e in eps]
     err_all, err_first, n_all, n_first = 0.0, 0.0, 0, 0
+    direct_all = direct_first = 0.0
+    has_direct = policy.model.action.direct is not None
     if truth and policy.model.action.target_estimator is None:
         raise ValueError("open_loop_error(truth=True) needs a policy with the target token")
     for i in range(0, len(items), batch):
@@ -82,13 +86,22 @@ def open_loop_error(
             err_first + float(e[:, :4][m[:, :4]].sum()),
             n_first + int(m[:, :4].sum()),
         )
-    return {
+        if has_direct:
+            with torch.no_grad():
+                d = policy.model.action.context(x, given).direct
+            d = np.abs(policy.action_norm.denormalise(d.numpy())[..., :7] - true).mean(-1)
+            direct_all += float(d[m].sum())
+            direct_first += float(d[:, :4][m[:, :4]].sum())
+    out = {
         "split": split,
         "truth": truth,
         "windows": len(items),
         "mae_rad": err_all / n_all,
         "mae_first4_rad": err_first / n_first,
     }
+    if has_direct:
+        out.update(direct_mae_rad=direct_all / n_all, direct_mae_first4_rad=direct_first / n_first)
+    return out
 
 
 def _sync_episode(

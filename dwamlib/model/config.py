@@ -125,6 +125,12 @@ class ModelConfig:
     # (False, with the pixel branch: the estimate is the pixels' alone; the latents of the flow
     # renderings also show the expert's arm chasing the target, the same shortcut as the state)
     aux_target_latents: bool = True
+    # with the "token": a direct path from the state and the token's target to the chunk (a lever
+    # of issue 15, not in the paper): an MLP of this width (0: none) regresses the mean chunk
+    # from the robot state, the target the token reads and the instruction's mean embedding, and
+    # the flow models the actions' residual around it (``ActionExpert.direct_chunk``); its last
+    # layer starts at zero, so a policy that gains it acts as before
+    action_direct: int = 0
     vae: VAEConfig = VAEConfig(
         latent_channels=48, image_size=(192, 160), spatial_downsamples=3, base_channels=96
     )
@@ -204,6 +210,16 @@ class ModelConfig:
             self.aux_target_size in (0, len(AUX_TARGET_FIELDS)),
             "aux_target_size",
             f"must be 0 (no auxiliary head) or {len(AUX_TARGET_FIELDS)} ({AUX_TARGET_FIELDS})",
+        )
+        need(
+            isinstance(self.action_direct, int) and self.action_direct >= 0,
+            "action_direct",
+            "must be an integer >= 0 (0: no direct path)",
+        )
+        need(
+            not self.action_direct or token,
+            "action_direct",
+            'reads the token\'s target: needs aux_target_size > 0 and aux_target_mode "token"',
         )
         need(self.registers >= 0, "registers", "must be >= 0")
         need(

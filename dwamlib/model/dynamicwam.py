@@ -36,6 +36,7 @@ class WAMOutput:
     video_kv: list | None = None  # per layer (k, v) of the video stream, each (B, nh, Lv, hd)
     qk: list | None = None  # per layer (q of the action stream, k of the video stream)
     aux: torch.Tensor | None = None  # (B, aux_target_size): the auxiliary target head, if any
+    direct: torch.Tensor | None = None  # (B, H, A): the direct path's mean chunk, if any
 
 
 @dataclass
@@ -49,6 +50,7 @@ class ActionContext:
     e0: torch.Tensor
     e06: torch.Tensor
     target: torch.Tensor | None = None  # (B, 6) the TargetEstimator's estimate, if any
+    direct: torch.Tensor | None = None  # (B, H, A) the direct path's mean chunk, if any
 
 
 def _latent_trunk(cin: int, width: int) -> list[nn.Module]:
@@ -314,6 +316,14 @@ class ActionExpert(nn.Module):
         if token:  # a policy that gains the token starts out acting as before
             nn.init.zeros_(self.target_in.weight)
             nn.init.zeros_(self.target_in.bias)
+        self.direct = None  # ``action_direct``: the state and the token's target to the chunk
+        if cfg.action_direct:
+            from dwamlib.baselines.nets import ChunkMLP
+
+            inputs = cfg.state_size + cfg.aux_target_size + cfg.text_dim
+            self.direct = ChunkMLP(inputs, cfg.chunk, cfg.action_size, width=cfg.action_direct)
+            nn.init.zeros_(self.direct.net[-1].weight)  # it starts at zero: acting as before
+            nn.init.zeros_(self.direct.net[-1].bias)
 
     def context(
         self,
@@ -343,8 +353,11 @@ class ActionExpert(nn.Module):
                 swap = own_velocity.to(torch.bool)[:, None] & vel
                 read = torch.where(swap, target.detach(), read)
             head = head + self.target_in(read)[:, None]
+            direct = None if self.direct is None else self.direct_chunk(x, read)
         elif token_target is not None:
             raise ValueError("token_target given, but the model has no target token")
+        else:
+            direct = None
         tail = []
         if self.kinematic is not None:
             tail.append(
@@ -356,7 +369,24 @@ class ActionExpert(nn.Module):
         tail = torch.cat(tail, dim=1) if tail else head[:, :0]  # (B, K + R, d)
         zero = torch.zeros(b, 1, device=head.device, dtype=head.dtype)
         e0, e06 = self.time(zero)  # (B, 1, d), (B, 1, 6, d)
-        return ActionContext(head, tail, e0, e06, target)
+        return ActionContext(head, tail, e0, e06, target, direct)
+
+    def direct_chunk(self, x: WAMInputs, target: torch.Tensor) -> torch.Tensor:
+        """The direct path's mean chunk (B, H, A) of normalised actions from the state, the
+        target the token reads (B, 6) and the instruction's mean token embedding. The flow then
+        models the residual ``r = a - direct``: ``r_s = (1 - s) r + s eps = a_s - (1 - s) direct``
+        and its velocity ``eps - r = u + direct``, so ``DynamicWAM.forward`` feeds the action
+        tokens ``a_s - (1 - s) direct`` and returns ``u_r - direct``: in the actions' own frame,
+        which sampling, RTC and the loss keep using unchanged."""
+        return self.direct(self.direct_features(x, target))
+
+    @staticmethod
+    def direct_features(x: WAMInputs, target: torch.Tensor) -> torch.Tensor:
+        """The direct path's input (B, S + 6 + text_dim): the state, the target, the mean of
+        the instruction's valid token embeddings."""
+        m = x.text_mask.to(x.text.dtype)[..., None]  # (B, Lt, 1)
+        text = (x.text * m).sum(1) / m.sum(1).clamp_min(1.0)  # (B, text_dim)
+        return torch.cat([x.state, target.to(x.state), text.to(x.state)], dim=-1)
 
     def embed(
         self,
@@ -415,6 +445,9 @@ class DynamicWAM(nn.Module):
         per-layer video keys and values and ``u_video`` is None.
         """
         ctx = action_context or self.action.context(x)
+        direct = None if ctx.direct is None else ctx.direct.detach()  # trained by its own loss
+        if direct is not None:  # the flow reads the residual around the direct chunk
+            actions = actions - (1 - sigma_a.reshape(-1, 1, 1).to(actions)) * direct
         xa, ea, ea6 = self.action.embed(x, actions, sigma_a, ctx)  # (B, La, d)
         run_video = cached_kv is None
         if run_video:
@@ -437,13 +470,17 @@ class DynamicWAM(nn.Module):
                     qk.append((pa.q, cached_kv[i][0]))
             xa = ab.post_attention(xa, oa, pa)  # (B, La, da)
         u_a = self.action.decode(xa, ea)  # (B, H, A)
+        if direct is not None:  # the residual's velocity, back in the actions' frame
+            u_a = u_a - direct
         u_v = None
         if run_video:
             u_v = self.video.decode(xv[:, v.n_cond :], v.e[:, v.n_cond :], v.future_frames)
         aux = ctx.target  # the estimate the state token read ("token"), or the head's
         if self.action.aux_head is not None:
             aux = self.action.aux_head(self.action.head_norm(xa[:, 0]))  # (B, aux_target_size)
-        return WAMOutput(u_v, u_a, kv if return_kv else None, qk if return_qk else None, aux)
+        return WAMOutput(
+            u_v, u_a, kv if return_kv else None, qk if return_qk else None, aux, ctx.direct
+        )
 
     # ----------------------------------------------------------------------------------------
     def loss(
@@ -459,6 +496,7 @@ class DynamicWAM(nn.Module):
         lambda_aux: float = 0.0,
         token_target: torch.Tensor | None = None,
         own_velocity: torch.Tensor | None = None,
+        lambda_direct: float = 1.0,
     ) -> dict[str, torch.Tensor]:
         """Joint flow-matching loss L_a + lambda_v L_v with independent noise levels.
 
@@ -468,7 +506,9 @@ class DynamicWAM(nn.Module):
         weight ``lambda_aux`` (``ModelConfig.aux_target_size`` > 0 only). With ``token_target``
         (B, 6) the target token reads it instead of the estimate (see ``ActionExpert.context``),
         so the action loss no longer trains the estimator; where ``own_velocity`` (B,) is true
-        its velocity is the estimate's, detached.
+        its velocity is the estimate's, detached. A model with the direct path
+        (``ModelConfig.action_direct``) adds its chunk's mean squared error to the actions,
+        weighted ``lambda_direct``: the direct path learns from it alone, the flow its residual.
         """
         if aux_target is not None and not self.cfg.aux_target_size:
             raise ValueError(
@@ -487,16 +527,21 @@ class DynamicWAM(nn.Module):
             s_a,
             action_context=ctx,
         )
-        err_a = (out.u_action - velocity_target(actions, eps_a)).pow(2).mean(-1)  # (B, H)
-        if action_mask is not None:
+
+        def masked_mean(err):  # (B, H)
+            if action_mask is None:
+                return err.mean()
             # the mean over each sample's valid actions, then over samples: every sample weighs
             # the same, so equal shares of a batch on several processes average exactly
-            m = action_mask.to(err_a.dtype)
-            l_a = ((err_a * m).sum(-1) / m.sum(-1).clamp_min(1.0)).mean()
-        else:
-            l_a = err_a.mean()
+            m = action_mask.to(err.dtype)
+            return ((err * m).sum(-1) / m.sum(-1).clamp_min(1.0)).mean()
+
+        l_a = masked_mean((out.u_action - velocity_target(actions, eps_a)).pow(2).mean(-1))
         l_v = (out.u_video - velocity_target(future_latents, eps_v)).pow(2).mean()
         parts = {"loss": l_a + lambda_v * l_v, "action": l_a, "video": l_v}
+        if out.direct is not None:
+            parts["direct"] = masked_mean((out.direct - actions).pow(2).mean(-1))
+            parts["loss"] = parts["loss"] + lambda_direct * parts["direct"]
         if aux_target is not None:
             parts["aux"] = (out.aux - aux_target.to(out.aux)).pow(2).mean()
             parts["loss"] = parts["loss"] + lambda_aux * parts["aux"]

@@ -194,6 +194,14 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> 
     )
 
 
+def held_out_episodes(episode: torch.Tensor, share: float, generator: torch.Generator):
+    """A mask (N,) over records tagged by ``episode`` (N,) that holds out a random ``share`` of
+    the episodes whole (drawn from ``generator``): a held-out split by episode."""
+    episodes = torch.unique(episode)
+    order = episodes[torch.randperm(len(episodes), generator=generator)]
+    return torch.isin(episode, order[: int(round(share * len(episodes)))])
+
+
 def _mse(est, recs: EstimatorRecords, batch: int = 256) -> float:
     with torch.no_grad():
         err = [
@@ -228,10 +236,7 @@ def fit(
     if not len(records):
         raise ValueError("no records to fit the estimator on")
     g = torch.Generator().manual_seed(seed)
-    episodes = torch.unique(records.episode)
-    order = episodes[torch.randperm(len(episodes), generator=g)]
-    n_val = int(round(held_out * len(episodes)))
-    val_mask = torch.isin(records.episode, order[:n_val])
+    val_mask = held_out_episodes(records.episode, held_out, g)
     train, val = records[~val_mask], records[val_mask]
     before = (_mse(est, train), _mse(est, val))
     opt = torch.optim.AdamW(est.parameters(), lr=lr, weight_decay=1e-4)

@@ -418,6 +418,93 @@ def widen_action_ffn(model: DynamicWAM, hidden: int, seed: int = 0) -> DynamicWA
     return wide
 
 
+def add_direct_path(model: DynamicWAM, width: int = 512, seed: int = 0) -> DynamicWAM:
+    """``model`` with the direct state-to-chunk path (``ModelConfig.action_direct`` = ``width``;
+    a lever of issue 15: the action expert is about three times less precise open-loop than an
+    MLP reading the same target state, so an MLP of that kind gives the mean chunk and the flow
+    models the residual). Every trained weight carries over; the path's last layer starts at
+    zero, so the model acts exactly as before until it trains."""
+    if model.action.target_estimator is None:
+        raise ValueError("add_direct_path: the direct path reads the target token (aux_mode token)")
+    if model.cfg.action_direct:
+        raise ValueError(
+            f"add_direct_path: the model has one already (width {model.cfg.action_direct})"
+        )
+    torch.manual_seed(seed)
+    new = DynamicWAM(replace(model.cfg, action_direct=width))
+    missing, unexpected = new.load_state_dict(model.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("action.direct.") for k in missing):
+        raise ValueError(f"add_direct_path: weights do not fit: {missing} {unexpected}")
+    return new
+
+
+def fit_direct_path(
+    model: DynamicWAM,
+    batcher: LatentBatcher,
+    *,
+    steps: int = 4000,
+    batch: int = 256,
+    lr: float = 1e-3,
+    held_out: float = 0.1,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict:
+    """Fit ``model``'s direct path alone (``add_direct_path``) on the batcher's windows of one
+    epoch, reading the true target (what teacher forcing gives the token), as the privileged
+    references are fitted: AdamW on the masked mean squared error to the demonstrated chunks,
+    large batches, a ``held_out`` share of the episodes aside. The features are read once, so
+    the fit costs one pass of the batcher (cached latents: minutes) and then seconds per
+    thousand steps. Returns {"windows", "train_mse": [before, after], "held_out_mse": [before,
+    after]}; the model is changed in place."""
+    from tqdm.auto import tqdm
+
+    from dwamlib.train.estimator import held_out_episodes
+
+    direct = model.action.direct
+    if direct is None:
+        raise ValueError("fit_direct_path: the model has no direct path (add_direct_path)")
+    if not model.cfg.aux_target_size:
+        raise ValueError("fit_direct_path: the direct path reads the target token")
+    items = batcher.stream.global_items(0, batcher.stream.per_epoch)
+    feats, acts, masks, eps = [], [], [], []
+    for i in tqdm(range(0, len(items), 64), desc="direct windows", disable=not progress):
+        chunk = items[i : i + 64]
+        x, _, a, m = batcher.inputs(chunk)
+        feats.append(model.action.direct_features(x, batcher.aux_targets(chunk)))
+        acts.append(a)
+        masks.append(m)
+        eps.extend(e for e, _ in chunk)
+    f, a, m, ep = torch.cat(feats), torch.cat(acts), torch.cat(masks), torch.tensor(eps)
+    g = torch.Generator().manual_seed(seed)
+    val = held_out_episodes(ep, held_out, g)
+
+    def loss_of(sel):  # each window's mean over its valid actions, then over windows
+        err = (direct(f[sel]) - a[sel]).pow(2).mean(-1)
+        w = m[sel].to(err.dtype)
+        return ((err * w).sum(-1) / w.sum(-1).clamp_min(1.0)).mean()
+
+    def mse(sel):
+        with torch.no_grad():
+            return float(loss_of(sel))
+
+    before = (mse(~val), mse(val))
+    train_idx = torch.nonzero(~val).squeeze(1)
+    opt = torch.optim.AdamW(direct.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
+    for _ in tqdm(range(steps), desc="direct path", disable=not progress):
+        idx = train_idx[torch.randint(len(train_idx), (min(batch, len(train_idx)),), generator=g)]
+        loss = loss_of(idx)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    return {
+        "windows": len(items),
+        "train_mse": [before[0], mse(~val)],
+        "held_out_mse": [before[1], mse(val)],
+    }
+
+
 def convert_variant(model: DynamicWAM, variant: str, *, past: bool | None = None) -> DynamicWAM:
     """``model``'s weights serving another ablation ``variant`` (a lever of issue 15: every
     variant fine-tuned from one trained trunk, so that the ablation compares inputs, not
@@ -624,8 +711,10 @@ def train_policy(
 
 __all__ = [
     "TrainConfig",
+    "add_direct_path",
     "build_policy_model",
     "distill",
+    "fit_direct_path",
     "load_vae",
     "load_video_expert",
     "reconstruction_metrics",

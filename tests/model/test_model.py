@@ -266,3 +266,68 @@ def test_presets_are_read_through_the_registry():
         trainable_preset("paper")
     with pytest.raises(ValueError, match="unknown preset 'huge'"):
         get_preset("huge")
+
+
+def _token_model(direct: int = 0, seed: int = 0) -> DynamicWAM:
+    from dataclasses import replace
+
+    cfg = replace(ModelConfig.tiny(variant="full"), aux_target_size=6, aux_target_mode="token")
+    return untrained_but_alive(replace(cfg, action_direct=direct), seed)
+
+
+def test_direct_path_starts_as_the_model_it_grows_from():
+    from dwamlib.train.stages import add_direct_path
+
+    base = _token_model()
+    torch.nn.init.normal_(base.action.target_in.weight, std=0.2)  # the token matters
+    grown = add_direct_path(base, 32).eval()
+    assert grown.cfg.action_direct == 32
+    x = random_inputs(base.cfg)
+    g = torch.Generator().manual_seed(3)
+    noise = (torch.randn(2, 16, 1, 8, 8, generator=g), torch.randn(2, 16, 8, generator=g))
+    torch.testing.assert_close(grown.predict(x, noise=noise), base.predict(x, noise=noise))
+    with pytest.raises(ValueError, match="already"):
+        add_direct_path(grown, 32)
+    with pytest.raises(ValueError, match="target token"):
+        add_direct_path(untrained_but_alive(ModelConfig.tiny()), 32)
+    with pytest.raises(ValueError, match="action_direct"):
+        ModelConfig.tiny(action_direct=32)  # no target token to read
+
+
+def test_flow_samples_the_residual_around_the_direct_chunk():
+    # with the flow's head at zero (u_r = 0) the residual stays the initial noise, so a chunk
+    # sampled from the origin is the direct chunk itself, through the video cache's steps too;
+    # from noise eps it is direct + eps (dx/ds = -direct from s = 1 to 0)
+    model = _token_model(direct=32)
+    torch.nn.init.zeros_(model.action.head.weight)
+    torch.nn.init.normal_(model.action.direct.net[-1].weight, std=1.0)
+    x = random_inputs(model.cfg)
+    direct = model.action.context(x).direct
+    assert direct.shape == (2, 16, 8) and direct.abs().mean() > 0.05
+    g = torch.Generator().manual_seed(4)
+    video, eps = torch.randn(2, 16, 1, 8, 8, generator=g), torch.randn(2, 16, 8, generator=g)
+    torch.testing.assert_close(
+        model.predict(x, noise=(video, eps)), direct + eps, atol=1e-5, rtol=0
+    )
+    torch.testing.assert_close(model.predict(x, noise=(video, 0 * eps)), direct, atol=1e-5, rtol=0)
+
+
+def test_direct_path_learns_from_its_own_loss_alone():
+    model = _token_model(direct=32).train()
+    torch.nn.init.normal_(model.action.direct.net[-1].weight, std=1.0)
+    x = random_inputs(model.cfg)
+    fut, acts = torch.randn(2, 16, 1, 8, 8), torch.randn(2, 16, 8)
+    parts = model.loss(x, fut, acts, generator=torch.Generator().manual_seed(0))
+    direct = model.action.context(x).direct
+    assert parts["direct"].item() == pytest.approx((direct - acts).pow(2).mean().item(), rel=1e-5)
+    parts["action"].backward()  # the flow's loss does not reach the direct path
+    assert all(p.grad is None for p in model.action.direct.parameters())
+    opt = torch.optim.AdamW(model.action.direct.parameters(), lr=3e-3)
+    losses = []
+    for i in range(40):
+        loss = model.loss(x, fut, acts, generator=torch.Generator().manual_seed(i))["direct"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0]

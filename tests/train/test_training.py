@@ -290,6 +290,23 @@ def test_a_widened_action_ffn_acts_as_before_and_then_learns(batcher):
         widen_action_ffn(base, old // 2)
 
 
+def test_the_direct_path_fitted_alone_learns_the_chunks_and_nothing_else(batcher):
+    from dataclasses import replace
+
+    cfg = replace(batcher.cfg, aux_target_size=6, aux_target_mode="token")
+    torch.manual_seed(0)
+    model = stages.add_direct_path(DynamicWAM(cfg), 64)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    rep = stages.fit_direct_path(model, batcher, steps=150, batch=32, lr=3e-3, progress=False)
+    assert rep["windows"] == batcher.stream.per_epoch
+    assert rep["train_mse"][1] < 0.5 * rep["train_mse"][0]  # from zero to the chunks
+    after = model.state_dict()
+    changed = {k for k in after if not torch.equal(after[k], before[k])}
+    assert changed and all(k.startswith("action.direct.") for k in changed)
+    with pytest.raises(ValueError, match="no direct path"):
+        stages.fit_direct_path(DynamicWAM(cfg), batcher, steps=1)
+
+
 def pixel_estimator_cfg(cfg):
     """``cfg`` with L18's target estimator: a token from the pixels and the K past head frames."""
     from dataclasses import replace
