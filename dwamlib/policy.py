@@ -67,7 +67,34 @@ def _check_observation(image, state, camera: str) -> None:
         )
 
 
-class Policy:
+class StartHold:
+    """The start hold of a policy kept in its ``meta`` (DynamicWAM and reference policies)."""
+
+    meta: dict
+
+    @property
+    def hold_start(self) -> float:
+        """Seconds the policy first holds its start pose, watching the target move, before its
+        first query (``meta["hold_start"]``, 0 by default): its motion history then exists at
+        the first query, so the first chunk need not guess the target's velocity. Every
+        executor honours it (``simulate_execution``, ``RealCore``, on-policy relabelling)."""
+        return float(self.meta.get("hold_start", 0.0))
+
+    def with_hold_start(self, seconds: float):
+        """This policy holding its start pose for ``seconds`` first (see ``hold_start``);
+        changes it in place and returns it; a saved policy keeps the setting."""
+        import math
+
+        if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds >= 0):
+            raise ValueError(f"hold_start must be a finite time >= 0 s, got {seconds!r}")
+        if seconds:
+            self.meta["hold_start"] = float(seconds)
+        else:
+            self.meta.pop("hold_start", None)
+        return self
+
+
+class Policy(StartHold):
     def __init__(
         self,
         model: DynamicWAM,
@@ -180,27 +207,6 @@ class Policy:
         for m in self.model.modules():  # one configuration for the model and its experts
             if getattr(m, "cfg", None) is old:
                 m.cfg = self.cfg
-        return self
-
-    @property
-    def hold_start(self) -> float:
-        """Seconds the policy first holds its start pose, watching the target move, before its
-        first query (``meta["hold_start"]``, 0 by default): its motion history then exists at
-        the first query, so the first chunk need not guess the target's velocity. Every
-        executor honours it (``simulate_execution``, ``RealCore``, on-policy relabelling)."""
-        return float(self.meta.get("hold_start", 0.0))
-
-    def with_hold_start(self, seconds: float) -> Policy:
-        """This policy holding its start pose for ``seconds`` first (see ``hold_start``);
-        changes it in place and returns it; a saved policy keeps the setting."""
-        import math
-
-        if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds >= 0):
-            raise ValueError(f"hold_start must be a finite time >= 0 s, got {seconds!r}")
-        if seconds:
-            self.meta["hold_start"] = float(seconds)
-        else:
-            self.meta.pop("hold_start", None)
         return self
 
     def with_model(self, model: DynamicWAM, motion_cfg: MotionConfig | None = None) -> Policy:

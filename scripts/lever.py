@@ -77,6 +77,21 @@ def descriptor_stats(ds, path):
     return ds.descriptor_stats
 
 
+def train_config(args, warmup: int):
+    """The trainer's settings from a command's --steps, --batch, --lr and --seed (checkpoints
+    at every quarter of the run)."""
+    from dwamlib.train.trainer import TrainConfig
+
+    return TrainConfig(
+        steps=args.steps,
+        batch_size=args.batch,
+        lr=args.lr,
+        warmup=warmup,
+        ckpt_every=max(1, args.steps // 4),
+        seed=args.seed,
+    )
+
+
 def train(args) -> None:
     import torch
 
@@ -86,7 +101,6 @@ def train(args) -> None:
     from dwamlib.policy import Policy
     from dwamlib.train import stages
     from dwamlib.train.data import LatentBatcher
-    from dwamlib.train.trainer import TrainConfig
 
     torch.set_num_threads(args.threads)
     init = Policy.load(args.init)
@@ -122,6 +136,7 @@ def train(args) -> None:
         windows_per_episode=args.windows,
         resample_windows=not args.fixed_windows,
         cache_dir=args.cache_dir or None,
+        first_step=args.first_step,
     )
     if args.keep_norm:  # the initial policy's statistics, not those of the new data
         if cfg != init.cfg:
@@ -159,14 +174,7 @@ def train(args) -> None:
         rep = stages.fit_direct_path(model, batcher, steps=args.direct_fit, seed=args.seed)
         print(f"direct path fitted alone: {json.dumps(rep)}", flush=True)
         model.action.direct.requires_grad_(False)
-    tcfg = TrainConfig(
-        steps=args.steps,
-        batch_size=args.batch,
-        lr=args.lr,
-        warmup=max(1, args.steps // 20),
-        ckpt_every=max(1, args.steps // 4),
-        seed=args.seed,
-    )
+    tcfg = train_config(args, warmup=max(1, args.steps // 20))
     t0 = time.time()
     stages.train_policy(
         batcher,
@@ -406,8 +414,8 @@ def fit(args) -> None:
     """Open-loop error on training and validation windows: does the policy under- or overfit?"""
     import torch
 
-    from dwamlib.eval.diagnostics import open_loop_error
-    from dwamlib.policy import Policy
+    from dwamlib.eval.diagnostics import open_loop_error, reference_open_loop_error
+    from dwamlib.eval.rollout import is_reference, load_any_policy
     from dwamlib.utils.io import atomic_write_json
 
     torch.set_num_threads(args.threads)
@@ -415,18 +423,58 @@ def fit(args) -> None:
     results = json.loads(out.read_text()) if out.exists() else {}
     for spec in args.policy:
         n, folder = spec.split("=", 1)
-        policy = Policy.load(folder)
+        policy = load_any_policy(folder)
         sampler = sampler_fields(args.sampler)
-        policy.with_sampler(**sampler)
-        rows = {
-            s: open_loop_error(policy, args.data, s, args.windows, truth=args.truth)
-            for s in args.splits
-        }
+        if is_reference(folder):  # a deterministic regressor on the same windows
+            if sampler or args.truth:
+                raise SystemExit(f"{folder} is a reference: --sampler and --truth do not apply")
+            rows = {
+                s: reference_open_loop_error(
+                    policy, args.data, s, args.windows, first_step=args.first_step
+                )
+                for s in args.splits
+            }
+        else:
+            policy.with_sampler(**sampler)
+            rows = {
+                s: open_loop_error(
+                    policy,
+                    args.data,
+                    s,
+                    args.windows,
+                    truth=args.truth,
+                    first_step=args.first_step,
+                )
+                for s in args.splits
+            }
         results[n] = {"folder": folder, "data": args.data, **rows}
         if sampler:
             results[n]["sampler"] = sampler
         print(n, json.dumps(rows), flush=True)
         atomic_write_json(out, results)
+
+
+def reference(args) -> None:
+    """Train a reference policy on a dataset, on every step or on the fixed windows a policy
+    trained with ``--fixed-windows --windows k`` sees, with a chosen number of steps and batch
+    (is the action expert's gap to the references one of data, of samples or of network?)."""
+    import torch
+
+    from dwamlib.baselines import train_reference
+
+    torch.set_num_threads(args.threads)
+    cfg = train_config(args, warmup=min(100, args.steps // 10))
+    policy = train_reference(
+        args.name,
+        args.data,
+        args.out,
+        cfg,
+        windows_per_episode=args.windows or None,
+        first_step=args.first_step,
+    )
+    if args.hold_start:  # it watches first, as the policies of hold200 do
+        policy.with_hold_start(args.hold_start).save(Path(args.out) / "policy")
+    print(f"{args.out}/policy: {json.dumps(policy.meta.get('train', {}))}", flush=True)
 
 
 def table(args) -> None:
@@ -593,6 +641,7 @@ def visual(args) -> None:
 
 
 COMMANDS = {
+    "reference": reference,
     "estimator": estimator,
     "execution": execution,
     "latency": latency,
@@ -768,6 +817,12 @@ def main() -> None:
         "latents and fed to the state token (ModelConfig.aux_target_mode)",
     )
     t.add_argument(
+        "--first-step",
+        type=int,
+        default=0,
+        help="windows from this step of each episode on (past hold200's 0.4 s start hold: 8)",
+    )
+    t.add_argument(
         "--fixed-windows",
         action="store_true",
         help="the same windows every epoch: the latent cache is complete after one epoch",
@@ -841,12 +896,31 @@ def main() -> None:
     vi.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
     vi.add_argument("--workers", type=int, default=2)
     vi.add_argument("--results", default="results/visual_levers.json")
+    r = sub.add_parser("reference", help=reference.__doc__)
+    r.add_argument("--name", default="oracle_token", help="a reference of dwamlib.baselines")
+    r.add_argument("--data", required=True)
+    r.add_argument("--out", required=True, help="the run folder (its policy in OUT/policy)")
+    r.add_argument("--windows", type=int, default=0, help="fixed windows per episode (0: all)")
+    r.add_argument(
+        "--first-step", type=int, default=0, help="samples from this step of each episode on"
+    )
+    r.add_argument(
+        "--hold-start", type=float, default=0.0, help="the policy first holds its start pose (s)"
+    )
+    r.add_argument("--steps", type=int, default=4000)
+    r.add_argument("--batch", type=int, default=256)
+    r.add_argument("--lr", type=float, default=1e-3)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--threads", type=int, default=2)
     f = sub.add_parser("fit", help="open-loop error on training and validation windows")
     f.add_argument("--policy", action="append", required=True, help="name=folder")
     f.add_argument("--data", required=True)
     f.add_argument("--splits", nargs="+", default=["train", "validation"])
     f.add_argument("--windows", type=int, default=192)
     f.add_argument("--threads", type=int, default=2)
+    f.add_argument(
+        "--first-step", type=int, default=0, help="boundaries from this step of each episode on"
+    )
     f.add_argument("--out", default="results/open_loop.json")
     f.add_argument("--sampler", action="append", default=[], help="as for eval")
     f.add_argument(

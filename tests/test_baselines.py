@@ -4,12 +4,16 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from dwamlib.baselines import REFERENCES, ReferencePolicy, train_reference
 from dwamlib.baselines.data import load_steps
 from dwamlib.baselines.policy import task_of_instruction
-from dwamlib.dataset import CollectConfig, collect
+from dwamlib.baselines.train import fixed_window_steps
+from dwamlib.dataset import CollectConfig, DemoDataset, collect
+from dwamlib.dataset.dataset import WindowSampler
 from dwamlib.eval import EvalConfig, evaluate
+from dwamlib.eval.diagnostics import open_loop_items, reference_open_loop_error
 from dwamlib.fr3 import PRIVILEGED_FIELDS, relative_target
 from dwamlib.sim import make_env
 from dwamlib.train.trainer import TrainConfig
@@ -108,3 +112,141 @@ def test_the_latency_study_runs_a_reference_synchronously_alone(demos, tmp_path)
     assert latency.run(protocol, folder) == res  # a reference's default: synchronous alone
     with pytest.raises(ValueError, match="unknown executions"):
         latency.run(protocol, folder, {"ref": ("realcore",)})
+
+
+def test_fixed_windows_are_the_ones_a_fixed_window_policy_sees(demos):
+    steps = load_steps(demos)
+    ds = DemoDataset(demos, "train")
+    starts = np.flatnonzero(steps.step == 0)
+    np.testing.assert_array_equal(np.diff(np.append(starts, len(steps))), ds.lengths())
+    pool = fixed_window_steps(steps, 3, seed=5)
+    items = WindowSampler(ds.lengths(), 3, seed=5, resample=False).epoch_items(0)
+    assert sorted(starts[e] + s for e, s in items) == pool.tolist()
+    assert len(set(pool.tolist())) == 3 * len(ds)  # three distinct steps of every episode
+    episode = np.searchsorted(starts, pool, side="right") - 1
+    assert (np.bincount(episode, minlength=len(ds)) == 3).all()
+    with pytest.raises(ValueError, match="windows_per_episode"):
+        fixed_window_steps(steps, 0)
+
+
+def test_a_reference_on_fixed_windows_trains_on_them_alone(demos, tmp_path):
+    cfg = TrainConfig(steps=30, batch_size=32, lr=2e-3, warmup=2, log_every=5, ckpt_every=30)
+    cfg.progress = False
+    policy = train_reference("oracle_token", demos, tmp_path / "w", cfg, windows_per_episode=2)
+    assert policy.meta["train"]["samples"] == 2 * len(DemoDataset(demos, "train"))
+    assert policy.meta["train"]["windows_per_episode"] == 2
+    hist = json.loads((tmp_path / "w" / "history.json").read_text())
+    assert hist[-1]["loss"] < 0.7 * hist[0]["loss"]
+
+
+def test_reference_open_loop_error_is_the_mean_joint_error_on_the_shared_windows(demos, tmp_path):
+    cfg = TrainConfig(steps=4, batch_size=8, lr=1e-3, warmup=1, ckpt_every=4)
+    cfg.progress = False
+    policy = train_reference("oracle_state", demos, tmp_path / "r", cfg)
+    # a regressor that always answers the normalised zero: the mean command of the data
+    policy.net.forward = lambda vec, frames=None: torch.zeros(len(vec), 16, 8)
+    rep = reference_open_loop_error(policy, demos, "train", windows=40, seed=3)
+    steps = load_steps(demos)
+    starts = np.flatnonzero(steps.step == 0)
+    items = open_loop_items(DemoDataset(demos, "train").lengths(), 40, 3)
+    idx = np.array([starts[e] + s for e, s in items])
+    true, mask = steps.chunks(idx, 16)
+    err = np.abs(true[..., :7] - policy.action_norm.mean[:7]).mean(-1)
+    assert rep["windows"] == 40
+    assert rep["mae_rad"] == pytest.approx(err[mask].mean(), rel=1e-5)
+    assert rep["mae_first4_rad"] == pytest.approx(err[:, :4][mask[:, :4]].mean(), rel=1e-5)
+    # the draws of the results measured before first_step existed, and the ones past a hold
+    lengths = DemoDataset(demos, "train").lengths()
+    rng = np.random.default_rng([3, 11])
+    old = [(int(e), int(rng.integers(0, lengths[e]))) for e in rng.integers(0, len(lengths), 40)]
+    assert items == old
+    late = open_loop_items(lengths, 40, 3, first_step=8)
+    assert [e for e, _ in late] == [e for e, _ in items] and min(s for _, s in late) >= 8
+    rep8 = reference_open_loop_error(policy, demos, "train", windows=40, seed=3, first_step=8)
+    assert rep8["first_step"] == 8 and rep8["mae_rad"] != rep["mae_rad"]
+
+
+def test_a_reference_past_the_start_hold_skips_its_steps_and_keeps_its_hold(demos, tmp_path):
+    from dwamlib.deploy.core import hold_ticks
+    from dwamlib.fr3 import CONTROL_DT
+
+    steps = load_steps(demos)
+    assert (steps.step[fixed_window_steps(steps, 3, first_step=8)] >= 8).all()
+    cfg = TrainConfig(steps=4, batch_size=8, lr=1e-3, warmup=1, ckpt_every=4)
+    cfg.progress = False
+    policy = train_reference("oracle_token", demos, tmp_path / "h", cfg, first_step=8)
+    episodes = len(DemoDataset(demos, "train"))
+    assert policy.meta["train"]["samples"] == len(steps) - 8 * episodes
+    assert policy.meta["train"]["first_step"] == 8
+    assert policy.hold_start == 0.0
+    policy.with_hold_start(0.4).save(tmp_path / "h" / "policy")
+    again = ReferencePolicy.load(tmp_path / "h" / "policy")
+    assert again.hold_start == 0.4 and hold_ticks(again, CONTROL_DT) == round(0.4 / CONTROL_DT)
+    with pytest.raises(ValueError, match="hold_start"):
+        again.with_hold_start(-1.0)
+    with pytest.raises(ValueError, match="first_step"):
+        train_reference("oracle_token", demos, tmp_path / "bad", cfg, first_step=-2)
+
+
+def test_lever_reference_and_fit_measure_a_reference_on_a_policys_windows(demos, tmp_path):
+    """``lever.py reference`` trains on a policy's fixed windows past the hold and keeps the
+    hold; ``lever.py fit`` measures it on the windows ``reference_open_loop_error`` draws."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    lever = Path(__file__).resolve().parents[1] / "scripts" / "lever.py"
+
+    def run(*args):
+        out = subprocess.run(
+            [sys.executable, str(lever), *args], capture_output=True, text=True, timeout=600
+        )
+        assert out.returncode == 0, out.stderr[-2000:]
+
+    ref = tmp_path / "ref"
+    run(
+        "reference",
+        "--data",
+        str(demos),
+        "--out",
+        str(ref),
+        "--steps",
+        "6",
+        "--batch",
+        "8",
+        "--windows",
+        "2",
+        "--first-step",
+        "4",
+        "--hold-start",
+        "0.4",
+        "--threads",
+        "1",
+    )
+    policy = ReferencePolicy.load(ref / "policy")
+    assert policy.hold_start == 0.4 and policy.cfg.name == "oracle_token"
+    assert policy.meta["train"] == {
+        "steps": 6, "batch_size": 8, "samples": 2 * len(DemoDataset(demos, "train")),
+        "windows_per_episode": 2, "first_step": 4,
+    }  # fmt: skip
+    out = tmp_path / "ol.json"
+    run(
+        "fit",
+        "--policy",
+        f"r={ref / 'policy'}",
+        "--data",
+        str(demos),
+        "--splits",
+        "train",
+        "--windows",
+        "12",
+        "--first-step",
+        "4",
+        "--out",
+        str(out),
+        "--threads",
+        "1",
+    )
+    got = json.loads(out.read_text())["r"]["train"]
+    want = reference_open_loop_error(policy, demos, "train", windows=12, first_step=4)
+    assert got["mae_rad"] == pytest.approx(want["mae_rad"]) and got["first_step"] == 4

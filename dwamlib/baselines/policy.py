@@ -24,6 +24,7 @@ from dwamlib.baselines.nets import ChunkMLP, KeypointEncoder
 from dwamlib.fr3 import PRIVILEGED_FIELDS
 from dwamlib.model.checkpoint import load_checkpoint, load_state_strict, save_checkpoint
 from dwamlib.model.inputs import Normalizer
+from dwamlib.policy import StartHold
 from dwamlib.sim.tasks import TASKS
 
 KIND = "dwamlib-reference"
@@ -126,7 +127,7 @@ class FrameHistory:
         return np.stack([self.frames[0], self.frames[-1]])  # (2, H, W, 3)
 
 
-class ReferencePolicy:
+class ReferencePolicy(StartHold):
     def __init__(
         self,
         net: ReferenceNet,

@@ -131,7 +131,9 @@ class WindowSampler:
     rank gets a disjoint, equally long share of the epoch. ``resample=False`` draws the windows
     once and only reshuffles them every epoch: a run then sees ``windows_per_episode`` windows of
     each episode in all, so a cache of their latents stays bounded (and, after the first epoch,
-    complete) however long the run is.
+    complete) however long the run is. ``first_step`` > 0 draws the boundaries from that step
+    of each episode on (the last step where an episode is shorter), e.g. past a start hold in
+    which a policy that watches first never queries.
     """
 
     def __init__(
@@ -143,20 +145,29 @@ class WindowSampler:
         rank: int = 0,
         world_size: int = 1,
         resample: bool = True,
+        first_step: int = 0,
     ):
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} is outside world_size {world_size}")
+        if first_step < 0:
+            raise ValueError(f"first_step must be >= 0, got {first_step}")
         self.lengths = np.asarray(lengths, int)
         self.k, self.seed, self.rank, self.world_size = windows_per_episode, seed, rank, world_size
-        self.resample = resample
+        self.resample, self.first_step = resample, first_step
         self.epoch = 0  # the epoch that iterating the sampler yields
+
+    def _span(self, n: int) -> tuple[int, int]:
+        """The first step and the number of steps windows of an ``n``-step episode start at."""
+        lo = min(self.first_step, n - 1)
+        return lo, n - lo
 
     def epoch_items(self, epoch: int | None = None) -> list[tuple[int, int]]:
         epoch = self.epoch if epoch is None else epoch
         rng = np.random.default_rng([self.seed, epoch if self.resample else 0])
         items = []
         for i, n in enumerate(self.lengths):
-            steps = rng.choice(n, size=min(self.k, n), replace=False)
+            lo, m = self._span(n)
+            steps = lo + rng.choice(m, size=min(self.k, m), replace=False)
             items.extend((i, int(s)) for s in steps)
         if not self.resample:  # the same windows, a new order
             rng = np.random.default_rng([self.seed, epoch, 1])
@@ -169,7 +180,8 @@ class WindowSampler:
         return iter(self.epoch_items())
 
     def __len__(self) -> int:
-        return int(np.minimum(self.lengths, self.k).sum()) // self.world_size
+        spans = np.array([self._span(n)[1] for n in self.lengths], int)
+        return int(np.minimum(spans, self.k).sum()) // self.world_size
 
 
 def make_batch(

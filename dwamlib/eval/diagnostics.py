@@ -36,6 +36,75 @@ from dwamlib.fr3 import CONTROL_DT
 from dwamlib.model.inputs import Normalizer
 
 
+def open_loop_items(
+    lengths, windows: int, seed: int = 0, first_step: int = 0
+) -> list[tuple[int, int]]:
+    """The (episode, step) chunk boundaries ``open_loop_error`` and
+    ``reference_open_loop_error`` measure: ``windows`` seeded draws over episodes of these
+    ``lengths``, then a step within each (the same items for the same split and seed), from
+    ``first_step`` on (an episode's last step where it is shorter; 0 gives the draws of
+    before this option)."""
+    if first_step < 0:
+        raise ValueError(f"first_step must be >= 0, got {first_step}")
+    lengths = np.asarray(lengths)
+    rng = np.random.default_rng([seed, 11])
+    eps = rng.integers(0, len(lengths), windows)
+    items = []
+    for e in eps:
+        lo = min(first_step, int(lengths[e]) - 1)
+        items.append((int(e), lo + int(rng.integers(0, lengths[e] - lo))))
+    return items
+
+
+def _chunk_errors(pred: np.ndarray, true: np.ndarray, mask: np.ndarray) -> tuple[float, ...]:
+    """Summed absolute joint error (joints 1-7) over valid steps and over the first 4, with
+    their counts."""
+    e = np.abs(pred[..., :7] - true[..., :7]).mean(-1)
+    return (
+        float(e[mask].sum()),
+        int(mask.sum()),
+        float(e[:, :4][mask[:, :4]].sum()),
+        int(mask[:, :4].sum()),
+    )
+
+
+def reference_open_loop_error(
+    policy, data, split: str = "train", windows: int = 96, seed: int = 0, first_step: int = 0
+):
+    """``open_loop_error`` of a reference policy (``dwamlib.baselines``) on the same windows:
+    its chunk from each boundary's state, task and privileged target state (the images of the
+    image reference) against the demonstrated chunk."""
+    import torch
+
+    from dwamlib.baselines.data import load_steps
+    from dwamlib.baselines.policy import frames_tensor
+
+    steps = load_steps(data, split, policy.camera)
+    starts = np.flatnonzero(steps.step == 0)
+    lengths = np.diff(np.append(starts, len(steps)))
+    items = open_loop_items(lengths, windows, seed, first_step)
+    idx = np.array([starts[e] + s for e, s in items])
+    true, mask = steps.chunks(idx, policy.cfg.chunk)
+    sums = np.zeros(4)
+    for i in range(0, len(idx), 256):
+        b = idx[i : i + 256]
+        vec = torch.from_numpy(policy.features(steps.state[b], steps.task[b], steps.privileged[b]))
+        frames = None
+        if policy.camera is not None:
+            earlier = steps.images[steps.earlier(b, policy.cfg.frame_gap)]
+            frames = frames_tensor(np.stack([earlier, steps.images[b]], 1))
+        with torch.no_grad():
+            pred = policy.action_norm.denormalise(policy.net(vec, frames).numpy())
+        sums += _chunk_errors(pred, true[i : i + 256], mask[i : i + 256])
+    return {
+        "split": split,
+        "windows": len(idx),
+        "mae_rad": sums[0] / sums[1],
+        "mae_first4_rad": sums[2] / sums[3],
+        **({"first_step": first_step} if first_step else {}),
+    }
+
+
 def open_loop_error(
     policy,
     data,
@@ -44,6 +113,7 @@ def open_loop_error(
     seed: int = 0,
     batch: int = 16,
     truth: bool = False,
+    first_step: int = 0,
 ) -> dict:
     """Mean absolute joint error (rad) of ``policy``'s sampled chunks against the demonstrated
     chunks at ``windows`` random boundaries of ``data``'s ``split`` (seeded; the policy's own
@@ -53,7 +123,8 @@ def open_loop_error(
     the action expert when its token is right? The privileged references reach about 0.01
     rad). A policy with the direct path (``ModelConfig.action_direct``) also reports its mean
     chunk's own error (``direct_mae_rad``, ``direct_mae_first4_rad``): the flow's residual
-    sample against the regressor alone."""
+    sample against the regressor alone. ``first_step`` draws the boundaries from that step of
+    each episode on (past a start hold in which a policy that watches first never queries)."""
     import torch
 
     from dwamlib.dataset import DemoDataset
@@ -64,10 +135,7 @@ def open_loop_error(
     if len(ds) == 0:
         raise ValueError(f"{data} has no successful {split} episodes")
     batcher = LatentBatcher.for_policy(ds, policy)
-    rng = np.random.default_rng([seed, 11])
-    lengths = ds.lengths()
-    eps = rng.integers(0, len(ds), windows)
-    items = [(int(e), int(rng.integers(0, lengths[e]))) for e in eps]
+    items = open_loop_items(ds.lengths(), windows, seed, first_step)
     err_all, err_first, n_all, n_first = 0.0, 0.0, 0, 0
     direct_all = direct_first = 0.0
     has_direct = policy.model.action.direct is not None
@@ -78,26 +146,25 @@ def open_loop_error(
         g = torch.Generator().manual_seed(seed * 7919 + i)
         given = batcher.aux_targets(items[i : i + batch]).to(x.state) if truth else None
         a = predict(policy.model, x, None, True, generator=g, token_target=given)
-        pred = policy.action_norm.denormalise(a.numpy())[..., :7]
-        true = policy.action_norm.denormalise(actions.numpy())[..., :7]
-        e, m = np.abs(pred - true).mean(-1), mask.numpy()
-        err_all, n_all = err_all + float(e[m].sum()), n_all + int(m.sum())
-        err_first, n_first = (
-            err_first + float(e[:, :4][m[:, :4]].sum()),
-            n_first + int(m[:, :4].sum()),
-        )
+        pred = policy.action_norm.denormalise(a.numpy())
+        true = policy.action_norm.denormalise(actions.numpy())
+        m = mask.numpy()
+        e_all, c_all, e_first, c_first = _chunk_errors(pred, true, m)
+        err_all, n_all = err_all + e_all, n_all + c_all
+        err_first, n_first = err_first + e_first, n_first + c_first
         if has_direct:
             with torch.no_grad():
                 d = policy.model.action.context(x, given).direct
-            d = np.abs(policy.action_norm.denormalise(d.numpy())[..., :7] - true).mean(-1)
-            direct_all += float(d[m].sum())
-            direct_first += float(d[:, :4][m[:, :4]].sum())
+            d_all, _, d_first, _ = _chunk_errors(policy.action_norm.denormalise(d.numpy()), true, m)
+            direct_all += d_all
+            direct_first += d_first
     out = {
         "split": split,
         "truth": truth,
         "windows": len(items),
         "mae_rad": err_all / n_all,
         "mae_first4_rad": err_first / n_first,
+        **({"first_step": first_step} if first_step else {}),
     }
     if has_direct:
         out.update(direct_mae_rad=direct_all / n_all, direct_mae_first4_rad=direct_first / n_first)

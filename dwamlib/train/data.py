@@ -190,6 +190,7 @@ class LatentBatcher:
         windows_per_episode: int = 10,
         resample_windows: bool = True,
         cache_dir: str | Path | None = None,
+        first_step: int = 0,
     ):
         self.ds, self.vae, self.cfg = dataset, vae, model_cfg
         self.text = text or TextEncoder(max_tokens=model_cfg.text_tokens)
@@ -209,7 +210,11 @@ class LatentBatcher:
         # (windows_per_episode per episode) and, after the first epoch, every step is cached
         self.stream = ItemStream(
             WindowSampler(
-                dataset.lengths(), windows_per_episode, seed=seed, resample=resample_windows
+                dataset.lengths(),
+                windows_per_episode,
+                seed=seed,
+                resample=resample_windows,
+                first_step=first_step,
             )
         )
         states, actions, privileged = [], [], []

@@ -113,6 +113,20 @@ def test_fixed_windows_keep_the_set_and_change_the_order():
     assert len(set().union(*(free.epoch_items(e) for e in range(5)))) > 27
 
 
+def test_windows_past_a_first_step_skip_the_start_hold():
+    lengths = np.array([30, 50, 7, 3])
+    s = WindowSampler(lengths, 10, seed=1, first_step=8, resample=False)
+    items = s.epoch_items(0)
+    # 22 and 42 steps from step 8 on; the 7- and 3-step episodes keep their last step alone
+    assert len(items) == 10 + 10 + 1 + 1 == len(s)
+    for i, n in enumerate(lengths):
+        steps = [t for e, t in items if e == i]
+        assert len(set(steps)) == len(steps) and min(steps) >= min(8, n - 1) and max(steps) < n
+    assert [t for e, t in items if e >= 2] in ([6, 2], [2, 6])
+    with pytest.raises(ValueError, match="first_step"):
+        WindowSampler(lengths, first_step=-1)
+
+
 def test_batches_carry_the_model_inputs(dataset_dir):
     ds = DemoDataset(dataset_dir)
     assert len(ds) == 6 and ds.descriptor_stats is not None

@@ -95,3 +95,21 @@ def test_a_saved_cache_skips_the_vae_and_gives_the_same_batches(batcher, tmp_pat
         batcher.ds, batcher.vae, batcher.cfg.with_views(("head", "side")), cache_dir=tmp_path
     )
     assert len(other.latents) == 0 and other.cache_path != path
+
+
+def test_a_batcher_past_the_start_hold_draws_no_window_inside_it(batcher):
+    from dwamlib.train.data import LatentBatcher
+
+    late = LatentBatcher(
+        batcher.ds,
+        batcher.vae,
+        batcher.cfg,
+        windows_per_episode=3,
+        resample_windows=False,
+        first_step=8,
+    )
+    items = late.stream.global_items(0, late.stream.per_epoch)
+    assert len(items) == 3 * len(batcher.ds)
+    assert min(s for _, s in items) >= 8
+    x, _, actions, mask = late.inputs(items[:2])
+    assert actions.shape[0] == 2 and mask.any()
