@@ -250,3 +250,19 @@ def test_lever_reference_and_fit_measure_a_reference_on_a_policys_windows(demos,
     got = json.loads(out.read_text())["r"]["train"]
     want = reference_open_loop_error(policy, demos, "train", windows=12, first_step=4)
     assert got["mae_rad"] == pytest.approx(want["mae_rad"]) and got["first_step"] == 4
+
+
+def test_a_reference_run_resumed_with_another_sample_pool_is_refused(demos, tmp_path):
+    from dwamlib.train.state import CheckpointMismatch
+
+    cfg = TrainConfig(steps=4, batch_size=8, lr=1e-3, warmup=1, ckpt_every=2)
+    cfg.progress = False
+    train_reference("oracle_token", demos, tmp_path / "r", cfg, windows_per_episode=2)
+    longer = TrainConfig(steps=8, batch_size=8, lr=1e-3, warmup=1, ckpt_every=2)
+    longer.progress = False
+    with pytest.raises(CheckpointMismatch, match="sample_pool"):
+        train_reference("oracle_token", demos, tmp_path / "r", longer, windows_per_episode=3)
+    with pytest.raises(CheckpointMismatch, match="sample_pool"):
+        train_reference("oracle_token", demos, tmp_path / "r", longer, first_step=4)
+    again = train_reference("oracle_token", demos, tmp_path / "r", longer, windows_per_episode=2)
+    assert again.meta["train"]["steps"] == 8

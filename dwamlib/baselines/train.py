@@ -115,10 +115,10 @@ def train_reference(
         return {"loss": loss}
 
     meta = dict(stage="reference", reference=rcfg.to_dict(), data=str(data), samples=n)
-    if windows_per_episode is not None:
-        meta["windows_per_episode"] = windows_per_episode
-    if first_step:
-        meta["first_step"] = first_step
+    # which steps are samples: a run resumed with other windows or another first step is refused
+    meta["sample_pool"] = dict(
+        windows_per_episode=windows_per_episode, window_seed=window_seed, first_step=first_step
+    )
     net.train()
     Trainer(run, cfg, {"net": net}, [{"params": list(net.parameters())}], loss_fn, meta).fit(
         resume=resume

@@ -120,7 +120,7 @@ class Trainer:
 
     # ----------------------------------------------------------------------------------------
     def _expect(self) -> dict:
-        keys = ("stage", "model", "teacher", "fingerprint", "variant", "vae")
+        keys = ("stage", "model", "teacher", "fingerprint", "variant", "vae", "sample_pool")
         return {k: self.meta[k] for k in keys if k in self.meta}
 
     def resume(self) -> bool:
