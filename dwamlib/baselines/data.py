@@ -41,6 +41,12 @@ class StepArrays:
         end = self.episode_end[idx][:, None]
         return self.action[np.minimum(steps, end - 1)], steps < end
 
+    def episodes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each episode's first flat index and its length (in the order of the dataset's
+        episodes, as ``DemoDataset.lengths()`` gives them)."""
+        starts = np.flatnonzero(self.step == 0)
+        return starts, np.diff(np.append(starts, len(self)))
+
     def earlier(self, idx: np.ndarray, gap: int) -> np.ndarray:
         """The sample index ``gap`` steps earlier in the same episode (its first step at most)."""
         return idx - np.minimum(self.step[idx], gap)

@@ -20,6 +20,7 @@ from dwamlib.baselines.data import StepArrays, load_steps
 from dwamlib.baselines.nets import random_shift
 from dwamlib.baselines.policy import ReferenceNet, ReferencePolicy, frames_tensor
 from dwamlib.baselines.registry import get_reference
+from dwamlib.model.dynamicwam import masked_chunk_mean
 from dwamlib.model.inputs import Normalizer
 from dwamlib.train.trainer import TrainConfig, Trainer
 
@@ -44,8 +45,7 @@ def fixed_window_steps(
 
     if windows_per_episode < 1:
         raise ValueError(f"windows_per_episode must be at least 1, got {windows_per_episode}")
-    starts = np.flatnonzero(steps.step == 0)
-    lengths = np.diff(np.append(starts, len(steps)))
+    starts, lengths = steps.episodes()
     sampler = WindowSampler(
         lengths, windows_per_episode, seed=seed, resample=False, first_step=first_step
     )
@@ -110,8 +110,7 @@ def train_reference(
         chunk, mask = steps.chunks(idx, rcfg.chunk)
         target = torch.from_numpy(action_norm.normalise(chunk))
         m = torch.from_numpy(mask).float()
-        err = (net(vec, frames) - target).pow(2).mean(-1)  # (B, H)
-        loss = ((err * m).sum(-1) / m.sum(-1).clamp_min(1.0)).mean()
+        loss = masked_chunk_mean((net(vec, frames) - target).pow(2).mean(-1), m)
         return {"loss": loss}
 
     meta = dict(stage="reference", reference=rcfg.to_dict(), data=str(data), samples=n)

@@ -80,8 +80,7 @@ def reference_open_loop_error(
     from dwamlib.baselines.policy import frames_tensor
 
     steps = load_steps(data, split, policy.camera)
-    starts = np.flatnonzero(steps.step == 0)
-    lengths = np.diff(np.append(starts, len(steps)))
+    starts, lengths = steps.episodes()
     items = open_loop_items(lengths, windows, seed, first_step)
     idx = np.array([starts[e] + s for e, s in items])
     true, mask = steps.chunks(idx, policy.cfg.chunk)

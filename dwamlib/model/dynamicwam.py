@@ -53,6 +53,16 @@ class ActionContext:
     direct: torch.Tensor | None = None  # (B, H, A) the direct path's mean chunk, if any
 
 
+def masked_chunk_mean(err: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """The mean of per-action errors ``err`` (B, H) over each sample's valid actions (``mask``
+    (B, H); None: all), then over samples: every sample weighs the same, so equal shares of a
+    batch on several processes average exactly."""
+    if mask is None:
+        return err.mean()
+    m = mask.to(err.dtype)
+    return ((err * m).sum(-1) / m.sum(-1).clamp_min(1.0)).mean()
+
+
 def _latent_trunk(cin: int, width: int) -> list[nn.Module]:
     """The estimator's conv trunk on a latent grid: (B, cin, h, w) -> (B, width x h/2 x w/2)."""
     return [
@@ -527,20 +537,13 @@ class DynamicWAM(nn.Module):
             s_a,
             action_context=ctx,
         )
-
-        def masked_mean(err):  # (B, H)
-            if action_mask is None:
-                return err.mean()
-            # the mean over each sample's valid actions, then over samples: every sample weighs
-            # the same, so equal shares of a batch on several processes average exactly
-            m = action_mask.to(err.dtype)
-            return ((err * m).sum(-1) / m.sum(-1).clamp_min(1.0)).mean()
-
-        l_a = masked_mean((out.u_action - velocity_target(actions, eps_a)).pow(2).mean(-1))
+        err_a = (out.u_action - velocity_target(actions, eps_a)).pow(2).mean(-1)
+        l_a = masked_chunk_mean(err_a, action_mask)
         l_v = (out.u_video - velocity_target(future_latents, eps_v)).pow(2).mean()
         parts = {"loss": l_a + lambda_v * l_v, "action": l_a, "video": l_v}
         if out.direct is not None:
-            parts["direct"] = masked_mean((out.direct - actions).pow(2).mean(-1))
+            err_d = (out.direct - actions).pow(2).mean(-1)
+            parts["direct"] = masked_chunk_mean(err_d, action_mask)
             parts["loss"] = parts["loss"] + lambda_direct * parts["direct"]
         if aux_target is not None:
             parts["aux"] = (out.aux - aux_target.to(out.aux)).pow(2).mean()

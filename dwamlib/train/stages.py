@@ -31,6 +31,7 @@ from dwamlib.model.dynamicwam import (
     DynamicWAM,
     VideoExpert,
     draw_noise,
+    masked_chunk_mean,
     video_forward,
 )
 from dwamlib.model.flow_matching import add_noise, shift_sigma, sigma_schedule, velocity_target
@@ -420,10 +421,11 @@ def widen_action_ffn(model: DynamicWAM, hidden: int, seed: int = 0) -> DynamicWA
 
 def add_direct_path(model: DynamicWAM, width: int = 512, seed: int = 0) -> DynamicWAM:
     """``model`` with the direct state-to-chunk path (``ModelConfig.action_direct`` = ``width``;
-    a lever of issue 15: the action expert is about three times less precise open-loop than an
-    MLP reading the same target state, so an MLP of that kind gives the mean chunk and the flow
-    models the residual). Every trained weight carries over; the path's last layer starts at
-    zero, so the model acts exactly as before until it trains."""
+    a lever of issue 15: an MLP of the references' kind gives the mean chunk and the flow models
+    the residual; its premise, a threefold open-loop gap to ``oracle_token``, compared two
+    datasets and did not hold on the policies' own, README "Data, samples or reading?").
+    Every trained weight carries over; the path's last layer starts at zero, so the model acts
+    exactly as before until it trains."""
     if model.action.target_estimator is None:
         raise ValueError("add_direct_path: the direct path reads the target token (aux_mode token)")
     if model.cfg.action_direct:
@@ -479,9 +481,7 @@ def fit_direct_path(
     val = held_out_episodes(ep, held_out, g)
 
     def loss_of(sel):  # each window's mean over its valid actions, then over windows
-        err = (direct(f[sel]) - a[sel]).pow(2).mean(-1)
-        w = m[sel].to(err.dtype)
-        return ((err * w).sum(-1) / w.sum(-1).clamp_min(1.0)).mean()
+        return masked_chunk_mean((direct(f[sel]) - a[sel]).pow(2).mean(-1), m[sel])
 
     def mse(sel):
         with torch.no_grad():
