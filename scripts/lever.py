@@ -13,6 +13,8 @@ evaluate any policies on the study's fixed small protocol.
         --out runs/levers/hold200_D8            # the motion sweep's stride 8 on the same episodes
     python scripts/lever.py estimator --policy runs/levers/L8/policy --out runs/levers/L8e
     python scripts/lever.py token --policy L18=data/levers/L18  # the estimate; the truth instead
+    python scripts/lever.py relabel --policy data/levers/L18 --data runs/levers/hold200 \\
+        --out runs/levers/hold200_dagger --episodes 20   # the policy drives, the expert labels
     python scripts/lever.py execution --policy L18=data/levers/L18 --out runs/levers/exec \\
         --latency 0.4 --executions sync,rtc     # realtime clock: synchronous vs RTC
     python scripts/lever.py latency --policy L18=data/levers/L18 --policy \\
@@ -410,6 +412,29 @@ def estimator(args) -> None:
         atomic_write_json(report_path, report)
 
 
+def relabel(args) -> None:
+    """On-policy relabelling of the actions (DAgger): the policy drives new seeds as in
+    evaluation, the re-planning expert labels every step (holding where the demonstrations
+    hold), merged with the demonstrations of --data into --out."""
+    import torch
+
+    from dwamlib.dataset.relabel import merge_relabelled
+    from dwamlib.sim import TASKS
+
+    torch.set_num_threads(1)
+    summary = merge_relabelled(
+        args.data,
+        args.policy,
+        list(TASKS),
+        args.episodes,
+        args.out,
+        seed_offset=args.seed_offset,
+        workers=args.workers,
+        max_seconds=args.max_seconds,
+    )
+    print(json.dumps(summary), flush=True)
+
+
 def fit(args) -> None:
     """Open-loop error on training and validation windows: does the policy under- or overfit?"""
     import torch
@@ -653,6 +678,7 @@ COMMANDS = {
     "grasp": grasp,
     "token": token,
     "derive": derive,
+    "relabel": relabel,
 }
 
 
@@ -685,6 +711,14 @@ def main() -> None:
         type=float,
         help="the policies first hold their start pose this many s (Policy.with_hold_start)",
     )
+    rl = sub.add_parser("relabel", help=relabel.__doc__)
+    rl.add_argument("--policy", required=True, help="the policy folder that drives")
+    rl.add_argument("--data", required=True, help="the demonstrations the rollouts join")
+    rl.add_argument("--out", required=True)
+    rl.add_argument("--episodes", type=int, default=20, help="rollouts per task")
+    rl.add_argument("--seed-offset", type=int, default=100_000)
+    rl.add_argument("--workers", type=int, default=2)
+    rl.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
     e = sub.add_parser("estimator", help=estimator.__doc__)
     e.add_argument("--policy", required=True, help="a token policy folder")
     e.add_argument("--out", required=True)

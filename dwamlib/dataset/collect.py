@@ -256,6 +256,21 @@ def _settings(cfg: CollectConfig, motion_cfg: MotionConfig) -> dict:
     )
 
 
+def collect_config_of(manifest: dict) -> CollectConfig:
+    """The ``CollectConfig`` a dataset was recorded with, from its manifest (``_settings``'s
+    keys; the settings a manifest predates take their defaults)."""
+    d = CollectConfig()
+    return CollectConfig(
+        image_size=tuple(manifest.get("image_size", d.image_size)),
+        cameras=tuple(manifest.get("cameras", d.cameras)),
+        trajectory=manifest.get("task_motion", d.trajectory),
+        visual_shift=manifest.get("visual_shift", d.visual_shift),
+        flow_camera=manifest.get("flow_camera", d.flow_camera),
+        start_jitter=float(manifest.get("start_jitter", d.start_jitter)),
+        hold_start=float(manifest.get("hold_start", d.hold_start)),
+    )
+
+
 def _read_json(path: Path) -> dict:
     try:
         return json.loads(path.read_text())

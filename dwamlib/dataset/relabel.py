@@ -6,7 +6,11 @@ demonstrations never show (the measured signature: perception accurate on demons
 policy runs its chunks as in evaluation (``execute`` actions per query), while the scripted expert
 re-plans from wherever the arm is (``ScriptedExpert.resync``) and its command at every step is
 stored as that step's action. With ``expert_share`` the expert's own command is executed
-instead at that share of steps (DAgger's beta). Episodes are written in the demonstration format
+instead at that share of steps (DAgger's beta). Where the demonstrations hold their start pose
+first (``CollectConfig.hold_start``) the labels of those first steps are that pose too, as the
+demonstrations' are: the expert's moving command there would teach the policy to set off while
+it should still watch (the measured cost of that mismatch: L14 in the README's lever log).
+Episodes are written in the demonstration format
 with ``relabelled: true`` in their metadata; ``merge_relabelled`` builds a dataset of the base
 demonstrations (linked, not copied) and the relabelled episodes, whose manifest keeps relabelled
 episodes whether or not the policy succeeded (their labels are the expert's).
@@ -21,7 +25,13 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from dwamlib.dataset.collect import CollectConfig, EpisodeRecorder, compute_motion, write_manifest
+from dwamlib.dataset.collect import (
+    CollectConfig,
+    EpisodeRecorder,
+    collect_config_of,
+    compute_motion,
+    write_manifest,
+)
 from dwamlib.dataset.format import Episode, episode_name, is_complete, save_episode
 from dwamlib.motion import MotionConfig
 
@@ -54,6 +64,7 @@ def record_relabelled_episode(
     expert.reset()
     history = policy.new_history()
     hold, start = hold_ticks(policy, CONTROL_DT), np.r_[obs.state[:7], 1.0]
+    label_hold = int(round(cfg.hold_start / CONTROL_DT))  # the demonstrations' own hold
     rng = np.random.default_rng([int(seed), 77])
     gen = torch.Generator().manual_seed(int(seed))
     plan: list[np.ndarray] = []
@@ -61,10 +72,12 @@ def record_relabelled_episode(
     while env.time < max_seconds - 1e-9:
         expert.resync()
         a_expert = expert.act(obs)
-        rec.record(obs, a_expert)  # the label: what the expert would do here
+        k = round(env.time / CONTROL_DT)
+        # the label: what the expert would do here (holding where the demonstrations hold)
+        rec.record(obs, start.copy() if k < label_hold else a_expert)
         if policy.camera is not None:
             history.push(obs.images[policy.camera], obs.time)
-        if round(env.time / CONTROL_DT) < hold:  # the policy watches first (Policy.hold_start)
+        if k < hold:  # the policy watches first (Policy.hold_start)
             plan = [start.copy()]
         elif not plan:
             images, extra = sim_observation(policy, obs.images.__getitem__, env)
@@ -106,7 +119,7 @@ def merge_relabelled(
     episodes: int,
     out: str | Path,
     *,
-    cfg: CollectConfig = CollectConfig(),
+    cfg: CollectConfig | None = None,
     seed_offset: int = RELABEL_SEED_OFFSET,
     workers: int | None = None,
     progress: bool = True,
@@ -114,11 +127,15 @@ def merge_relabelled(
 ) -> dict:
     """``out`` = the demonstrations of ``base`` (linked) + ``episodes`` relabelled rollouts of
     ``policy_folder`` per task (seeds from ``seed_offset``), with history flow and a manifest.
-    Resumable: existing complete episodes are kept."""
+    ``cfg`` None: the rollouts are recorded as ``base`` was (``collect_config_of``: its cameras,
+    image size, scene, start jitter and start hold). Resumable: existing complete episodes are
+    kept."""
     import json
 
     base, out = Path(base).resolve(), Path(out)
     manifest = json.loads((base / "manifest.json").read_text())
+    if cfg is None:
+        cfg = collect_config_of(manifest)
     motion_cfg = MotionConfig.from_dict(manifest["motion"])
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     (out / "motion").mkdir(parents=True, exist_ok=True)

@@ -45,6 +45,35 @@ def test_a_relabelled_rollout_is_merged_with_the_demonstrations(tmp_path):
     assert moved > 0.01
 
 
+def test_relabelled_labels_hold_where_the_demonstrations_hold(tmp_path):
+    """``lever.py relabel``: rollouts of every task, recorded as the base was; their first
+    0.4 s labelled with the start pose where the demonstrations hold it."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from dwamlib.dataset.collect import collect_config_of
+
+    base = tmp_path / "hold"
+    collect(["line_cube"], 1, base, cfg=CollectConfig(hold_start=0.4), workers=1, progress=False)
+    assert collect_config_of(DemoDataset(base, "all").manifest) == CollectConfig(hold_start=0.4)
+    policy = Policy.untrained(seed=0).save(tmp_path / "policy")
+    out = tmp_path / "merged"
+    lever = Path(__file__).resolve().parents[2] / "scripts" / "lever.py"
+    args = ["relabel", "--policy", str(policy), "--data", str(base), "--out", str(out)]
+    args += ["--episodes", "1", "--workers", "1", "--max-seconds", "1"]
+    res = subprocess.run([sys.executable, str(lever), *args], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    ds = DemoDataset(out, "all")
+    assert ds.manifest["hold_start"] == 0.4  # recorded as the base was
+    assert len(ds.entries) == 1 + 12  # the base episode and one rollout per task
+    ep, _ = ds[[e["name"] for e in ds.entries].index("line_cube_s100000")]
+    start = np.r_[ep.state[0, :7], 1.0]
+    # the first 0.4 s are labelled with the start pose, as the demonstrations' hold is
+    np.testing.assert_allclose(ep.action[:8], start[None].repeat(8, 0), atol=1e-6)
+    assert np.abs(ep.action[8:, :7] - ep.state[8:, :7]).max() > 0.01  # then the expert's
+
+
 def test_start_jitter_varies_the_start_and_zero_keeps_home():
     assert start_pose(3, 0.0) is None
     a, b = start_pose(3, 0.2), start_pose(4, 0.2)
