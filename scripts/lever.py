@@ -283,7 +283,11 @@ def grasp(args) -> None:
     results = json.loads(out.read_text()) if out.exists() else {}
     for spec in args.policy:
         n, folder = spec.split("=", 1)
-        r = grasp_timing(folder, list(TASKS), seeds=args.seeds, max_seconds=args.max_seconds)
+        r = grasp_timing(
+            folder, list(TASKS), seeds=args.seeds, max_seconds=args.max_seconds, truth=args.truth
+        )
+        if args.truth:
+            r = {"truth": True, **r}
         results[n] = {"folder": folder, **r}
         print(n, json.dumps({k: v for k, v in r.items() if k != "trials"}), flush=True)
         atomic_write_json(out, results)
@@ -897,6 +901,11 @@ def main() -> None:
     gr.add_argument("--seeds", type=int, default=2, help="evaluation seeds per task")
     gr.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
     gr.add_argument("--out", default="results/grasp_timing.json")
+    gr.add_argument(
+        "--truth",
+        action="store_true",
+        help="a token policy reads the true target state in its token (its action expert alone)",
+    )
     tb = sub.add_parser("table")
     x = sub.add_parser("execution", help=execution.__doc__)
     x.add_argument("--policy", required=True, help="name=folder")

@@ -302,39 +302,35 @@ def noise_sensitivity(
     return result
 
 
-def grasp_timing(policy, tasks: list[str], seeds: int = 2, max_seconds: float = 8.0) -> dict:
+def grasp_timing(
+    policy, tasks: list[str], seeds: int = 2, max_seconds: float = 8.0, *, truth: bool = False
+) -> dict:
     """Per trial (``seeds`` evaluation seeds per task, synchronous protocol, held-out
     instructions): success, the closest horizontal approach of the grip point to the target
     (cm), the time of its first closing (``MovingTargetEnv.close_events``: s, None if it never
     closes) and the grip point's horizontal distance to the target then (cm); with medians.
-    ``policy``: a policy or its folder."""
+    ``policy``: a policy or its folder. ``truth``: a token policy reads the true target state in
+    its token instead of its estimate (``EstimateProbe(oracle=True)``): how its action expert
+    closes on a right token."""
     from dwamlib.eval.rollout import load_any_policy
-    from dwamlib.fr3 import relative_target
 
     if isinstance(policy, (str, Path)):
         policy = load_any_policy(policy)
+    probe = None
+    if truth:
+        action = getattr(getattr(policy, "model", None), "action", None)
+        if getattr(action, "target_estimator", None) is None:
+            raise ValueError("truth=True needs a policy with the target-estimate token")
+        probe = EstimateProbe(policy, target_norm_of(policy), oracle=True, noise=0.0, seed=1)
+        probe.install()
     trials = []
-    for task in tasks:
-        for i in range(seeds):
-            seed = EVAL_SEED_OFFSET + i
-            dist: list[float] = []  # after every tick
-
-            def on_tick(k, env, dist=dist):
-                rel = relative_target(env.privileged_state())
-                dist.append(100 * float(np.linalg.norm(rel[:2])))
-
-            res, events = _sync_episode(policy, task, seed, max_seconds, on_tick)
-            first = (events or [None])[0]
-            trials.append(
-                {
-                    "task": task,
-                    "seed": seed,
-                    "success": bool(res["success"]),
-                    "closest_cm": float(min(dist)),
-                    "close_s": None if first is None else float(first["time"]),
-                    "close_cm": None if first is None else 100 * first["distance"],
-                }
-            )
+    try:
+        for task in tasks:
+            for i in range(seeds):
+                trials.append(_grasp_trial(policy, task, EVAL_SEED_OFFSET + i, max_seconds, probe))
+    finally:
+        if probe is not None:
+            probe.remove()
     closed = [t for t in trials if t["close_s"] is not None]
 
     def med(key, rows):
@@ -347,6 +343,32 @@ def grasp_timing(policy, tasks: list[str], seeds: int = 2, max_seconds: float = 
         "median_closest_cm": med("closest_cm", trials),
         "median_close_s": med("close_s", closed),
         "median_close_cm": med("close_cm", closed),
+    }
+
+
+def _grasp_trial(policy, task: str, seed: int, max_seconds: float, probe=None) -> dict:
+    """One trial of ``grasp_timing`` (``probe``, if any, is set to its environment)."""
+    from dwamlib.fr3 import relative_target
+
+    dist: list[float] = []  # after every tick
+
+    def on_tick(k, env):
+        rel = relative_target(env.privileged_state())
+        dist.append(100 * float(np.linalg.norm(rel[:2])))
+
+    def on_env(env):
+        if probe is not None:
+            probe.env = env
+
+    res, events = _sync_episode(policy, task, seed, max_seconds, on_tick, on_env)
+    first = (events or [None])[0]
+    return {
+        "task": task,
+        "seed": seed,
+        "success": bool(res["success"]),
+        "closest_cm": float(min(dist)),
+        "close_s": None if first is None else float(first["time"]),
+        "close_cm": None if first is None else 100 * first["distance"],
     }
 
 

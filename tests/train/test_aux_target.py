@@ -183,6 +183,26 @@ def test_the_token_study_feeds_the_truth_and_measures_the_estimate(token_batcher
         target_token_study(token_batcher.policy(DynamicWAM(head)), ["line_cube"], 1)
 
 
+def test_grasp_timing_with_the_truth_drives_on_the_true_target(token_batcher):
+    """``grasp_timing(truth=True)``: the token reads the truth for that run alone (the arm goes
+    elsewhere than on the estimate; the estimator is back afterwards); no token, no truth."""
+    from dwamlib.eval.diagnostics import grasp_timing
+
+    model, _ = fit_on_one_batch(token_batcher, steps=1)  # the batcher's target normaliser
+    torch.manual_seed(0)
+    torch.nn.init.normal_(model.action.target_in.weight, std=0.5)
+    torch.nn.init.normal_(model.action.head.weight, std=0.2)
+    policy = token_batcher.policy(model)
+    kw = dict(seeds=1, max_seconds=1.0)
+    own = grasp_timing(policy, ["line_cube"], **kw)["trials"][0]
+    truth = grasp_timing(policy, ["line_cube"], truth=True, **kw)["trials"][0]
+    assert abs(truth["closest_cm"] - own["closest_cm"]) > 0.1
+    assert grasp_timing(policy, ["line_cube"], **kw)["trials"][0] == own
+    head = token_batcher.cfg.from_dict({**token_batcher.cfg.to_dict(), "aux_target_mode": "head"})
+    with pytest.raises(ValueError, match="target-estimate token"):
+        grasp_timing(token_batcher.policy(DynamicWAM(head)), ["line_cube"], truth=True, **kw)
+
+
 def test_teacher_forcing_feeds_the_token_the_truth_and_spares_the_estimator(token_batcher):
     torch.manual_seed(0)
     model = DynamicWAM(token_batcher.cfg)
