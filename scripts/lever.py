@@ -281,6 +281,12 @@ def grasp(args) -> None:
     torch.set_num_threads(1)
     out = Path(args.out)
     results = json.loads(out.read_text()) if out.exists() else {}
+    if args.expert:  # the scripted expert's pace on the same trials, holding as hold200 does
+        from dwamlib.eval.diagnostics import expert_approach
+
+        results["expert"] = expert_approach(list(TASKS), seeds=args.seeds)
+        print("expert", json.dumps(results["expert"]["median_approach_cm"]), flush=True)
+        atomic_write_json(out, results)
     for spec in args.policy:
         n, folder = spec.split("=", 1)
         r = grasp_timing(
@@ -897,8 +903,11 @@ def main() -> None:
         help="field=value of Policy.SAMPLER_FIELDS, e.g. action_noise_scale=0.5, sampling_steps=20",
     )
     gr = sub.add_parser("grasp", help="when and how far from the target the gripper first shuts")
-    gr.add_argument("--policy", action="append", required=True, help="name=folder")
+    gr.add_argument("--policy", action="append", default=[], help="name=folder")
     gr.add_argument("--seeds", type=int, default=2, help="evaluation seeds per task")
+    gr.add_argument(
+        "--expert", action="store_true", help="also the scripted expert's approach (entry expert)"
+    )
     gr.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
     gr.add_argument("--out", default="results/grasp_timing.json")
     gr.add_argument(

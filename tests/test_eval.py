@@ -171,3 +171,14 @@ def test_grasp_timing_finds_a_policy_that_shuts_its_gripper_at_once(tmp_path):
     assert out["closed"] == 1 and t["close_s"] == pytest.approx(0.0)
     assert t["close_cm"] == pytest.approx(start_cm, abs=1.0) and not t["success"]
     assert t["closest_cm"] <= t["close_cm"]
+    assert t["approach_cm"] == {"0.80": None, "1.20": None, "1.60": None}  # past its 0.5 s
+
+
+def test_the_experts_approach_closes_in_on_the_target():
+    from dwamlib.eval.diagnostics import expert_approach
+
+    out = expert_approach(["line_cube"], seeds=1)
+    (t,) = out["trials"]
+    d = [t["approach_cm"][k] for k in ("0.80", "1.20", "1.60")]
+    assert d[0] > d[1] > d[2] and d[2] < 5.0  # within 5 cm 1.6 s in (it grasps at about 2 s)
+    assert out["median_approach_cm"] == t["approach_cm"]

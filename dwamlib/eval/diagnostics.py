@@ -311,7 +311,9 @@ def grasp_timing(
     closes) and the grip point's horizontal distance to the target then (cm); with medians.
     ``policy``: a policy or its folder. ``truth``: a token policy reads the true target state in
     its token instead of its estimate (``EstimateProbe(oracle=True)``): how its action expert
-    closes on a right token."""
+    closes on a right token. Each trial also has ``approach_cm``: the grip point's distance to
+    the target (3-D, cm) at ``APPROACH_TIMES`` s (None past the episode's end), with medians
+    in ``median_approach_cm`` (``expert_approach`` gives the scripted expert's)."""
     from dwamlib.eval.rollout import load_any_policy
 
     if isinstance(policy, (str, Path)):
@@ -343,18 +345,73 @@ def grasp_timing(
         "median_closest_cm": med("closest_cm", trials),
         "median_close_s": med("close_s", closed),
         "median_close_cm": med("close_cm", closed),
+        "median_approach_cm": _approach_medians(trials),
     }
+
+
+APPROACH_TIMES = (0.8, 1.2, 1.6)  # s: the approach's pace in ``grasp_timing``
+
+
+def _approach_medians(trials: list[dict]) -> dict[str, float | None]:
+    out = {}
+    for key in (f"{t:.2f}" for t in APPROACH_TIMES):
+        v = [r["approach_cm"][key] for r in trials if r["approach_cm"][key] is not None]
+        out[key] = float(np.median(v)) if v else None
+    return out
+
+
+def _approach(dist3: list[float]) -> dict[str, float | None]:
+    """Distances after every tick -> those at ``APPROACH_TIMES`` (the state after tick k is at
+    time (k + 1) dt)."""
+    out = {}
+    for t in APPROACH_TIMES:
+        k = int(round(t / CONTROL_DT)) - 1
+        out[f"{t:.2f}"] = float(dist3[k]) if k < len(dist3) else None
+    return out
+
+
+def expert_approach(tasks: list[str], seeds: int = 2, hold_start: float = 0.4) -> dict:
+    """The scripted expert's pace on ``grasp_timing``'s trials (evaluation seeds, holding its
+    start pose ``hold_start`` s first as hold200's demonstrations do): per trial the grip
+    point's distance to the target at ``APPROACH_TIMES`` (cm), with medians."""
+    from dwamlib.fr3 import relative_target
+    from dwamlib.sim import make_env
+    from dwamlib.sim.expert import ScriptedExpert
+
+    hold, n = int(round(hold_start / CONTROL_DT)), int(round(max(APPROACH_TIMES) / CONTROL_DT))
+    trials = []
+    for task in tasks:
+        for i in range(seeds):
+            seed = EVAL_SEED_OFFSET + i
+            env = make_env(task, seed=seed, clock="frozen", cameras=(), instructions="held_out")
+            try:
+                obs = env.reset(seed)
+                expert = ScriptedExpert(env)
+                expert.reset()
+                start, dist3 = np.r_[obs.state[:7], 1.0], []
+                for k in range(n):
+                    obs, info = env.step(start.copy() if k < hold else expert.act(obs))
+                    rel = relative_target(env.privileged_state())
+                    dist3.append(100 * float(np.linalg.norm(rel[:3])))
+                    if info.done:
+                        break
+            finally:
+                env.close()
+            trials.append({"task": task, "seed": seed, "approach_cm": _approach(dist3)})
+    return {"trials": trials, "median_approach_cm": _approach_medians(trials)}
 
 
 def _grasp_trial(policy, task: str, seed: int, max_seconds: float, probe=None) -> dict:
     """One trial of ``grasp_timing`` (``probe``, if any, is set to its environment)."""
     from dwamlib.fr3 import relative_target
 
-    dist: list[float] = []  # after every tick
+    dist: list[float] = []  # after every tick: horizontal, then 3-D
+    dist3: list[float] = []
 
     def on_tick(k, env):
         rel = relative_target(env.privileged_state())
         dist.append(100 * float(np.linalg.norm(rel[:2])))
+        dist3.append(100 * float(np.linalg.norm(rel[:3])))
 
     def on_env(env):
         if probe is not None:
@@ -369,6 +426,7 @@ def _grasp_trial(policy, task: str, seed: int, max_seconds: float, probe=None) -
         "closest_cm": float(min(dist)),
         "close_s": None if first is None else float(first["time"]),
         "close_cm": None if first is None else 100 * first["distance"],
+        "approach_cm": _approach(dist3),
     }
 
 
