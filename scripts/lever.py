@@ -278,6 +278,8 @@ def grasp(args) -> None:
     from dwamlib.sim import TASKS
     from dwamlib.utils.io import atomic_write_json
 
+    if not (args.policy or args.expert):
+        raise SystemExit("lever.py grasp: give --policy NAME=FOLDER (repeatable) or --expert")
     torch.set_num_threads(1)
     out = Path(args.out)
     results = json.loads(out.read_text()) if out.exists() else {}
