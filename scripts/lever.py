@@ -696,6 +696,7 @@ COMMANDS = {
 
 def main() -> None:
     from dwamlib.choices import RANDOMISED, SCENE_CHOICES  # the scene's own names
+    from dwamlib.dataset.relabel import RELABEL_SEED_OFFSET
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -728,7 +729,7 @@ def main() -> None:
     rl.add_argument("--data", required=True, help="the demonstrations the rollouts join")
     rl.add_argument("--out", required=True)
     rl.add_argument("--episodes", type=int, default=20, help="rollouts per task")
-    rl.add_argument("--seed-offset", type=int, default=100_000)
+    rl.add_argument("--seed-offset", type=int, default=RELABEL_SEED_OFFSET)
     rl.add_argument("--workers", type=int, default=2)
     rl.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
     e = sub.add_parser("estimator", help=estimator.__doc__)

@@ -121,7 +121,7 @@ def test_open_loop_error_is_the_distance_to_the_demonstrated_chunks(tmp_path):
     from dwamlib.model import ModelConfig
     from dwamlib.model.inputs import Normalizer
 
-    with pytest.raises(ValueError, match="target token"):
+    with pytest.raises(ValueError, match="target-estimate token"):
         open_loop_error(policy, tmp_path / "d", "train", windows=2, truth=True)
     cfg = replace(ModelConfig.tiny(variant="full"), aux_target_size=6, aux_target_mode="token")
     token = Policy.untrained(cfg, seed=0, action_std=0.5)

@@ -138,8 +138,8 @@ def open_loop_error(
     err_all, err_first, n_all, n_first = 0.0, 0.0, 0, 0
     direct_all = direct_first = 0.0
     has_direct = policy.model.action.direct is not None
-    if truth and policy.model.action.target_estimator is None:
-        raise ValueError("open_loop_error(truth=True) needs a policy with the target token")
+    if truth:
+        _require_token(policy, "open_loop_error(truth=True)")
     for i in range(0, len(items), batch):
         x, _, actions, mask = batcher.inputs(items[i : i + batch])
         g = torch.Generator().manual_seed(seed * 7919 + i)
@@ -320,9 +320,7 @@ def grasp_timing(
         policy = load_any_policy(policy)
     probe = None
     if truth:
-        action = getattr(getattr(policy, "model", None), "action", None)
-        if getattr(action, "target_estimator", None) is None:
-            raise ValueError("truth=True needs a policy with the target-estimate token")
+        _require_token(policy, "grasp_timing(truth=True)")
         probe = EstimateProbe(policy, target_norm_of(policy), oracle=True, noise=0.0, seed=1)
         probe.install()
     trials = []
@@ -428,6 +426,17 @@ def _grasp_trial(policy, task: str, seed: int, max_seconds: float, probe=None) -
         "close_cm": None if first is None else 100 * first["distance"],
         "approach_cm": _approach(dist3),
     }
+
+
+def _require_token(policy, what: str) -> None:
+    """Refuse, naming ``what``, a policy whose action expert has no target-estimate token
+    (``aux_target_mode`` other than 'token', or a reference policy without a model)."""
+    action = getattr(getattr(policy, "model", None), "action", None)
+    if getattr(action, "target_estimator", None) is None:
+        raise ValueError(
+            f"{what} needs a policy with the target-estimate token (aux_target_mode 'token'); "
+            "this policy has no target-estimate token"
+        )
 
 
 def target_norm_of(policy) -> Normalizer:
@@ -623,8 +632,7 @@ def target_token_study(
 
     if isinstance(policy, (str, Path)):
         policy = load_any_policy(policy)
-    if policy.model.action.target_estimator is None:
-        raise ValueError("the policy has no target-estimate token (aux_target_mode 'token')")
+    _require_token(policy, "target_token_study")
     norm = target_norm or target_norm_of(policy)
     seeds_ = [EVAL_SEED_OFFSET + i for i in range(seeds)]
 
