@@ -87,6 +87,18 @@ def _parser() -> argparse.ArgumentParser:
         help="s the expert first holds its start pose, watching the target (default 0)",
     )
     col.add_argument(
+        "--miss-first",
+        type=NON_NEGATIVE,
+        default=0.0,
+        help="m the expert's first attempt aims off the target, so that it misses and recovers "
+        "(recovery demonstrations; windows start at the missed lift; default 0)",
+    )
+    col.add_argument(
+        "--base",
+        default=None,
+        help="a dataset recorded with the same settings whose episodes are linked in first",
+    )
+    col.add_argument(
         "--visual-shift",
         default=None,
         choices=SCENE_CHOICES,
@@ -250,9 +262,16 @@ def main(argv: list[str] | None = None) -> int:
             start_jitter=args.start_jitter,
             hold_start=args.hold_start,
             visual_shift=args.visual_shift,
+            miss_first=args.miss_first,
         )
         summary = collect(
-            tasks, episodes, args.out, cfg=cfg, workers=args.workers, seed_offset=args.seed_offset
+            tasks,
+            episodes,
+            args.out,
+            cfg=cfg,
+            workers=args.workers,
+            seed_offset=args.seed_offset,
+            base=args.base,
         )
         print(
             f"{summary['episodes']} episodes in {summary['out']} ({summary['successes']} "

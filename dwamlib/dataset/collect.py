@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +44,24 @@ class CollectConfig:
     # moves on, then intercepts: demonstrations of a policy that watches before it acts
     # (``Policy.hold_start``); 0: it moves from the first step
     hold_start: float = 0.0
+    # recovery demonstrations: the expert's first attempt aims this far (m, horizontally, in a
+    # direction drawn from the episode's seed) off the target, misses, and the expert recovers
+    # (lifts, opens, climbs, approaches again). The episode's ``train_from`` is the step at which
+    # the missed attempt starts lifting: the labels before it are the deliberate miss's, not a
+    # demonstration, and training windows start there (an episode whose first attempt grasped
+    # all the same has no window). 0: no miss
+    miss_first: float = 0.0
+
+
+def miss_offset(seed: int, distance: float) -> np.ndarray | None:
+    """The first attempt's aim offset of a recovery demonstration: ``distance`` m horizontally,
+    in a direction drawn from ``seed`` (None at 0)."""
+    if distance < 0 or not np.isfinite(distance):
+        raise ValueError(f"miss_first must be a finite distance >= 0 (m), got {distance!r}")
+    if distance == 0:
+        return None
+    angle = np.random.default_rng([int(seed), 4343]).uniform(0.0, 2 * np.pi)
+    return distance * np.array([np.cos(angle), np.sin(angle), 0.0])
 
 
 def start_pose(seed: int, jitter: float) -> np.ndarray | None:
@@ -137,19 +155,25 @@ def record_episode(task: str, seed: int, cfg: CollectConfig = CollectConfig()) -
     if not (np.isfinite(cfg.hold_start) and cfg.hold_start >= 0):
         raise ValueError(f"hold_start must be a finite time >= 0 s, got {cfg.hold_start!r}")
     rec = EpisodeRecorder(task, seed, cfg)
-    expert = ScriptedExpert(rec.env)
+    expert = ScriptedExpert(rec.env, miss_offset=miss_offset(seed, cfg.miss_first))
     obs = rec.reset()
     expert.reset()
     hold, k = int(round(cfg.hold_start / CONTROL_DT)), 0
     start = np.r_[obs.state[:7], 1.0].astype(np.float64)
+    lift = None  # the step at which the first attempt starts lifting
     while True:
+        if k >= hold and lift is None and expert.phase == "lift":
+            lift = k
         a = start.copy() if k < hold else expert.act(obs)  # the expert re-plans from now
         k += 1
         rec.record(obs, a)
         obs, info = rec.env.step(a)
         if info.done:
             break
-    return rec.episode(obs, info)
+    if not cfg.miss_first:
+        return rec.episode(obs, info)
+    missed = expert.attempts > 0  # it retreated: the first attempt lifted nothing
+    return rec.episode(obs, info, train_from=lift if missed else k)
 
 
 def _jsonable(d: dict) -> dict:
@@ -196,8 +220,12 @@ def collect(
     seed_offset: int = 0,
     motion_cfg: MotionConfig = MotionConfig(),
     progress: bool = True,
+    base: str | os.PathLike | None = None,
 ) -> dict:
-    """Collect ``episodes`` expert episodes per task into ``out`` (resumable). Returns a summary."""
+    """Collect ``episodes`` expert episodes per task into ``out`` (resumable). Returns a summary.
+    ``base``: a dataset whose episodes and flow are linked in first (recorded with the same
+    settings but for ``miss_first``), e.g. the demonstrations that recovery demonstrations
+    join."""
     from tqdm.auto import tqdm
 
     from dwamlib.sim import TASKS
@@ -209,6 +237,8 @@ def collect(
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     out = Path(out)
     check_collect_folder(out, cfg, motion_cfg)
+    if base is not None:
+        link_base(base, out, cfg, motion_cfg)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "collect.json", _settings(cfg, motion_cfg))
     (out / "motion").mkdir(parents=True, exist_ok=True)
@@ -240,6 +270,42 @@ def collect(
     return summary
 
 
+def link_episodes(base: str | os.PathLike, out: str | os.PathLike) -> list[dict]:
+    """Link every episode of the dataset ``base`` and its flow into ``out`` (kept where already
+    there); returns ``base``'s manifest entries."""
+    base, out = Path(base).resolve(), Path(out)
+    manifest = _read_json(base / "manifest.json")
+    for sub in ("episodes", "motion"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    for e in manifest["episodes"]:
+        for sub in ("episodes", "motion"):
+            dst = out / sub / f"{e['name']}.npz"
+            if not dst.exists():
+                dst.symlink_to(base / sub / f"{e['name']}.npz")
+    return manifest["episodes"]
+
+
+def link_base(
+    base: str | os.PathLike, out: Path, cfg: CollectConfig, motion_cfg: MotionConfig
+) -> None:
+    """``collect(base=...)``: refuse a base recorded otherwise (but for ``miss_first``), then
+    link its episodes in."""
+    path = Path(base) / "manifest.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: the base must be a collected dataset")
+    m = _read_json(path)
+    had = replace(collect_config_of(m), miss_first=0.0)
+    have = json.loads(json.dumps(_settings(had, MotionConfig.from_dict(m["motion"]))))
+    want = json.loads(json.dumps(_settings(replace(cfg, miss_first=0.0), motion_cfg)))
+    diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+    if diff:
+        raise ValueError(
+            f"{base} was recorded with other settings ({', '.join(diff)}): "
+            + "; ".join(f"{k}: {have.get(k)!r} there, {want.get(k)!r} here" for k in diff)
+        )
+    link_episodes(base, out)
+
+
 def _settings(cfg: CollectConfig, motion_cfg: MotionConfig) -> dict:
     """What a dataset's episodes and motion depend on, as the manifest records it."""
     return (
@@ -253,6 +319,7 @@ def _settings(cfg: CollectConfig, motion_cfg: MotionConfig) -> dict:
         )
         | ({"start_jitter": cfg.start_jitter} if cfg.start_jitter else {})
         | ({"hold_start": cfg.hold_start} if cfg.hold_start else {})
+        | ({"miss_first": cfg.miss_first} if cfg.miss_first else {})
     )
 
 
@@ -268,6 +335,7 @@ def collect_config_of(manifest: dict) -> CollectConfig:
         flow_camera=manifest.get("flow_camera", d.flow_camera),
         start_jitter=float(manifest.get("start_jitter", d.start_jitter)),
         hold_start=float(manifest.get("hold_start", d.hold_start)),
+        miss_first=float(manifest.get("miss_first", d.miss_first)),
     )
 
 
@@ -434,6 +502,7 @@ def write_manifest(out: Path, cfg: CollectConfig, motion_cfg: MotionConfig) -> d
                 failure_reason=m["failure_reason"],
                 relabelled=bool(m.get("relabelled", False)),
             )
+            | ({"train_from": int(m["train_from"])} if m.get("train_from") else {})
         )
     stats = fit_descriptor_stats(out, entries, motion_cfg)
     manifest = dict(format_version=1, control_hz=20, **_settings(cfg, motion_cfg), episodes=entries)

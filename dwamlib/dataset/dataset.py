@@ -79,6 +79,7 @@ class DemoDataset:
             if (split == "all" or e["split"] == split)
             and (e["success"] or e.get("relabelled", False) or not successes_only)
             and (tasks is None or e["task"] in tasks)
+            and e.get("train_from", 0) < e["steps"]  # a recovery run's first attempt grasped
         ]
         stats_path = self.root / "descriptor_stats.json"
         self.descriptor_stats = DescriptorStats.load(stats_path) if stats_path.exists() else None
@@ -104,6 +105,12 @@ class DemoDataset:
 
     def lengths(self) -> np.ndarray:
         return np.array([e["steps"] for e in self.entries])
+
+    def train_from(self) -> np.ndarray:
+        """Per episode, the first step a training window may start at: 0, or in a recovery
+        demonstration (``CollectConfig.miss_first``) the step at which its deliberately missed
+        first attempt starts lifting (the labels before it are the miss's, not the expert's)."""
+        return np.array([e.get("train_from", 0) for e in self.entries], int)
 
     def fingerprint(self) -> str:
         """A short hash of what training reads (stored with checkpoints, checked on resume): the
@@ -133,7 +140,9 @@ class WindowSampler:
     each episode in all, so a cache of their latents stays bounded (and, after the first epoch,
     complete) however long the run is. ``first_step`` > 0 draws the boundaries from that step
     of each episode on (the last step where an episode is shorter), e.g. past a start hold in
-    which a policy that watches first never queries.
+    which a policy that watches first never queries; an array gives each episode its own
+    (``DemoDataset.train_from``: a recovery demonstration's windows start after its deliberate
+    miss).
     """
 
     def __init__(
@@ -145,28 +154,31 @@ class WindowSampler:
         rank: int = 0,
         world_size: int = 1,
         resample: bool = True,
-        first_step: int = 0,
+        first_step: int | np.ndarray = 0,
     ):
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} is outside world_size {world_size}")
-        if first_step < 0:
-            raise ValueError(f"first_step must be >= 0, got {first_step}")
         self.lengths = np.asarray(lengths, int)
+        first = np.broadcast_to(np.asarray(first_step, int), self.lengths.shape)
+        if (first < 0).any():
+            raise ValueError(f"first_step must be >= 0, got {first_step}")
+        self._first = first
         self.k, self.seed, self.rank, self.world_size = windows_per_episode, seed, rank, world_size
         self.resample, self.first_step = resample, first_step
         self.epoch = 0  # the epoch that iterating the sampler yields
 
-    def _span(self, n: int) -> tuple[int, int]:
-        """The first step and the number of steps windows of an ``n``-step episode start at."""
-        lo = min(self.first_step, n - 1)
+    def _span(self, i: int) -> tuple[int, int]:
+        """The first step and the number of steps windows of episode ``i`` start at."""
+        n = int(self.lengths[i])
+        lo = min(int(self._first[i]), n - 1)
         return lo, n - lo
 
     def epoch_items(self, epoch: int | None = None) -> list[tuple[int, int]]:
         epoch = self.epoch if epoch is None else epoch
         rng = np.random.default_rng([self.seed, epoch if self.resample else 0])
         items = []
-        for i, n in enumerate(self.lengths):
-            lo, m = self._span(n)
+        for i in range(len(self.lengths)):
+            lo, m = self._span(i)
             steps = lo + rng.choice(m, size=min(self.k, m), replace=False)
             items.extend((i, int(s)) for s in steps)
         if not self.resample:  # the same windows, a new order
@@ -180,7 +192,7 @@ class WindowSampler:
         return iter(self.epoch_items())
 
     def __len__(self) -> int:
-        spans = np.array([self._span(n)[1] for n in self.lengths], int)
+        spans = np.array([self._span(i)[1] for i in range(len(self.lengths))], int)
         return int(np.minimum(spans, self.k).sum()) // self.world_size
 
 

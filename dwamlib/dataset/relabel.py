@@ -30,6 +30,7 @@ from dwamlib.dataset.collect import (
     EpisodeRecorder,
     collect_config_of,
     compute_motion,
+    link_episodes,
     write_manifest,
 )
 from dwamlib.dataset.format import Episode, episode_name, is_complete, save_episode
@@ -137,13 +138,7 @@ def merge_relabelled(
     if cfg is None:
         cfg = collect_config_of(manifest)
     motion_cfg = MotionConfig.from_dict(manifest["motion"])
-    (out / "episodes").mkdir(parents=True, exist_ok=True)
-    (out / "motion").mkdir(parents=True, exist_ok=True)
-    for e in manifest["episodes"]:  # link the demonstrations and their flow
-        for sub in ("episodes", "motion"):
-            dst = out / sub / f"{e['name']}.npz"
-            if not dst.exists():
-                dst.symlink_to(base / sub / f"{e['name']}.npz")
+    link_episodes(base, out)  # the demonstrations and their flow
     jobs = []
     for t in tasks:
         for i in range(episodes):

@@ -30,9 +30,22 @@ RESYNC_TOLERANCE = 0.04  # m: relabelling re-plans when the arm is this far from
 class ScriptedExpert:
     """``ScriptedExpert(env)``: ``reset()`` per episode, then ``act(observation)`` per step."""
 
-    def __init__(self, env: MovingTargetEnv, *, max_attempts: int = 3):
+    def __init__(
+        self,
+        env: MovingTargetEnv,
+        *,
+        max_attempts: int = 3,
+        miss_offset: np.ndarray | None = None,
+    ):
+        """``miss_offset`` (3,) m: the first attempt aims this far off the target (the grasp
+        point shifted by it), so that it misses and the expert recovers: it lifts, opens,
+        climbs back and approaches again on the true target (recovery demonstrations;
+        ``CollectConfig.miss_first``). None: every attempt aims at the target."""
         self.env = env
         self.max_attempts = max_attempts
+        self.miss_offset = None if miss_offset is None else np.asarray(miss_offset, float)
+        if self.miss_offset is not None and self.miss_offset.shape != (3,):
+            raise ValueError(f"miss_offset must be a (3,) offset in m, got {self.miss_offset!r}")
         self._ik: DampedLeastSquaresIK | None = None
         self._ik_model = None
 
@@ -60,6 +73,8 @@ class ScriptedExpert:
         floor = env._carrier_state(env.time + dt).pos[2] + env.carrier_top + FINGERTIP_CLEARANCE
         g = pos.copy()
         g[2] = max(pos[2], floor)
+        if self.miss_offset is not None and self.attempts == 0:  # the deliberate miss
+            g = g + self.miss_offset
         return g, yaw
 
     def _grasp_yaw(self, target_yaw: float) -> float:

@@ -214,7 +214,8 @@ class LatentBatcher:
                 windows_per_episode,
                 seed=seed,
                 resample=resample_windows,
-                first_step=first_step,
+                # past a start hold, and past a recovery demonstration's deliberate miss
+                first_step=np.maximum(first_step, dataset.train_from()),
             )
         )
         states, actions, privileged = [], [], []
