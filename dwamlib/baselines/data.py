@@ -31,6 +31,9 @@ class StepArrays:
     step: np.ndarray  # (N,) int64: the step within its episode
     images: np.ndarray | None  # (N, H, W, 3) uint8, the (first) camera's frames
     views: dict[str, np.ndarray] = field(default_factory=dict)  # every loaded camera's frames
+    # (N,) int64: the first step of its episode a sample may be drawn from (a recovery
+    # demonstration's ``train_from``; 0 elsewhere); None: 0 everywhere
+    train_from: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.state)
@@ -60,7 +63,7 @@ def load_steps(root, split: str = "train", camera: str | Sequence[str] | None = 
     ds = DemoDataset(root, split)
     if len(ds) == 0:
         raise ValueError(f"{root} has no successful {split} episodes")
-    parts = {k: [] for k in ("state", "privileged", "task", "action", "end", "step")}
+    parts = {k: [] for k in ("state", "privileged", "task", "action", "end", "step", "from")}
     frames = {c: [] for c in cams}
     n = 0
     for e in ds.entries:
@@ -77,6 +80,7 @@ def load_steps(root, split: str = "train", camera: str | Sequence[str] | None = 
         parts["action"].append(ep.action.astype(np.float32))
         parts["end"].append(np.full(t, n + t))
         parts["step"].append(np.arange(t))
+        parts["from"].append(np.full(t, e.get("train_from", 0)))
         for c in cams:
             if c not in ep.images:
                 raise ValueError(f"{e['name']} has no {c!r} images ({list(ep.images)})")
@@ -93,4 +97,5 @@ def load_steps(root, split: str = "train", camera: str | Sequence[str] | None = 
         cat["step"].astype(np.int64),
         views[cams[0]] if cams else None,
         views,
+        cat["from"].astype(np.int64),
     )

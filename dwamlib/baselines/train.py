@@ -46,6 +46,8 @@ def fixed_window_steps(
     if windows_per_episode < 1:
         raise ValueError(f"windows_per_episode must be at least 1, got {windows_per_episode}")
     starts, lengths = steps.episodes()
+    if steps.train_from is not None:  # a recovery demonstration's windows start past its miss
+        first_step = np.maximum(first_step, steps.train_from[starts])
     sampler = WindowSampler(
         lengths, windows_per_episode, seed=seed, resample=False, first_step=first_step
     )
@@ -69,8 +71,9 @@ def train_reference(
     ``run/policy`` (the evaluator's input). Resumes from ``run``'s last checkpoint. With
     ``windows_per_episode`` only the fixed windows of ``fixed_window_steps`` are samples; with
     ``first_step`` only the steps from that one of each episode on (past the start hold of
-    ``collect --hold-start``, where a policy that watches first never queries). The
-    normalisation still comes from every step, as a policy's does."""
+    ``collect --hold-start``, where a policy that watches first never queries); a recovery
+    demonstration's samples start at its ``train_from`` in either case, as a policy's windows
+    do. The normalisation still comes from every step, as a policy's does."""
     rcfg = get_reference(name)
     cfg = cfg or default_train_config(name, quick)
     run = Path(run)
@@ -88,9 +91,12 @@ def train_reference(
     pool = None
     if windows_per_episode is not None:
         pool = fixed_window_steps(steps, windows_per_episode, window_seed, first_step)
-    elif first_step:  # every step from first_step on (an episode's last where it is shorter)
+    elif first_step or (steps.train_from is not None and steps.train_from.any()):
+        # every step from first_step (and each episode's train_from) on (an episode's last
+        # where it is shorter)
         last = steps.episode_end - 1 - (np.arange(len(steps)) - steps.step)
-        pool = np.flatnonzero(steps.step >= np.minimum(first_step, last))
+        first = first_step if steps.train_from is None else np.maximum(first_step, steps.train_from)
+        pool = np.flatnonzero(steps.step >= np.minimum(first, last))
     n = len(steps) if pool is None else len(pool)
 
     def loss_fn(step, micro, rank, world):

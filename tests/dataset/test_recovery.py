@@ -86,6 +86,16 @@ def test_recovery_runs_join_a_base_and_keep_their_first_steps(tmp_path):
     assert "train_from" not in entries[60000] and entries[60001]["train_from"] > 20
     ds = DemoDataset(out, "all")
     assert sorted(ds.train_from()) == [0, entries[60001]["train_from"]]
+    # the references draw their samples as the policies draw their windows
+    from dwamlib.baselines.data import load_steps
+    from dwamlib.baselines.train import fixed_window_steps
+
+    steps = load_steps(out, "all")
+    assert sorted(set(steps.train_from)) == [0, entries[60001]["train_from"]]
+    pool = fixed_window_steps(steps, 1000)  # more than any episode has: every allowed step
+    k, n = entries[60001]["train_from"], entries[60001]["steps"]
+    assert list(steps.step[pool][steps.train_from[pool] > 0]) == list(range(k, n))
+    assert len(pool) == entries[60000]["steps"] + n - k
     # an episode whose first attempt grasped all the same has no window: it is left out
     manifest["episodes"][1]["train_from"] = manifest["episodes"][1]["steps"]
     (out / "manifest.json").write_text(json.dumps(manifest))
