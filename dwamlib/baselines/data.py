@@ -30,10 +30,10 @@ class StepArrays:
     episode_end: np.ndarray  # (N,) int64: index one past the episode's last step
     step: np.ndarray  # (N,) int64: the step within its episode
     images: np.ndarray | None  # (N, H, W, 3) uint8, the (first) camera's frames
-    views: dict[str, np.ndarray] = field(default_factory=dict)  # every loaded camera's frames
     # (N,) int64: the first step of its episode a sample may be drawn from (a recovery
-    # demonstration's ``train_from``; 0 elsewhere); None: 0 everywhere
-    train_from: np.ndarray | None = None
+    # demonstration's ``train_from``; 0 elsewhere)
+    train_from: np.ndarray
+    views: dict[str, np.ndarray] = field(default_factory=dict)  # every loaded camera's frames
 
     def __len__(self) -> int:
         return len(self.state)
@@ -96,6 +96,6 @@ def load_steps(root, split: str = "train", camera: str | Sequence[str] | None = 
         cat["end"].astype(np.int64),
         cat["step"].astype(np.int64),
         views[cams[0]] if cams else None,
-        views,
         cat["from"].astype(np.int64),
+        views,
     )

@@ -46,8 +46,8 @@ def fixed_window_steps(
     if windows_per_episode < 1:
         raise ValueError(f"windows_per_episode must be at least 1, got {windows_per_episode}")
     starts, lengths = steps.episodes()
-    if steps.train_from is not None:  # a recovery demonstration's windows start past its miss
-        first_step = np.maximum(first_step, steps.train_from[starts])
+    # a recovery demonstration's windows start past its miss
+    first_step = np.maximum(first_step, steps.train_from[starts])
     sampler = WindowSampler(
         lengths, windows_per_episode, seed=seed, resample=False, first_step=first_step
     )
@@ -91,11 +91,11 @@ def train_reference(
     pool = None
     if windows_per_episode is not None:
         pool = fixed_window_steps(steps, windows_per_episode, window_seed, first_step)
-    elif first_step or (steps.train_from is not None and steps.train_from.any()):
+    elif first_step or steps.train_from.any():
         # every step from first_step (and each episode's train_from) on (an episode's last
         # where it is shorter)
         last = steps.episode_end - 1 - (np.arange(len(steps)) - steps.step)
-        first = first_step if steps.train_from is None else np.maximum(first_step, steps.train_from)
+        first = np.maximum(first_step, steps.train_from)
         pool = np.flatnonzero(steps.step >= np.minimum(first, last))
     n = len(steps) if pool is None else len(pool)
 

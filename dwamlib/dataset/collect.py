@@ -270,11 +270,12 @@ def collect(
     return summary
 
 
-def link_episodes(base: str | os.PathLike, out: str | os.PathLike) -> list[dict]:
+def link_episodes(base: str | os.PathLike, out: str | os.PathLike, manifest: dict | None = None):
     """Link every episode of the dataset ``base`` and its flow into ``out`` (kept where already
-    there); returns ``base``'s manifest entries."""
+    there); ``manifest``: ``base``'s, where the caller has read it already."""
     base, out = Path(base).resolve(), Path(out)
-    manifest = _read_json(base / "manifest.json")
+    if manifest is None:
+        manifest = _read_json(base / "manifest.json")
     for sub in ("episodes", "motion"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     for e in manifest["episodes"]:
@@ -282,7 +283,6 @@ def link_episodes(base: str | os.PathLike, out: str | os.PathLike) -> list[dict]
             dst = out / sub / f"{e['name']}.npz"
             if not dst.exists():
                 dst.symlink_to(base / sub / f"{e['name']}.npz")
-    return manifest["episodes"]
 
 
 def link_base(
@@ -297,13 +297,22 @@ def link_base(
     had = replace(collect_config_of(m), miss_first=0.0)
     have = json.loads(json.dumps(_settings(had, MotionConfig.from_dict(m["motion"]))))
     want = json.loads(json.dumps(_settings(replace(cfg, miss_first=0.0), motion_cfg)))
-    diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+    diff = _settings_diff(have, want, union=True)
     if diff:
         raise ValueError(
             f"{base} was recorded with other settings ({', '.join(diff)}): "
             + "; ".join(f"{k}: {have.get(k)!r} there, {want.get(k)!r} here" for k in diff)
         )
-    link_episodes(base, out)
+    link_episodes(base, out, m)
+
+
+def _settings_diff(have: dict, want: dict, *, union: bool) -> list[str]:
+    """The keys whose values differ between two ``_settings`` records (as JSON holds them).
+    ``union``: a key either lacks counts as differing (both were written by this dwamlib);
+    otherwise only ``want``'s keys that ``have`` records are compared (an older manifest
+    predates the settings added since)."""
+    keys = sorted(set(have) | set(want)) if union else [k for k in want if k in have]
+    return [k for k in keys if have.get(k) != want.get(k)]
 
 
 def _settings(cfg: CollectConfig, motion_cfg: MotionConfig) -> dict:
@@ -370,7 +379,7 @@ def check_collect_folder(out: Path, cfg: CollectConfig, motion_cfg: MotionConfig
         if not path.exists():
             continue
         have = _read_json(path)
-        diff = [k for k in want if k in have and have[k] != want[k]]
+        diff = _settings_diff(have, want, union=False)
         if diff:
             what = "; ".join(
                 f"{k}: the folder has {have[k]!r}, this run asks {want[k]!r}" for k in diff

@@ -164,7 +164,7 @@ class WindowSampler:
             raise ValueError(f"first_step must be >= 0, got {first_step}")
         self._first = first
         self.k, self.seed, self.rank, self.world_size = windows_per_episode, seed, rank, world_size
-        self.resample, self.first_step = resample, first_step
+        self.resample = resample
         self.epoch = 0  # the epoch that iterating the sampler yields
 
     def _span(self, i: int) -> tuple[int, int]:

@@ -138,7 +138,7 @@ def merge_relabelled(
     if cfg is None:
         cfg = collect_config_of(manifest)
     motion_cfg = MotionConfig.from_dict(manifest["motion"])
-    link_episodes(base, out)  # the demonstrations and their flow
+    link_episodes(base, out, manifest)  # the demonstrations and their flow
     jobs = []
     for t in tasks:
         for i in range(episodes):
