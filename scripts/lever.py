@@ -80,8 +80,8 @@ def descriptor_stats(ds, path):
 
 
 def train_config(args, warmup: int):
-    """The trainer's settings from a command's --steps, --batch, --lr and --seed (checkpoints
-    at every quarter of the run)."""
+    """The trainer's settings from a command's --steps, --batch, --lr, --seed and --ema
+    (checkpoints at every quarter of the run)."""
     from dwamlib.train.trainer import TrainConfig
 
     return TrainConfig(
@@ -91,6 +91,7 @@ def train_config(args, warmup: int):
         warmup=warmup,
         ckpt_every=max(1, args.steps // 4),
         seed=args.seed,
+        ema_decay=getattr(args, "ema", 0.0),
     )
 
 
@@ -808,6 +809,13 @@ def main() -> None:
     t.add_argument("--lr", type=float, default=5e-4)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=2)
+    t.add_argument(
+        "--ema",
+        type=float,
+        default=0.0,
+        help="hand on an exponential moving average of the weights with this decay (e.g. "
+        "0.999; TrainConfig.ema_decay); 0: the last weights",
+    )
     t.add_argument("--fresh-action", action="store_true", help="a new action expert")
     t.add_argument(
         "--action-ffn",

@@ -4,7 +4,8 @@ AdamW (weight decay 1e-3), gradient clipping at 1.0, linear warmup then cosine d
 LR ratio, parameter groups with their own learning rates (video vs action), optional bf16
 autocast, gradient accumulation, seeding, data parallelism over ``torch.distributed`` (gloo on
 CPU, nccl on GPU; launched by ``torchrun``), a tqdm bar with the losses, a CSV log, atomic
-checkpoints with keep-last-N and exact resumption.
+checkpoints with keep-last-N and exact resumption, and an optional exponential moving average of
+the trained weights (``TrainConfig.ema_decay``; the weights a run hands on are the average).
 
 Determinism: the loss function receives the global step and draws its data and noise from
 generators seeded by it, so an interrupted run resumed from its checkpoint takes exactly the same
@@ -59,6 +60,9 @@ class TrainConfig:
     ckpt_every: int = 100
     keep_last: int = 3
     progress: bool = True
+    # > 0: keep an exponential moving average of the trained parameters (``ParameterEMA``, the
+    # decay schedule of diffusers' EMAModel) and end the run with the average in the weights
+    ema_decay: float = 0.0
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "grad_accum", "ckpt_every", "log_every"):
@@ -69,6 +73,47 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.lr={self.lr!r} must be > 0")
         if not 0.0 <= self.min_lr_ratio <= 1.0:
             raise ValueError(f"TrainConfig.min_lr_ratio={self.min_lr_ratio!r} must lie in [0, 1]")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"TrainConfig.ema_decay={self.ema_decay!r} must lie in [0, 1)")
+
+
+class ParameterEMA(torch.nn.Module):
+    """An exponential moving average of parameters, held as buffers (so a checkpoint carries it
+    and a resumed run continues it exactly). Update ``n`` (counted from 1) uses the decay
+    ``min(decay, n / (n + 9))`` (0 at the first: the average starts at the weights after one
+    step), as ``diffusers.training_utils.EMAModel`` does without warmup; Polyak averaging of this
+    kind is what diffusion policies sample from."""
+
+    def __init__(self, params: list[torch.nn.Parameter], decay: float):
+        super().__init__()
+        if not 0.0 < decay < 1.0:
+            raise ValueError(f"ParameterEMA decay must lie in (0, 1), got {decay!r}")
+        self.decay = decay
+        self.register_buffer("updates", torch.zeros((), dtype=torch.int64))
+        for i, p in enumerate(params):
+            self.register_buffer(f"shadow_{i}", p.detach().clone())
+        self._n = len(params)
+
+    def shadows(self) -> list[torch.Tensor]:
+        return [getattr(self, f"shadow_{i}") for i in range(self._n)]
+
+    def current_decay(self) -> float:
+        """The decay the next update uses."""
+        n = int(self.updates) + 1
+        return 0.0 if n <= 1 else min(self.decay, n / (n + 9))
+
+    @torch.no_grad()
+    def update(self, params: list[torch.nn.Parameter]) -> None:
+        d = self.current_decay()
+        for s, p in zip(self.shadows(), params, strict=True):
+            s.lerp_(p.detach(), 1.0 - d)
+        self.updates += 1
+
+    @torch.no_grad()
+    def copy_to(self, params: list[torch.nn.Parameter]) -> None:
+        """Write the average into ``params``."""
+        for s, p in zip(self.shadows(), params, strict=True):
+            p.copy_(s)
 
 
 def distributed() -> tuple[int, int]:
@@ -113,6 +158,11 @@ class Trainer:
             g["base_lr"] = g["lr"]
         self.params = [p for g in groups for p in g["params"]]
         self.optimizer = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.ema = None
+        if cfg.ema_decay > 0:  # checkpointed beside the modules; a run without it is another run
+            self.ema = ParameterEMA(self.params, cfg.ema_decay)
+            self.modules = {**self.modules, "ema": self.ema}
+            self.meta["ema_decay"] = cfg.ema_decay
         self.step = 0
         self.history: list[dict] = []
         self.resumed_from: Path | None = None
@@ -121,7 +171,10 @@ class Trainer:
     # ----------------------------------------------------------------------------------------
     def _expect(self) -> dict:
         keys = ("stage", "model", "teacher", "fingerprint", "variant", "vae", "sample_pool")
-        return {k: self.meta[k] for k in keys if k in self.meta}
+        # a checkpoint with an average and a run without one (or the reverse) are two runs
+        return {k: self.meta[k] for k in keys if k in self.meta} | {
+            "ema_decay": self.meta.get("ema_decay")
+        }
 
     def resume(self) -> bool:
         """Continue from the run's newest intact checkpoint, if any. Returns whether it did.
@@ -246,6 +299,8 @@ class Trainer:
                     "(DemoDataset validates every episode it loads) or lower the learning rate"
                 )
             self.optimizer.step()
+            if self.ema is not None:
+                self.ema.update(self.params)
             self.step += 1
             logged.update(
                 step=self.step,
@@ -271,6 +326,8 @@ class Trainer:
             if self.rank == 0 and (self.step % cfg.ckpt_every == 0 or self.step == cfg.steps):
                 self.save()
         bar.close()
+        if self.ema is not None:  # the checkpoints keep the raw weights; the run hands on the mean
+            self.ema.copy_to(self.params)
         if self.rank == 0:
             atomic_write_json(self.run / "history.json", self.history)
         return self.history
