@@ -193,7 +193,13 @@ class Policy(StartHold):
 
     # shift: the sigma schedule's (the paper's 5); at inference it spaces the Euler steps, but
     # a policy trained on from here also draws its training sigmas with it
-    SAMPLER_FIELDS = ("sampling_steps", "cached_video_steps", "action_noise_scale", "shift")
+    SAMPLER_FIELDS = (
+        "sampling_steps",
+        "cached_video_steps",
+        "action_noise_scale",
+        "action_samples",
+        "shift",
+    )
 
     def with_sampler(self, **fields) -> Policy:
         """This policy sampling its chunks otherwise (``SAMPLER_FIELDS`` of its ``ModelConfig``,
@@ -285,6 +291,11 @@ class Policy(StartHold):
             raise ValueError(
                 f"the prefix spans {prefix.horizon} actions, the policy's chunk {self.cfg.chunk}: "
                 "build it with RTCConfig(horizon=policy.cfg.chunk)"
+            )
+        if prefix is not None and self.cfg.action_samples > 1:
+            raise ValueError(
+                f"action_samples={self.cfg.action_samples} averages independent draws; real-time "
+                "chunking guides a single one: use with_sampler(action_samples=1) with a prefix"
             )
         t0 = time.perf_counter() if _motion_start is None else _motion_start
         x, t = self._encode(images, state, motion, instruction, t0)

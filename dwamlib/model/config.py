@@ -86,6 +86,10 @@ class ModelConfig:
     # flow's deterministic path from the origin, a sampling temperature; an inference-time lever
     # of issue 15, not in the paper; training always draws N(0, I))
     action_noise_scale: float = 1.0
+    # the number of chunks drawn (from independent noise) and averaged into the one a query
+    # returns: a Monte-Carlo estimate of the mean chunk given the observation (1: the paper's
+    # single draw; an inference-time lever of issue 15, not in the paper)
+    action_samples: int = 1
     variant: str = "full"
     # the camera layout of the observation (the release's multi-view composite, DESIGN section
     # 4 "Observation layout"): the first view is the head camera, whose frames also feed the
@@ -156,6 +160,7 @@ class ModelConfig:
             "text_tokens",
             "train_timesteps",
             "sampling_steps",
+            "action_samples",
         ):
             need(
                 isinstance(getattr(self, f), int) and getattr(self, f) >= 1,

@@ -89,3 +89,39 @@ def test_a_held_start_travels_with_the_checkpoint(tmp_path):
     for bad in (-0.1, float("nan"), "1"):
         with pytest.raises(ValueError, match="hold_start"):
             policy.with_hold_start(bad)
+
+
+def test_action_samples_return_the_mean_of_that_many_draws():
+    from dwamlib.model.sampling import repeat_inputs
+
+    one = ModelConfig.tiny()
+    model = untrained_but_alive(one)
+    x = random_inputs(one, b=2)
+    g = torch.Generator().manual_seed(3)
+    z, eps = draw_video_noise(one, 6, g), draw_action_noise(one, 6, g)
+    # the draws one by one: query b's k-th draw is row 3 b + k
+    single = [sample(model, repeat_inputs(x, 3), noise=(z, eps)).actions[r] for r in range(6)]
+    model.cfg = ModelConfig.tiny(action_samples=3)
+    got = sample(model, x, noise=(z, eps))
+    assert got.actions.shape == (2, one.chunk, one.action_size)
+    for b in range(2):
+        want = torch.stack(single[3 * b : 3 * b + 3]).mean(0)
+        torch.testing.assert_close(got.actions[b], want, atol=1e-5, rtol=0)
+        assert not torch.allclose(got.actions[b], single[3 * b], atol=1e-3)  # not one draw
+    assert got.video.shape[0] == 2
+    with pytest.raises(ValueError, match="action_samples 3"):
+        sample(model, x, noise=(z[:2], eps[:2]))
+    with pytest.raises(ValueError, match="action_samples"):
+        ModelConfig.tiny(action_samples=0)
+
+
+def test_action_samples_travel_with_the_checkpoint_and_refuse_a_prefix(tmp_path):
+    import numpy as np
+
+    from dwamlib.rtc import RTCConfig, make_prefix
+
+    policy = Policy.untrained(seed=0).with_sampler(action_samples=4)
+    assert Policy.load(policy.save(tmp_path / "p")).cfg.action_samples == 4
+    prefix = make_prefix(np.ones((10, 8)), 4, RTCConfig(horizon=policy.cfg.chunk))
+    with pytest.raises(ValueError, match="real-time chunking guides a single"):
+        policy.query({}, np.zeros(8), None, "pick", prefix=prefix)
