@@ -46,19 +46,24 @@ def test_the_average_matches_diffusers_ema_model():
     assert not torch.equal(ours.shadows()[0], params[0])  # an average, not the last weights
 
 
+def trainer(run, net, config, **kw):
+    """The generic trainer on ``net``'s regression."""
+    return Trainer(
+        run, config, {"net": net}, [{"params": list(net.parameters())}], regression_loss(net), **kw
+    )
+
+
 def test_a_run_hands_on_the_average_of_its_steps(tmp_path):
     net = toy()
     params = list(net.parameters())
     seen = []
-    trainer = Trainer(
+    t = trainer(
         tmp_path / "r",
+        net,
         cfg(12, ema_decay=0.8),
-        {"net": net},
-        [{"params": params}],
-        regression_loss(net),
         on_step=lambda step, logged: seen.append([p.detach().clone() for p in params]),
     )
-    trainer.fit()
+    t.fit()
     mean = [p.clone() for p in seen[0]]  # update 1 takes the weights whole
     for n, weights in enumerate(seen[1:], start=2):
         d = min(0.8, n / (n + 9))
@@ -66,18 +71,12 @@ def test_a_run_hands_on_the_average_of_its_steps(tmp_path):
     for p, m, last in zip(params, mean, seen[-1], strict=True):
         torch.testing.assert_close(p.detach(), m, rtol=0, atol=1e-6)
         assert not torch.allclose(p.detach(), last)
-    assert trainer.meta["ema_decay"] == 0.8
+    assert t.meta["ema_decay"] == 0.8
 
 
 def test_an_interrupted_run_with_an_average_resumes_identically(tmp_path):
     whole = toy()
-    Trainer(
-        tmp_path / "a",
-        cfg(8, ema_decay=0.7, ckpt_every=4),
-        {"net": whole},
-        [{"params": list(whole.parameters())}],
-        regression_loss(whole),
-    ).fit()
+    trainer(tmp_path / "a", whole, cfg(8, ema_decay=0.7, ckpt_every=4)).fit()
 
     class Killed(Exception):
         pass
@@ -86,24 +85,10 @@ def test_an_interrupted_run_with_an_average_resumes_identically(tmp_path):
         if step == 6:
             raise Killed
 
-    part = toy()
     with pytest.raises(Killed):
-        Trainer(
-            tmp_path / "b",
-            cfg(8, ema_decay=0.7, ckpt_every=4),
-            {"net": part},
-            [{"params": list(part.parameters())}],
-            regression_loss(part),
-            on_step=kill_at_6,
-        ).fit()
+        trainer(tmp_path / "b", toy(), cfg(8, ema_decay=0.7, ckpt_every=4), on_step=kill_at_6).fit()
     resumed = toy()  # a new process: the weights and the average come back from step 4
-    t = Trainer(
-        tmp_path / "b",
-        cfg(8, ema_decay=0.7, ckpt_every=4),
-        {"net": resumed},
-        [{"params": list(resumed.parameters())}],
-        regression_loss(resumed),
-    )
+    t = trainer(tmp_path / "b", resumed, cfg(8, ema_decay=0.7, ckpt_every=4))
     t.fit()
     assert t.resumed_from.name == "step_0000004"
     for k, v in whole.state_dict().items():
@@ -111,23 +96,9 @@ def test_an_interrupted_run_with_an_average_resumes_identically(tmp_path):
 
 
 def test_an_average_and_its_absence_are_two_runs(tmp_path):
-    net = toy()
-    Trainer(
-        tmp_path / "r",
-        cfg(2),
-        {"net": net},
-        [{"params": list(net.parameters())}],
-        regression_loss(net),
-    ).fit()
-    again = toy()
+    trainer(tmp_path / "r", toy(), cfg(2)).fit()
     with pytest.raises(CheckpointError, match="ema_decay"):
-        Trainer(
-            tmp_path / "r",
-            cfg(4, ema_decay=0.9),
-            {"net": again},
-            [{"params": list(again.parameters())}],
-            regression_loss(again),
-        ).fit()
+        trainer(tmp_path / "r", toy(), cfg(4, ema_decay=0.9)).fit()
 
 
 @pytest.mark.parametrize("bad", [-0.1, 1.0, 1.5])
