@@ -428,7 +428,9 @@ def estimator(args) -> None:
 def relabel(args) -> None:
     """On-policy relabelling of the actions (DAgger): the policy drives new seeds as in
     evaluation, the re-planning expert labels every step (holding where the demonstrations
-    hold), merged with the demonstrations of --data into --out."""
+    hold), merged with the demonstrations of --data into --out. With --takeover K the policy
+    drives until tick K and the expert from there (the windows start at K: the expert's own
+    continuation from the policy's state)."""
     import torch
 
     from dwamlib.dataset.relabel import merge_relabelled
@@ -444,6 +446,7 @@ def relabel(args) -> None:
         seed_offset=args.seed_offset,
         workers=args.workers,
         max_seconds=args.max_seconds,
+        takeover=args.takeover,
     )
     print(json.dumps(summary), flush=True)
 
@@ -733,6 +736,12 @@ def main() -> None:
     rl.add_argument("--seed-offset", type=int, default=RELABEL_SEED_OFFSET)
     rl.add_argument("--workers", type=int, default=2)
     rl.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
+    rl.add_argument(
+        "--takeover",
+        type=int,
+        help="the expert drives from this tick on (e.g. 24: the policy's second query after a "
+        "0.4 s hold); the episode's windows start there",
+    )
     e = sub.add_parser("estimator", help=estimator.__doc__)
     e.add_argument("--policy", required=True, help="a token policy folder")
     e.add_argument("--out", required=True)

@@ -6,7 +6,13 @@ demonstrations never show (the measured signature: perception accurate on demons
 policy runs its chunks as in evaluation (``execute`` actions per query), while the scripted expert
 re-plans from wherever the arm is (``ScriptedExpert.resync``) and its command at every step is
 stored as that step's action. With ``expert_share`` the expert's own command is executed
-instead at that share of steps (DAgger's beta). Where the demonstrations hold their start pose
+instead at that share of steps (DAgger's beta). With ``takeover`` the policy drives only until
+that tick (a query it reaches, e.g. its second, from the state its first chunk left) and the
+expert drives from there to the end: every stored action from then on is one the expert
+executed, so a window's chunk is the expert's own consistent continuation from the policy's
+state, where the per-step labels along the policy's path are not (the measured cost of those:
+L20 in the README's lever log); the episode's ``train_from`` is the takeover tick, so its
+windows start there. Where the demonstrations hold their start pose
 first (``CollectConfig.hold_start``) the labels of those first steps are that pose too, as the
 demonstrations' are: the expert's moving command there would teach the policy to set off while
 it should still watch (the measured cost of that mismatch: L14 in the README's lever log).
@@ -47,6 +53,7 @@ def record_relabelled_episode(
     *,
     execute: int = 16,
     expert_share: float = 0.0,
+    takeover: int | None = None,
     max_seconds: float = 12.0,
 ) -> Episode:
     import torch
@@ -56,6 +63,13 @@ def record_relabelled_episode(
     from dwamlib.fr3 import CONTROL_DT
     from dwamlib.sim.expert import ScriptedExpert
 
+    check_takeover(takeover, expert_share)
+    label_hold = int(round(cfg.hold_start / CONTROL_DT))  # the demonstrations' own hold
+    if takeover is not None and takeover < label_hold:
+        raise ValueError(
+            f"takeover ({takeover}) falls in the demonstrations' start hold ({label_hold} ticks), "
+            "where the labels are the start pose, not what the expert executes"
+        )
     torch.set_num_threads(1)
     policy = load_any_policy(policy_folder)
     rec = EpisodeRecorder(task, seed, cfg)
@@ -65,7 +79,6 @@ def record_relabelled_episode(
     expert.reset()
     history = policy.new_history()
     hold, start = hold_ticks(policy, CONTROL_DT), np.r_[obs.state[:7], 1.0]
-    label_hold = int(round(cfg.hold_start / CONTROL_DT))  # the demonstrations' own hold
     rng = np.random.default_rng([int(seed), 77])
     gen = torch.Generator().manual_seed(int(seed))
     plan: list[np.ndarray] = []
@@ -78,7 +91,9 @@ def record_relabelled_episode(
         rec.record(obs, start.copy() if k < label_hold else a_expert)
         if policy.camera is not None:
             history.push(obs.images[policy.camera], obs.time)
-        if k < hold:  # the policy watches first (Policy.hold_start)
+        if takeover is not None and k >= takeover:  # the expert drives from here on
+            plan = [a_expert]
+        elif k < hold:  # the policy watches first (Policy.hold_start)
             plan = [start.copy()]
         elif not plan:
             images, extra = sim_observation(policy, obs.images.__getitem__, env)
@@ -104,7 +119,22 @@ def record_relabelled_episode(
         policy=str(policy_folder),
         execute=execute,
         expert_share=expert_share,
+        **({} if takeover is None else {"takeover": int(takeover), "train_from": int(takeover)}),
     )
+
+
+def check_takeover(takeover: int | None, expert_share: float = 0.0) -> None:
+    """A takeover tick is an int >= 1 (the expert drives from there on); it excludes
+    ``expert_share`` (the expert's share of the policy's ticks)."""
+    if takeover is None:
+        return
+    if isinstance(takeover, bool) or not isinstance(takeover, (int, np.integer)) or takeover < 1:
+        raise ValueError(f"takeover must be a control tick >= 1, got {takeover!r}")
+    if expert_share:
+        raise ValueError(
+            f"takeover ({takeover}) and expert_share ({expert_share}) both set: the expert "
+            "either shares the policy's ticks or takes over from one"
+        )
 
 
 def _work(job) -> str:
@@ -129,9 +159,12 @@ def merge_relabelled(
     """``out`` = the demonstrations of ``base`` (linked) + ``episodes`` relabelled rollouts of
     ``policy_folder`` per task (seeds from ``seed_offset``), with history flow and a manifest.
     ``cfg`` None: the rollouts are recorded as ``base`` was (``collect_config_of``: its cameras,
-    image size, scene, start jitter and start hold). Resumable: existing complete episodes are
-    kept."""
+    image size, scene, start jitter and start hold). ``kw`` goes to
+    ``record_relabelled_episode`` (``execute``, ``expert_share``, ``takeover``, ``max_seconds``).
+    Resumable: existing complete episodes are kept."""
     import json
+
+    check_takeover(kw.get("takeover"), kw.get("expert_share", 0.0))
 
     base, out = Path(base).resolve(), Path(out)
     manifest = json.loads((base / "manifest.json").read_text())

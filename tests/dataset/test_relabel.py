@@ -96,3 +96,37 @@ def test_a_held_start_demonstration_watches_then_intercepts():
     assert np.abs(ep.action[8, :7] - ep.action[0, :7]).max() > 1e-3  # then the expert moves
     with pytest.raises(ValueError, match="hold_start"):
         record_episode("line_cube", 3, CollectConfig(cameras=("head",), hold_start=-1.0))
+
+
+def test_the_expert_takes_over_from_the_policys_state(tmp_path):
+    """``takeover``: the policy drives until the tick, the expert from there; the stored
+    actions from then on are the ones executed (the expert grasps from the state the untrained
+    policy left), and the episode's windows start at the tick."""
+    base = tmp_path / "demos"
+    collect(["line_cube"], 1, base, cfg=CollectConfig(), workers=1, progress=False)
+    policy = Policy.untrained(seed=0).save(tmp_path / "policy")  # holds near home: fails
+    out = tmp_path / "merged"
+    summary = merge_relabelled(
+        base, policy, ["line_cube"], 1, out, workers=1, progress=False, takeover=6
+    )
+    assert summary["relabelled"] == 1
+    ds = DemoDataset(out, "all")
+    i = [e["name"] for e in ds.entries].index("line_cube_s100000")
+    assert ds.entries[i]["train_from"] == 6 and ds.train_from()[i] == 6
+    ep, _ = ds[i]
+    assert ep.meta["takeover"] == 6 and ep.meta["success"]  # the expert grasped
+    still = np.abs(ep.state[6, :7] - ep.state[0, :7]).max()  # the untrained policy barely moved
+    assert still < 0.05 < np.abs(ep.state[-1, :7] - ep.state[6, :7]).max()
+
+
+def test_a_takeover_is_refused_where_it_cannot_label(tmp_path):
+    from dwamlib.dataset.relabel import check_takeover, record_relabelled_episode
+
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="takeover must be a control tick"):
+            check_takeover(bad)
+    with pytest.raises(ValueError, match="expert_share"):
+        check_takeover(24, expert_share=0.5)
+    policy = Policy.untrained(seed=0).save(tmp_path / "policy")
+    with pytest.raises(ValueError, match="start hold"):  # the labels there are the start pose
+        record_relabelled_episode(policy, "line_cube", 0, CollectConfig(hold_start=0.4), takeover=4)
