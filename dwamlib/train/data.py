@@ -206,6 +206,13 @@ class LatentBatcher:
                 f"the model K = {model_cfg.history_count}: build the model with "
                 f"get_preset(...).config(history_count={dataset.motion_cfg.history_count})"
             )
+        # what a run reads of the dataset beyond its content (checked when a run resumes)
+        self.windows = dict(
+            per_episode=int(windows_per_episode),
+            resample=bool(resample_windows),
+            first_step=int(first_step),
+            seed=int(seed),
+        )
         # resample_windows=False: the same windows every epoch, so the latent cache is bounded
         # (windows_per_episode per episode) and, after the first epoch, every step is cached
         self.stream = ItemStream(

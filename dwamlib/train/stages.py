@@ -173,6 +173,7 @@ def train_teacher(
         stage="teacher",
         model=teacher_cfg.to_dict(),
         fingerprint=batcher.ds.fingerprint(),
+        windows=batcher.windows,
         vae=state_digest(batcher.vae),
     )
     trainer = Trainer(
@@ -320,6 +321,7 @@ def distill(
         model=student_cfg.to_dict(),
         teacher=teacher.cfg.to_dict(),
         fingerprint=batcher.ds.fingerprint(),
+        windows=batcher.windows,
         vae=state_digest(batcher.vae),
         pca_explained=explained,
         hidden_map=student.hidden_map,
@@ -690,6 +692,7 @@ def train_policy(
         variant=variant,
         model=mcfg.to_dict(),
         fingerprint=batcher.ds.fingerprint(),
+        windows=batcher.windows,
         vae=state_digest(batcher.vae),
     )
     trainer = Trainer(run, cfg, {"model": model}, groups, loss_fn, meta)

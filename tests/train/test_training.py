@@ -176,6 +176,14 @@ def test_mismatching_or_corrupted_checkpoint_raises(batcher, tmp_path):
             stage=2,
             model=fresh_model("flow_only"),
         )
+    # the same data read through other windows is another run (named, not resumed)
+    from dwamlib.train.data import LatentBatcher
+
+    other = LatentBatcher(batcher.ds, batcher.vae, batcher.cfg, text=batcher.text, first_step=2)
+    with pytest.raises(CheckpointError, match="windows is .*first_step.* but"):
+        stages.train_policy(
+            other, tmp_path / "r", tc(3), variant="full", stage=2, model=fresh_model()
+        )
     # a damaged newest checkpoint: the run says so and resumes from the previous intact one
     w = tmp_path / "r" / "checkpoints" / "step_0000002" / "weights.safetensors"
     w.write_bytes(w.read_bytes()[:-50])
