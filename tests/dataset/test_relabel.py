@@ -26,14 +26,20 @@ def test_expert_re_planning_from_its_own_states_still_succeeds():
     env.close()
 
 
-def test_a_relabelled_rollout_is_merged_with_the_demonstrations(tmp_path):
+def _relabel_untrained(tmp_path, demos, **kw):
+    """``demos`` line_cube demonstrations and one rollout of an untrained policy (it holds near
+    home: it fails) merged into ``tmp_path / "merged"``; returns the summary and the folder."""
     base = tmp_path / "demos"
-    collect(["line_cube"], 2, base, cfg=CollectConfig(), workers=1, progress=False)
-    policy = Policy.untrained(seed=0).save(tmp_path / "policy")  # holds near home: fails
+    collect(["line_cube"], demos, base, cfg=CollectConfig(), workers=1, progress=False)
+    policy = Policy.untrained(seed=0).save(tmp_path / "policy")
     out = tmp_path / "merged"
-    summary = merge_relabelled(
-        base, policy, ["line_cube"], 1, out, workers=1, progress=False, max_seconds=1.5
-    )
+    return merge_relabelled(
+        base, policy, ["line_cube"], 1, out, workers=1, progress=False, **kw
+    ), out
+
+
+def test_a_relabelled_rollout_is_merged_with_the_demonstrations(tmp_path):
+    summary, out = _relabel_untrained(tmp_path, 2, max_seconds=1.5)
     assert summary["relabelled"] == 1 and summary["episodes"] == 3
     ds = DemoDataset(out, "all")
     names = [e["name"] for e in ds.entries]
@@ -102,13 +108,7 @@ def test_the_expert_takes_over_from_the_policys_state(tmp_path):
     """``takeover``: the policy drives until the tick, the expert from there; the stored
     actions from then on are the ones executed (the expert grasps from the state the untrained
     policy left), and the episode's windows start at the tick."""
-    base = tmp_path / "demos"
-    collect(["line_cube"], 1, base, cfg=CollectConfig(), workers=1, progress=False)
-    policy = Policy.untrained(seed=0).save(tmp_path / "policy")  # holds near home: fails
-    out = tmp_path / "merged"
-    summary = merge_relabelled(
-        base, policy, ["line_cube"], 1, out, workers=1, progress=False, takeover=6
-    )
+    summary, out = _relabel_untrained(tmp_path, 1, takeover=6)
     assert summary["relabelled"] == 1
     ds = DemoDataset(out, "all")
     i = [e["name"] for e in ds.entries].index("line_cube_s100000")
