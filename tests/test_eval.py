@@ -166,10 +166,13 @@ def test_grasp_timing_finds_a_policy_that_shuts_its_gripper_at_once(tmp_path):
     (t,) = out["trials"]
     env = make_env("line_cube", seed=t["seed"], cameras=())
     env.reset(t["seed"])
-    start_cm = 100 * np.linalg.norm(relative_target(env.privileged_state())[:2])
+    rel = relative_target(env.privileged_state())
+    start_cm, start_height_cm = 100 * np.linalg.norm(rel[:2]), 100 * rel[2]
     env.close()
     assert out["closed"] == 1 and t["close_s"] == pytest.approx(0.0)
     assert t["close_cm"] == pytest.approx(start_cm, abs=1.0) and not t["success"]
+    # the hand starts far above the target: the target lies that far below the grip point
+    assert start_height_cm < -10 and t["close_height_cm"] == pytest.approx(start_height_cm, abs=1.0)
     assert t["closest_cm"] <= t["close_cm"]
     assert t["approach_cm"] == {"0.80": None, "1.20": None, "1.60": None}  # past its 0.5 s
 
@@ -182,3 +185,7 @@ def test_the_experts_approach_closes_in_on_the_target():
     d = [t["approach_cm"][k] for k in ("0.80", "1.20", "1.60")]
     assert d[0] > d[1] > d[2] and d[2] < 5.0  # within 5 cm 1.6 s in (it grasps at about 2 s)
     assert out["median_approach_cm"] == t["approach_cm"]
+    # it closes once down: the target's centre within a centimetre below the grip point
+    assert (
+        -1.0 < t["close_height_cm"] < 0.0 and out["median_close_height_cm"] == t["close_height_cm"]
+    )

@@ -308,7 +308,9 @@ def grasp_timing(
     """Per trial (``seeds`` evaluation seeds per task, synchronous protocol, held-out
     instructions): success, the closest horizontal approach of the grip point to the target
     (cm), the time of its first closing (``MovingTargetEnv.close_events``: s, None if it never
-    closes) and the grip point's horizontal distance to the target then (cm); with medians.
+    closes), the grip point's horizontal distance to the target then (cm) and the target's
+    height relative to the grip point then (cm; the scripted expert's in ``expert_approach``);
+    with medians.
     ``policy``: a policy or its folder. ``truth``: a token policy reads the true target state in
     its token instead of its estimate (``EstimateProbe(oracle=True)``): how its action expert
     closes on a right token. Each trial also has ``approach_cm``: the grip point's distance to
@@ -343,6 +345,7 @@ def grasp_timing(
         "median_closest_cm": med("closest_cm", trials),
         "median_close_s": med("close_s", closed),
         "median_close_cm": med("close_cm", closed),
+        "median_close_height_cm": med("close_height_cm", closed),
         "median_approach_cm": _approach_medians(trials),
     }
 
@@ -368,10 +371,14 @@ def _approach(dist3: list[float]) -> dict[str, float | None]:
     return out
 
 
+CLOSE_TICKS = 200  # expert_approach looks this many ticks past the approach times for a closing
+
+
 def expert_approach(tasks: list[str], seeds: int = 2, hold_start: float = 0.4) -> dict:
     """The scripted expert's pace on ``grasp_timing``'s trials (evaluation seeds, holding its
     start pose ``hold_start`` s first as hold200's demonstrations do): per trial the grip
-    point's distance to the target at ``APPROACH_TIMES`` (cm), with medians."""
+    point's distance to the target at ``APPROACH_TIMES`` (cm) and the target's height relative
+    to the grip point at its first closing (cm), with medians."""
     from dwamlib.fr3 import relative_target
     from dwamlib.sim import make_env
     from dwamlib.sim.expert import ScriptedExpert
@@ -387,16 +394,31 @@ def expert_approach(tasks: list[str], seeds: int = 2, hold_start: float = 0.4) -
                 expert = ScriptedExpert(env)
                 expert.reset()
                 start, dist3 = np.r_[obs.state[:7], 1.0], []
-                for k in range(n):
+                k = 0  # past the approach times, on to the first closing
+                while k < n or not (env.close_events or k >= n + CLOSE_TICKS):
                     obs, info = env.step(start.copy() if k < hold else expert.act(obs))
                     rel = relative_target(env.privileged_state())
                     dist3.append(100 * float(np.linalg.norm(rel[:3])))
+                    k += 1
                     if info.done:
                         break
+                first = (env.close_events or [None])[0]
             finally:
                 env.close()
-            trials.append({"task": task, "seed": seed, "approach_cm": _approach(dist3)})
-    return {"trials": trials, "median_approach_cm": _approach_medians(trials)}
+            trials.append(
+                {
+                    "task": task,
+                    "seed": seed,
+                    "approach_cm": _approach(dist3),
+                    "close_height_cm": None if first is None else 100 * first["height"],
+                }
+            )
+    heights = [t["close_height_cm"] for t in trials if t["close_height_cm"] is not None]
+    return {
+        "trials": trials,
+        "median_approach_cm": _approach_medians(trials),
+        "median_close_height_cm": float(np.median(heights)) if heights else None,
+    }
 
 
 def _grasp_trial(policy, task: str, seed: int, max_seconds: float, probe=None) -> dict:
@@ -424,6 +446,7 @@ def _grasp_trial(policy, task: str, seed: int, max_seconds: float, probe=None) -
         "closest_cm": float(min(dist)),
         "close_s": None if first is None else float(first["time"]),
         "close_cm": None if first is None else 100 * first["distance"],
+        "close_height_cm": None if first is None else 100 * first["height"],
         "approach_cm": _approach(dist3),
     }
 

@@ -452,7 +452,11 @@ class MovingTargetEnv:
         across = float(np.hypot(rel[:2] @ np.array([-u[1], u[0]]), rel[2]))
         self._close_events.append(
             dict(
-                time=self.time, along=along, across=across, distance=float(np.linalg.norm(rel[:2]))
+                time=self.time,
+                along=along,
+                across=across,
+                distance=float(np.linalg.norm(rel[:2])),
+                height=float(rel[2]),
             )
         )
 
@@ -460,7 +464,8 @@ class MovingTargetEnv:
     def close_events(self) -> list[dict]:
         """Every closing of the gripper this episode (a command crossing 0.5 downwards): the
         time (s) and where the target was relative to the grip point (m): along and across its
-        motion and the horizontal distance."""
+        motion, the horizontal distance and the height (the target's centre minus the grip
+        point's: below it, negative)."""
         return [dict(e) for e in self._close_events]
 
     def _evaluate(self, clipped_pos: int, clipped_vel: int) -> StepInfo:
