@@ -190,6 +190,7 @@ def train(args) -> None:
         lambda_aux=args.lambda_aux,
         teacher_noise=args.teacher_noise,
         teacher_blind_start=args.teacher_blind_start,
+        gripper_weight=args.gripper_weight,
     )
     if args.cache_dir and len(batcher.latents) > cached:
         print(f"latent cache: {len(batcher.latents)} entries in {batcher.save_cache()}")
@@ -866,6 +867,13 @@ def main() -> None:
         action="store_true",
         help="with --teacher-noise: the token's velocity is the estimate where the history is "
         "incomplete (train_policy(teacher_blind_start=True))",
+    )
+    t.add_argument(
+        "--gripper-weight",
+        type=float,
+        default=1.0,
+        help="the gripper channel's weight against each joint in the action loss "
+        "(train_policy(gripper_weight=...))",
     )
     t.add_argument(
         "--aux-frame",

@@ -17,6 +17,7 @@ the video expert alone (distillation). Sampling (10 Euler steps with the video c
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -61,6 +62,18 @@ def masked_chunk_mean(err: torch.Tensor, mask: torch.Tensor | None = None) -> to
         return err.mean()
     m = mask.to(err.dtype)
     return ((err * m).sum(-1) / m.sum(-1).clamp_min(1.0)).mean()
+
+
+def channel_mean(err: torch.Tensor, gripper_weight: float = 1.0) -> torch.Tensor:
+    """Per-action errors (..., A) -> (...): the mean over the channels with the gripper (the
+    last channel) weighted ``gripper_weight`` against each joint, ``sum_c w_c e_c / sum_c w_c``."""
+    if not (math.isfinite(gripper_weight) and gripper_weight > 0):
+        raise ValueError(f"gripper_weight must be a finite weight > 0, got {gripper_weight!r}")
+    if gripper_weight == 1.0:
+        return err.mean(-1)
+    w = torch.ones(err.shape[-1], dtype=err.dtype, device=err.device)
+    w[-1] = gripper_weight
+    return (err * w).sum(-1) / w.sum()
 
 
 def _latent_trunk(cin: int, width: int) -> list[nn.Module]:
@@ -507,6 +520,7 @@ class DynamicWAM(nn.Module):
         token_target: torch.Tensor | None = None,
         own_velocity: torch.Tensor | None = None,
         lambda_direct: float = 1.0,
+        gripper_weight: float = 1.0,
     ) -> dict[str, torch.Tensor]:
         """Joint flow-matching loss L_a + lambda_v L_v with independent noise levels.
 
@@ -519,6 +533,9 @@ class DynamicWAM(nn.Module):
         its velocity is the estimate's, detached. A model with the direct path
         (``ModelConfig.action_direct``) adds its chunk's mean squared error to the actions,
         weighted ``lambda_direct``: the direct path learns from it alone, the flow its residual.
+        ``gripper_weight`` weighs the gripper channel (the last action) against each joint in
+        the per-action error, ``sum_c w_c e_c / sum_c w_c`` (1: the plain mean over channels;
+        a training lever of issue 15, not in the paper).
         """
         if aux_target is not None and not self.cfg.aux_target_size:
             raise ValueError(
@@ -537,7 +554,9 @@ class DynamicWAM(nn.Module):
             s_a,
             action_context=ctx,
         )
-        err_a = (out.u_action - velocity_target(actions, eps_a)).pow(2).mean(-1)
+        err_a = channel_mean(
+            (out.u_action - velocity_target(actions, eps_a)).pow(2), gripper_weight
+        )
         l_a = masked_chunk_mean(err_a, action_mask)
         l_v = (out.u_video - velocity_target(future_latents, eps_v)).pow(2).mean()
         parts = {"loss": l_a + lambda_v * l_v, "action": l_a, "video": l_v}

@@ -30,6 +30,7 @@ from dwamlib.model.config import ModelConfig, VAEConfig, get_preset
 from dwamlib.model.dynamicwam import (
     DynamicWAM,
     VideoExpert,
+    channel_mean,
     draw_noise,
     masked_chunk_mean,
     video_forward,
@@ -621,6 +622,7 @@ def train_policy(
     lambda_aux: float = 0.1,
     teacher_noise: float | None = None,
     teacher_blind_start: bool = False,
+    gripper_weight: float = 1.0,
     resume: bool = True,
 ) -> DynamicWAM:
     """Stage 2 (video frozen, lambda_v = 0) or Stage 3 (joint) for one variant. A model with an
@@ -633,7 +635,9 @@ def train_policy(
     the token's velocity is the estimator's own (detached) wherever a history interval of the
     window is invalid (an episode's first queries, before the history exists): no estimator
     can know the velocity there, so the action expert learns those queries as it will meet
-    them instead of acting on a velocity it will not have."""
+    them instead of acting on a velocity it will not have. ``gripper_weight`` weighs the
+    gripper channel of the action loss against each joint (``DynamicWAM.loss``)."""
+    channel_mean(torch.zeros(1), gripper_weight)  # a bad weight is named before any work
     if teacher_blind_start and teacher_noise is None:
         raise ValueError("teacher_blind_start changes teacher forcing: give teacher_noise too")
     if teacher_noise is not None:
@@ -683,6 +687,7 @@ def train_policy(
             lambda_aux=lambda_aux,
             token_target=token,
             own_velocity=own_velocity,
+            gripper_weight=gripper_weight,
         )
         out["lambda_v"] = torch.tensor(lv)
         return out
@@ -707,6 +712,7 @@ def train_policy(
             "fingerprint": batcher.ds.fingerprint(),
             **({} if teacher_noise is None else {"teacher_noise": teacher_noise}),
             **({"teacher_blind_start": True} if teacher_blind_start else {}),
+            **({} if gripper_weight == 1.0 else {"gripper_weight": gripper_weight}),
         },
     )
     return model

@@ -331,3 +331,31 @@ def test_direct_path_learns_from_its_own_loss_alone():
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < 0.5 * losses[0]
+
+
+def test_the_gripper_weight_weighs_the_last_channel_of_the_action_loss():
+    """``gripper_weight`` w: the per-action error is (sum of the 7 joints' errors + w times the
+    gripper's) / (7 + w), so from the losses at w = 1 and 3 the one at w = 5 follows exactly."""
+    from dwamlib.model.dynamicwam import channel_mean, draw_noise
+
+    err = torch.tensor([[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 10.0]])
+    assert channel_mean(err).item() == pytest.approx(38 / 8)
+    assert channel_mean(err, 4.0).item() == pytest.approx((28 + 40) / 11)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="gripper_weight"):
+            channel_mean(err, bad)
+    model = untrained_but_alive(ModelConfig.tiny())
+    x = random_inputs(model.cfg)
+    fut, acts = torch.randn(2, 16, 1, 8, 8), torch.randn(2, 16, 8)
+    mask = torch.ones(2, 16, dtype=torch.bool)
+    mask[1, 10:] = False
+    noise = draw_noise(model.cfg, 2, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        l1, l3, l5 = (
+            model.loss(x, fut, acts, mask, noise=noise, gripper_weight=w)["action"].item()
+            for w in (1.0, 3.0, 5.0)
+        )
+    # l_w = (J + w G) / (7 + w): J and G from l1 and l3, then l5
+    g = (10 * l3 - 8 * l1) / 2
+    j = 8 * l1 - g
+    assert l5 == pytest.approx((j + 5 * g) / 12, rel=1e-5) and abs(l3 - l1) > 1e-4
