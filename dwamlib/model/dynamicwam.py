@@ -64,11 +64,15 @@ def masked_chunk_mean(err: torch.Tensor, mask: torch.Tensor | None = None) -> to
     return ((err * m).sum(-1) / m.sum(-1).clamp_min(1.0)).mean()
 
 
+def check_gripper_weight(gripper_weight: float) -> None:
+    if not (math.isfinite(gripper_weight) and gripper_weight > 0):
+        raise ValueError(f"gripper_weight must be a finite weight > 0, got {gripper_weight!r}")
+
+
 def channel_mean(err: torch.Tensor, gripper_weight: float = 1.0) -> torch.Tensor:
     """Per-action errors (..., A) -> (...): the mean over the channels with the gripper (the
     last channel) weighted ``gripper_weight`` against each joint, ``sum_c w_c e_c / sum_c w_c``."""
-    if not (math.isfinite(gripper_weight) and gripper_weight > 0):
-        raise ValueError(f"gripper_weight must be a finite weight > 0, got {gripper_weight!r}")
+    check_gripper_weight(gripper_weight)
     if gripper_weight == 1.0:
         return err.mean(-1)
     w = torch.ones(err.shape[-1], dtype=err.dtype, device=err.device)

@@ -30,7 +30,7 @@ from dwamlib.model.config import ModelConfig, VAEConfig, get_preset
 from dwamlib.model.dynamicwam import (
     DynamicWAM,
     VideoExpert,
-    channel_mean,
+    check_gripper_weight,
     draw_noise,
     masked_chunk_mean,
     video_forward,
@@ -637,7 +637,7 @@ def train_policy(
     can know the velocity there, so the action expert learns those queries as it will meet
     them instead of acting on a velocity it will not have. ``gripper_weight`` weighs the
     gripper channel of the action loss against each joint (``DynamicWAM.loss``)."""
-    channel_mean(torch.zeros(1), gripper_weight)  # a bad weight is named before any work
+    check_gripper_weight(gripper_weight)  # a bad weight is named before any work
     if teacher_blind_start and teacher_noise is None:
         raise ValueError("teacher_blind_start changes teacher forcing: give teacher_noise too")
     if teacher_noise is not None:
