@@ -437,24 +437,12 @@ def test_convert_history_keeps_the_newest_intervals_weights(batcher):
 def test_a_gripper_weight_travels_with_the_policy_and_a_bad_one_is_refused(batcher, tmp_path):
     from dwamlib.policy import Policy
 
+    def run(name, weight):
+        kw = dict(variant="full", stage=2, model=fresh_model(), gripper_weight=weight)
+        stages.train_policy(batcher, tmp_path / name, tc(2), **kw)
+
     with pytest.raises(ValueError, match="gripper_weight"):
-        stages.train_policy(
-            batcher,
-            tmp_path / "bad",
-            tc(2),
-            variant="full",
-            stage=2,
-            model=fresh_model(),
-            gripper_weight=0.0,
-        )
+        run("bad", 0.0)
     assert not (tmp_path / "bad").exists()  # refused before any work
-    stages.train_policy(
-        batcher,
-        tmp_path / "g",
-        tc(2),
-        variant="full",
-        stage=2,
-        model=fresh_model(),
-        gripper_weight=4.0,
-    )
+    run("g", 4.0)
     assert Policy.load(tmp_path / "g" / "policy").meta["gripper_weight"] == 4.0
