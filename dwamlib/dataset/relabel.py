@@ -63,13 +63,8 @@ def record_relabelled_episode(
     from dwamlib.fr3 import CONTROL_DT
     from dwamlib.sim.expert import ScriptedExpert
 
-    check_takeover(takeover, expert_share)
+    check_takeover(takeover, expert_share, cfg)
     label_hold = int(round(cfg.hold_start / CONTROL_DT))  # the demonstrations' own hold
-    if takeover is not None and takeover < label_hold:
-        raise ValueError(
-            f"takeover ({takeover}) falls in the demonstrations' start hold ({label_hold} ticks), "
-            "where the labels are the start pose, not what the expert executes"
-        )
     torch.set_num_threads(1)
     policy = load_any_policy(policy_folder)
     rec = EpisodeRecorder(task, seed, cfg)
@@ -123,17 +118,28 @@ def record_relabelled_episode(
     )
 
 
-def check_takeover(takeover: int | None, expert_share: float = 0.0) -> None:
-    """A takeover tick is an int >= 1 (the expert drives from there on); it excludes
-    ``expert_share`` (the expert's share of the policy's ticks)."""
+def check_takeover(
+    takeover: int | None, expert_share: float = 0.0, cfg: CollectConfig = CollectConfig()
+) -> None:
+    """A takeover tick is an int >= 1 (the expert drives from there on) outside the start hold
+    of demonstrations recorded under ``cfg`` (whose labels are the start pose, not what the
+    expert executes); it excludes ``expert_share`` (the expert's share of the policy's ticks)."""
+    from dwamlib.fr3 import CONTROL_DT
+
     if takeover is None:
         return
+    label_hold = int(round(cfg.hold_start / CONTROL_DT))
     if isinstance(takeover, bool) or not isinstance(takeover, (int, np.integer)) or takeover < 1:
         raise ValueError(f"takeover must be a control tick >= 1, got {takeover!r}")
     if expert_share:
         raise ValueError(
             f"takeover ({takeover}) and expert_share ({expert_share}) both set: the expert "
             "either shares the policy's ticks or takes over from one"
+        )
+    if takeover < label_hold:
+        raise ValueError(
+            f"takeover ({takeover}) falls in the demonstrations' start hold ({label_hold} ticks), "
+            "where the labels are the start pose, not what the expert executes"
         )
 
 
@@ -164,12 +170,12 @@ def merge_relabelled(
     Resumable: existing complete episodes are kept."""
     import json
 
-    check_takeover(kw.get("takeover"), kw.get("expert_share", 0.0))
-
     base, out = Path(base).resolve(), Path(out)
     manifest = json.loads((base / "manifest.json").read_text())
     if cfg is None:
         cfg = collect_config_of(manifest)
+    # named before the demonstrations are linked or any rollout runs
+    check_takeover(kw.get("takeover"), kw.get("expert_share", 0.0), cfg)
     motion_cfg = MotionConfig.from_dict(manifest["motion"])
     link_episodes(base, out, manifest)  # the demonstrations and their flow
     jobs = []

@@ -170,8 +170,10 @@ class Trainer:
 
     # ----------------------------------------------------------------------------------------
     def _expect(self) -> dict:
-        keys = ("stage", "model", "teacher", "fingerprint", "windows", "variant", "vae")
-        keys += ("sample_pool",)
+        keys = (
+            *("stage", "model", "teacher", "fingerprint", "windows", "variant", "vae"),
+            "sample_pool",
+        )
         # a checkpoint with an average and a run without one (or the reverse) are two runs
         return {k: self.meta[k] for k in keys if k in self.meta} | {
             "ema_decay": self.meta.get("ema_decay")

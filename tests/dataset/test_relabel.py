@@ -127,6 +127,9 @@ def test_a_takeover_is_refused_where_it_cannot_label(tmp_path):
             check_takeover(bad)
     with pytest.raises(ValueError, match="expert_share"):
         check_takeover(24, expert_share=0.5)
-    policy = Policy.untrained(seed=0).save(tmp_path / "policy")
     with pytest.raises(ValueError, match="start hold"):  # the labels there are the start pose
+        check_takeover(7, cfg=CollectConfig(hold_start=0.4))
+    check_takeover(8, cfg=CollectConfig(hold_start=0.4))  # the first tick past the hold
+    policy = Policy.untrained(seed=0).save(tmp_path / "policy")
+    with pytest.raises(ValueError, match="start hold"):
         record_relabelled_episode(policy, "line_cube", 0, CollectConfig(hold_start=0.4), takeover=4)
