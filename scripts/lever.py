@@ -156,6 +156,8 @@ def train(args) -> None:
     else:
         batcher = LatentBatcher(ds, init.vae, cfg, **kw)
     cached = len(batcher.latents)
+    if batcher.reused:
+        print(f"latent cache: {batcher.reused} latents of episodes other datasets' caches hold")
     if args.warm_cache and args.fixed_windows:  # encode the fixed windows once, keep them
         from tqdm.auto import tqdm
 

@@ -224,8 +224,8 @@ def collect(
 ) -> dict:
     """Collect ``episodes`` expert episodes per task into ``out`` (resumable). Returns a summary.
     ``base``: a dataset whose episodes and flow are linked in first (recorded with the same
-    settings but for ``miss_first``), e.g. the demonstrations that recovery demonstrations
-    join."""
+    settings but for ``miss_first`` and ``start_jitter``), e.g. the demonstrations that
+    recovery demonstrations, or demonstrations from varied start poses, join."""
     from tqdm.auto import tqdm
 
     from dwamlib.sim import TASKS
@@ -288,15 +288,17 @@ def link_episodes(base: str | os.PathLike, out: str | os.PathLike, manifest: dic
 def link_base(
     base: str | os.PathLike, out: Path, cfg: CollectConfig, motion_cfg: MotionConfig
 ) -> None:
-    """``collect(base=...)``: refuse a base recorded otherwise (but for ``miss_first``), then
-    link its episodes in."""
+    """``collect(base=...)``: refuse a base recorded otherwise (but for ``miss_first`` and
+    ``start_jitter``, the settings that vary the expert's episodes, not the scene, cameras or
+    motion), then link its episodes in."""
     path = Path(base) / "manifest.json"
     if not path.exists():
         raise FileNotFoundError(f"{path} not found: the base must be a collected dataset")
     m = _read_json(path)
-    had = replace(collect_config_of(m), miss_first=0.0)
+    episode_level = dict(miss_first=0.0, start_jitter=0.0)
+    had = replace(collect_config_of(m), **episode_level)
     have = json.loads(json.dumps(_settings(had, MotionConfig.from_dict(m["motion"]))))
-    want = json.loads(json.dumps(_settings(replace(cfg, miss_first=0.0), motion_cfg)))
+    want = json.loads(json.dumps(_settings(replace(cfg, **episode_level), motion_cfg)))
     diff = _settings_diff(have, want, union=True)
     if diff:
         raise ValueError(
@@ -494,9 +496,14 @@ def is_complete_motion(path: Path, motion_cfg: MotionConfig) -> bool:
 
 
 def write_manifest(out: Path, cfg: CollectConfig, motion_cfg: MotionConfig) -> dict:
-    """Index every episode, fit descriptor statistics on the training split, write the manifest."""
+    """Index every episode, fit descriptor statistics on the training split, write the manifest.
+    The episodes linked in from a base (``collect(base=...)``, ``merge_relabelled``) come first,
+    then the folder's own, each in name order: the first episodes of a merge with a base that is
+    not itself a merge are the base's, in its order, so the windows a ``WindowSampler`` draws
+    for them are the base's and their cached latents serve the merge (``LatentBatcher``)."""
     entries = []
-    for p in sorted((out / "episodes").glob("*.npz")):
+    paths = sorted((out / "episodes").glob("*.npz"), key=lambda p: (not p.is_symlink(), p.name))
+    for p in paths:
         m = load_episode(p).meta
         entries.append(
             dict(

@@ -118,17 +118,37 @@ class DemoDataset:
         of this split, so the same names with other frames, or the same episodes under another
         motion configuration, are another dataset. Computed once per instance."""
         if getattr(self, "_fingerprint", None) is None:
-            import hashlib
-
-            h = hashlib.sha256()
-            h.update(json.dumps([self.manifest["motion"], self.flow_camera]).encode())
-            for e in self.entries:
-                h.update(f"{e['name']}:{e['steps']}:{e['success']};".encode())
-                for sub in ("episodes", "motion"):
-                    with open(self.root / sub / f"{e['name']}.npz", "rb") as f:
-                        h.update(hashlib.file_digest(f, "sha256").digest())
-            self._fingerprint = h.hexdigest()[:16]
+            self._digest()
         return self._fingerprint
+
+    def episode_digests(self) -> list[str]:
+        """Per episode, a short hash of what training reads of it (its name, length and
+        outcome, its episode and motion files, the motion configuration and the flow camera):
+        the same digest in two datasets is the same episode, e.g. a demonstration that a merged
+        or relabelled dataset links in, so latents encoded for one serve the other
+        (``LatentBatcher(cache_dir=...)``). Computed once per instance, with ``fingerprint``."""
+        if getattr(self, "_episode_digests", None) is None:
+            self._digest()
+        return list(self._episode_digests)
+
+    def _digest(self) -> None:
+        import hashlib
+
+        setting = json.dumps([self.manifest["motion"], self.flow_camera]).encode()
+        h = hashlib.sha256()
+        h.update(setting)
+        digests = []
+        for e in self.entries:
+            head = f"{e['name']}:{e['steps']}:{e['success']};".encode()
+            h.update(head)
+            one = hashlib.sha256(setting + head)
+            for sub in ("episodes", "motion"):
+                with open(self.root / sub / f"{e['name']}.npz", "rb") as f:
+                    d = hashlib.file_digest(f, "sha256").digest()
+                h.update(d)
+                one.update(d)
+            digests.append(one.hexdigest()[:16])
+        self._fingerprint, self._episode_digests = h.hexdigest()[:16], digests
 
 
 class WindowSampler:

@@ -124,9 +124,15 @@ class LatentStore:
     @classmethod
     def load(cls, path: str | Path, block: int = 1024) -> tuple[LatentStore, dict]:
         """The store ``save`` wrote and its ``meta``."""
+        store = cls(block)
+        return store, store.read(path)
+
+    def read(self, path: str | Path, rename=None) -> dict:
+        """Add the latents of the file ``save`` wrote to this store; returns its ``meta``.
+        ``rename(key)``: the key to store a latent under, or None to leave it out (default:
+        every latent under its own key; keys already stored are left as they are)."""
         from safetensors import safe_open
 
-        store = cls(block)
         try:
             f = safe_open(str(path), framework="pt")
         except Exception as e:  # safetensors raises its own error types for a damaged file
@@ -136,10 +142,26 @@ class LatentStore:
             if "index" not in header:
                 raise ValueError(f"{path} is not a latent cache (no index in its header)")
             for g, entries in enumerate(json.loads(header["index"])):
+                keys = [(_key(k) if rename is None else rename(_key(k)), n) for k, n in entries]
+                keys = [(k, n) for k, n in keys if k is not None and k not in self]
+                if not keys:
+                    continue
                 group = f.get_tensor(f"group{g}")
-                for key, n in entries:
-                    store.put(_key(key), group[n])
-        return store, json.loads(header.get("meta", "{}"))
+                for key, n in keys:
+                    self.put(key, group[n])
+        return json.loads(header.get("meta", "{}"))
+
+    @staticmethod
+    def read_meta(path: str | Path) -> dict | None:
+        """The ``meta`` of a file ``save`` wrote, without its latents (None: not a cache)."""
+        from safetensors import safe_open
+
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                header = f.metadata() or {}
+        except Exception:
+            return None
+        return json.loads(header["meta"]) if "index" in header and "meta" in header else None
 
 
 def _key(key: list) -> tuple:
@@ -239,10 +261,14 @@ class LatentBatcher:
         self._privileged = privileged
         self._aux: list[np.ndarray] | None = None
         self.aux_norm: Normalizer | None = None
+        # the cache is keyed by episode digest, not index: the same episode in another dataset
+        # (linked demonstrations of a merged or relabelled one) has the same latents
+        self._episodes = dataset.episode_digests()
         self.latents = LatentStore()
+        self.reused = 0  # latents taken from the caches of other datasets
         self.cache_path = None if cache_dir is None else Path(cache_dir) / self._cache_name()
-        if self.cache_path is not None and self.cache_path.exists():
-            self.latents, _ = LatentStore.load(self.cache_path)
+        if self.cache_path is not None:
+            self._load_cache()
 
     @classmethod
     def for_policy(cls, dataset: DemoDataset, policy: Policy, **kw) -> LatentBatcher:
@@ -262,12 +288,11 @@ class LatentBatcher:
         cfg = self.cfg if variant is None else self.cfg.with_variant(variant)
         return ObservationEncoder(cfg, self.vae, self.text, self.descriptor_stats, self.state_norm)
 
-    def _cache_name(self) -> str:
-        """What the cached latents depend on: the data, the frozen VAE, the layout and the
-        frame geometry, the history and the future clip."""
+    def _layout(self) -> list:
+        """What the cached latents depend on besides the data: the frozen VAE, the layout and
+        the frame geometry, the history and the future clip."""
         c = self.cfg
-        what = [
-            self.ds.fingerprint(),
+        return [
             state_digest(self.vae),
             list(c.views),
             list(c.vae.image_size),
@@ -276,15 +301,59 @@ class LatentBatcher:
             self.batch_cfg.future_frames,
             self.batch_cfg.future_stride,
         ]
+
+    def _cache_name(self) -> str:
+        """One file per dataset and ``_layout``."""
+        what = [self.ds.fingerprint(), *self._layout()]
         return f"latents-{hashlib.sha256(json.dumps(what).encode()).hexdigest()[:16]}.safetensors"
+
+    def _cache_meta(self) -> dict:
+        layout = hashlib.sha256(json.dumps(self._layout()).encode()).hexdigest()[:16]
+        return {"windows": len(self.latents), "keyed": "episode", "layout": layout}
+
+    def _load_cache(self) -> None:
+        """This dataset's own cache file, then the latents of its episodes that the caches of
+        other datasets with the same layout hold (e.g. the demonstrations a merged dataset
+        links in). A file written before the cache was keyed by episode digest holds this
+        dataset's episodes by index: read under their digests (and saved so by
+        ``save_cache``); other datasets' files of that kind are not read."""
+        own, layout = self.cache_path, self._cache_meta()["layout"]
+        if own.exists():
+            meta = LatentStore.read_meta(own) or {}
+            if meta.get("keyed") == "episode":
+                self.latents.read(own)
+            else:  # indexed by episode: ("cond", kind, e, t) and ("future", e, t)
+                digests = self._episodes
+
+                def by_index(key: tuple):
+                    i = 2 if key[0] == "cond" else 1
+                    if not isinstance(key[i], int) or not 0 <= key[i] < len(digests):
+                        return None
+                    return (*key[:i], digests[key[i]], *key[i + 1 :])
+
+                self.latents.read(own, by_index)
+        mine = set(self._episodes)
+
+        def ours(key: tuple):
+            return key if key[2 if key[0] == "cond" else 1] in mine else None
+
+        before = len(self.latents)
+        for path in sorted(own.parent.glob("latents-*.safetensors")):
+            if path == own:
+                continue
+            meta = LatentStore.read_meta(path) or {}
+            if meta.get("keyed") == "episode" and meta.get("layout") == layout:
+                self.latents.read(path, ours)
+        self.reused = len(self.latents) - before
 
     def save_cache(self) -> Path | None:
         """Write the latents encoded so far to ``cache_dir`` (None without one): a later batcher
-        on the same data, VAE and layout starts with them and skips the frozen VAE."""
+        on the same data, VAE and layout starts with them and skips the frozen VAE, and one on
+        another dataset with the same layout takes those of the episodes the two share."""
         if self.cache_path is None:
             return None
         self.cache_path.parent.mkdir(parents=True, exist_ok=True)
-        return self.latents.save(self.cache_path, {"windows": len(self.latents)})
+        return self.latents.save(self.cache_path, self._cache_meta())
 
     def policy(self, model):
         """``model`` as a ``Policy`` served with this batcher's VAE, text encoder, statistics,
@@ -321,7 +390,7 @@ class LatentBatcher:
         cond = torch.stack(
             [
                 self._cached(
-                    ("cond", kind, e, t),
+                    ("cond", kind, self._episodes[e], t),
                     lambda j=j: enc.condition(
                         b["images"][j : j + 1],
                         b["flow_rgb"][j : j + 1],
@@ -334,7 +403,7 @@ class LatentBatcher:
         clip = torch.stack(
             [
                 self._cached(
-                    ("future", e, t),
+                    ("future", self._episodes[e], t),
                     lambda j=j: self._vae_encode(
                         future_video(b["images"][j : j + 1], b["future"][j : j + 1], cfg)
                     )[0],

@@ -74,16 +74,19 @@ def test_windows_start_at_each_episodes_own_first_step():
 
 def test_recovery_runs_join_a_base_and_keep_their_first_steps(tmp_path):
     base, out = tmp_path / "base", tmp_path / "rec"
-    collect(["line_cube"], 1, base, cfg=CFG, workers=1, progress=False, seed_offset=60000)
+    collect(["line_cube"], 1, base, cfg=CFG, workers=1, progress=False, seed_offset=60002)
     collect(
         ["line_cube"], 1, out, cfg=MISS, workers=1, progress=False, seed_offset=60001, base=base
     )
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["miss_first"] == 0.05 and manifest["hold_start"] == 0.4
     entries = {e["seed"]: e for e in manifest["episodes"]}
-    assert set(entries) == {60000, 60001}
-    assert (out / "episodes" / f"{entries[60000]['name']}.npz").is_symlink()
-    assert "train_from" not in entries[60000] and entries[60001]["train_from"] > 20
+    assert set(entries) == {60002, 60001}
+    # the linked base comes first (although its name sorts later): a merge with a base that
+    # is no merge itself begins with the base's episodes, in its order
+    assert [e["seed"] for e in manifest["episodes"]] == [60002, 60001]
+    assert (out / "episodes" / f"{entries[60002]['name']}.npz").is_symlink()
+    assert "train_from" not in entries[60002] and entries[60001]["train_from"] > 20
     ds = DemoDataset(out, "all")
     assert sorted(ds.train_from()) == [0, entries[60001]["train_from"]]
     # the references draw their samples as the policies draw their windows
@@ -95,7 +98,7 @@ def test_recovery_runs_join_a_base_and_keep_their_first_steps(tmp_path):
     pool = fixed_window_steps(steps, 1000)  # more than any episode has: every allowed step
     k, n = entries[60001]["train_from"], entries[60001]["steps"]
     assert list(steps.step[pool][steps.train_from[pool] > 0]) == list(range(k, n))
-    assert len(pool) == entries[60000]["steps"] + n - k
+    assert len(pool) == entries[60002]["steps"] + n - k
     # an episode whose first attempt grasped all the same has no window: it is left out
     manifest["episodes"][1]["train_from"] = manifest["episodes"][1]["steps"]
     (out / "manifest.json").write_text(json.dumps(manifest))
@@ -104,3 +107,21 @@ def test_recovery_runs_join_a_base_and_keep_their_first_steps(tmp_path):
     other = CollectConfig(image_size=(48, 48), cameras=("head", "side"), miss_first=0.05)
     with pytest.raises(ValueError, match="image_size"):
         collect(["line_cube"], 1, tmp_path / "x", cfg=other, workers=1, progress=False, base=base)
+    # demonstrations from varied start poses join it too: the start pose varies the episodes,
+    # not the scene, cameras or motion
+    jit = CollectConfig(
+        image_size=(32, 32), cameras=("head", "side"), hold_start=0.4, start_jitter=0.15
+    )
+    collect(
+        ["line_cube"],
+        1,
+        tmp_path / "jit",
+        cfg=jit,
+        workers=1,
+        progress=False,
+        seed_offset=60003,
+        base=base,
+    )
+    joined = json.loads((tmp_path / "jit" / "manifest.json").read_text())
+    assert [e["seed"] for e in joined["episodes"]] == [60002, 60003]
+    assert joined["start_jitter"] == 0.15

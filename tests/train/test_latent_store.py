@@ -1,5 +1,7 @@
 """The block-preallocated latent cache behind LatentBatcher."""
 
+import json
+
 import pytest
 import torch
 
@@ -113,3 +115,59 @@ def test_a_batcher_past_the_start_hold_draws_no_window_inside_it(batcher):
     assert min(s for _, s in items) >= 8
     x, _, actions, mask = late.inputs(items[:2])
     assert actions.shape[0] == 2 and mask.any()
+
+
+def _encode_all(b) -> list:
+    items = b.stream.global_items(0, b.stream.per_epoch)
+    b.inputs(items)
+    return items
+
+
+def test_a_merge_reads_the_latents_of_the_episodes_it_shares(batcher, tmp_path, monkeypatch):
+    """The cache is keyed by episode digest: a dataset that links another's episodes (here all
+    but the last, so another fingerprint) reads their latents from the other's cache file, and
+    draws the same fixed windows for them; a file keyed by index (written before) is read
+    under the digests of its own dataset."""
+    from dwamlib.dataset import DemoDataset
+    from dwamlib.dataset.collect import link_episodes
+    from dwamlib.train.data import LatentBatcher, LatentStore
+
+    kw = dict(windows_per_episode=2, resample_windows=False, cache_dir=tmp_path / "cache")
+    ds = batcher.ds
+    first = LatentBatcher(ds, batcher.vae, batcher.cfg, **kw)
+    items = _encode_all(first)
+    first.save_cache()
+    merge = tmp_path / "merge"
+    manifest = dict(ds.manifest, episodes=ds.manifest["episodes"][:-1])
+    link_episodes(ds.root, merge, manifest)
+    (merge / "manifest.json").write_text(json.dumps(manifest))
+    (merge / "descriptor_stats.json").write_bytes((ds.root / "descriptor_stats.json").read_bytes())
+    shared = DemoDataset(merge)
+    assert shared.fingerprint() != ds.fingerprint() and len(shared) == len(ds) - 1
+    assert shared.episode_digests() == ds.episode_digests()[: len(shared)]
+
+    def no_vae(*a, **kw):
+        raise AssertionError("the frozen VAE ran although its latents were cached")
+
+    second = LatentBatcher(shared, batcher.vae, batcher.cfg, **kw)
+    assert second.cache_path != first.cache_path
+    assert second.reused == 2 * 2 * len(shared)  # condition + future latents per window
+    monkeypatch.setattr(second.vae, "encode", no_vae)
+    mine = _encode_all(second)
+    assert sorted(mine) == sorted(i for i in items if i[0] < len(shared))
+    x2, f2, _, _ = second.inputs(mine[:3])
+    x1, f1, _, _ = first.inputs(mine[:3])
+    assert torch.equal(x1.cond_latents, x2.cond_latents) and torch.equal(f1, f2)
+    # a file of the earlier kind: keyed by episode index
+    old = LatentStore()
+    digests = ds.episode_digests()
+    for key in first.latents.keys():
+        i = 2 if key[0] == "cond" else 1
+        old.put((*key[:i], digests.index(key[i]), *key[i + 1 :]), first.latents.get(key))
+    old.save(first.cache_path, {"windows": len(old)})
+    again = LatentBatcher(ds, batcher.vae, batcher.cfg, **kw)
+    assert len(again.latents) == len(first.latents) and again.reused == 0
+    assert set(again.latents.keys()) == set(first.latents.keys())
+    monkeypatch.setattr(again.vae, "encode", no_vae)
+    x3, f3, _, _ = again.inputs(mine[:3])
+    assert torch.equal(x1.cond_latents, x3.cond_latents) and torch.equal(f1, f3)
