@@ -495,14 +495,32 @@ def is_complete_motion(path: Path, motion_cfg: MotionConfig) -> bool:
         return False
 
 
+def _manifest_order():
+    """The sort key of ``write_manifest``: a linked episode by its base's manifest order, then
+    the folder's own episodes by name."""
+    orders: dict[Path, dict[str, int]] = {}
+
+    def key(p: Path) -> tuple:
+        if not p.is_symlink():
+            return (1, "", 0, p.name)
+        base = Path(os.readlink(p)).parent.parent  # link_episodes: base / "episodes" / name
+        if base not in orders:
+            path = base / "manifest.json"
+            names = [e["name"] for e in _read_json(path)["episodes"]] if path.exists() else []
+            orders[base] = {n: i for i, n in enumerate(names)}
+        return (0, str(base), orders[base].get(p.stem, len(orders[base])), p.name)
+
+    return key
+
+
 def write_manifest(out: Path, cfg: CollectConfig, motion_cfg: MotionConfig) -> dict:
     """Index every episode, fit descriptor statistics on the training split, write the manifest.
     The episodes linked in from a base (``collect(base=...)``, ``merge_relabelled``) come first,
-    then the folder's own, each in name order: the first episodes of a merge with a base that is
-    not itself a merge are the base's, in its order, so the windows a ``WindowSampler`` draws
-    for them are the base's and their cached latents serve the merge (``LatentBatcher``)."""
+    in the base's own order, then the folder's own in name order: a merge begins with its base's
+    episodes as the base lists them, so the windows a ``WindowSampler`` draws for them are the
+    base's and their cached latents serve the merge (``LatentBatcher``)."""
     entries = []
-    paths = sorted((out / "episodes").glob("*.npz"), key=lambda p: (not p.is_symlink(), p.name))
+    paths = sorted((out / "episodes").glob("*.npz"), key=_manifest_order())
     for p in paths:
         m = load_episode(p).meta
         entries.append(

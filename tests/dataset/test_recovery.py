@@ -107,8 +107,9 @@ def test_recovery_runs_join_a_base_and_keep_their_first_steps(tmp_path):
     other = CollectConfig(image_size=(48, 48), cameras=("head", "side"), miss_first=0.05)
     with pytest.raises(ValueError, match="image_size"):
         collect(["line_cube"], 1, tmp_path / "x", cfg=other, workers=1, progress=False, base=base)
-    # demonstrations from varied start poses join it too: the start pose varies the episodes,
-    # not the scene, cameras or motion
+    # demonstrations from varied start poses join it too (the start pose varies the episodes,
+    # not the scene, cameras or motion); joining the merge, itself linking base, lists its
+    # episodes in its order (base's first although its name sorts later), then the new one
     jit = CollectConfig(
         image_size=(32, 32), cameras=("head", "side"), hold_start=0.4, start_jitter=0.15
     )
@@ -120,8 +121,8 @@ def test_recovery_runs_join_a_base_and_keep_their_first_steps(tmp_path):
         workers=1,
         progress=False,
         seed_offset=60003,
-        base=base,
+        base=out,
     )
     joined = json.loads((tmp_path / "jit" / "manifest.json").read_text())
-    assert [e["seed"] for e in joined["episodes"]] == [60002, 60003]
+    assert [e["seed"] for e in joined["episodes"]] == [60002, 60001, 60003]
     assert joined["start_jitter"] == 0.15
