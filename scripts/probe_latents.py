@@ -32,19 +32,20 @@ from dwamlib.utils.io import atomic_write_json
 def windows(store: LatentStore, ds: DemoDataset, limit: int):
     """(condition latents (N, C*Fc, h, w), frame latents (N, C, h, w), targets (N, 6), episode)"""
     cond, frame, y, ep, aux = [], [], [], [], {}
-    index = {d: i for i, d in enumerate(ds.episode_digests())}  # the cache's keys: digests
+    # the cache's keys name episodes by digest (by index in files written before)
+    index = {d: i for i, d in enumerate(ds.episode_digests())}
     for key in store.keys():
-        if key[0] != "cond" or len(cond) >= limit or key[2] not in index:
+        if key[0] != "cond" or len(cond) >= limit:
             continue
-        _, _, digest, t = key
-        if ("future", digest, t) not in store:
+        _, _, episode, t = key
+        e = episode if isinstance(episode, int) else index.get(episode)
+        if e is None or ("future", episode, t) not in store:
             continue
-        e = index[digest]
         if e not in aux:
             aux[e] = aux_target(ds.entries[e], ds[e][0].privileged)
         c = store.get(key)
         cond.append(c.reshape(-1, *c.shape[-2:]))
-        frame.append(store.get(("future", digest, t))[:, 0])
+        frame.append(store.get(("future", episode, t))[:, 0])
         y.append(aux[e][t])
         ep.append(e)
     return torch.stack(cond), torch.stack(frame), torch.from_numpy(np.stack(y)), np.array(ep)

@@ -168,6 +168,12 @@ def _key(key: list) -> tuple:
     return tuple(k if isinstance(k, str) else int(k) for k in key)
 
 
+def _episode_slot(key: tuple) -> int:
+    """Where a ``LatentBatcher`` key names its episode: ("cond", kind, episode, t) or
+    ("future", episode, t)."""
+    return 2 if key[0] == "cond" else 1
+
+
 def aux_target(entry: dict, privileged: np.ndarray | None) -> np.ndarray:
     """(T, 6) the target relative to the grip point (m) and its velocity (m/s) of an episode
     (its manifest ``entry``), from its recorded ``MovingTargetEnv.privileged_state``
@@ -322,11 +328,11 @@ class LatentBatcher:
             meta = LatentStore.read_meta(own) or {}
             if meta.get("keyed") == "episode":
                 self.latents.read(own)
-            else:  # indexed by episode: ("cond", kind, e, t) and ("future", e, t)
+            else:  # keyed by episode index
                 digests = self._episodes
 
                 def by_index(key: tuple):
-                    i = 2 if key[0] == "cond" else 1
+                    i = _episode_slot(key)
                     if not isinstance(key[i], int) or not 0 <= key[i] < len(digests):
                         return None
                     return (*key[:i], digests[key[i]], *key[i + 1 :])
@@ -335,7 +341,7 @@ class LatentBatcher:
         mine = set(self._episodes)
 
         def ours(key: tuple):
-            return key if key[2 if key[0] == "cond" else 1] in mine else None
+            return key if key[_episode_slot(key)] in mine else None
 
         before = len(self.latents)
         for path in sorted(own.parent.glob("latents-*.safetensors")):
