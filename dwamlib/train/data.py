@@ -272,8 +272,11 @@ class LatentBatcher:
         self._episodes = dataset.episode_digests()
         self.latents = LatentStore()
         self.reused = 0  # latents taken from the caches of other datasets
-        self.cache_path = None if cache_dir is None else Path(cache_dir) / self._cache_name()
-        if self.cache_path is not None:
+        self.cache_path = self._layout_digest = None
+        if cache_dir is not None:  # the layout hashes the VAE's weights: once, here
+            layout = self._layout()
+            self._layout_digest = hashlib.sha256(json.dumps(layout).encode()).hexdigest()[:16]
+            self.cache_path = Path(cache_dir) / self._cache_name(layout)
             self._load_cache()
 
     @classmethod
@@ -308,14 +311,13 @@ class LatentBatcher:
             self.batch_cfg.future_stride,
         ]
 
-    def _cache_name(self) -> str:
+    def _cache_name(self, layout: list) -> str:
         """One file per dataset and ``_layout``."""
-        what = [self.ds.fingerprint(), *self._layout()]
+        what = [self.ds.fingerprint(), *layout]
         return f"latents-{hashlib.sha256(json.dumps(what).encode()).hexdigest()[:16]}.safetensors"
 
     def _cache_meta(self) -> dict:
-        layout = hashlib.sha256(json.dumps(self._layout()).encode()).hexdigest()[:16]
-        return {"windows": len(self.latents), "keyed": "episode", "layout": layout}
+        return {"windows": len(self.latents), "keyed": "episode", "layout": self._layout_digest}
 
     def _load_cache(self) -> None:
         """This dataset's own cache file, then the latents of its episodes that the caches of
@@ -323,7 +325,7 @@ class LatentBatcher:
         links in). A file written before the cache was keyed by episode digest holds this
         dataset's episodes by index: read under their digests (and saved so by
         ``save_cache``); other datasets' files of that kind are not read."""
-        own, layout = self.cache_path, self._cache_meta()["layout"]
+        own, layout = self.cache_path, self._layout_digest
         if own.exists():
             meta = LatentStore.read_meta(own) or {}
             if meta.get("keyed") == "episode":
