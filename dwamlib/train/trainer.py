@@ -171,7 +171,13 @@ class Trainer:
     # ----------------------------------------------------------------------------------------
     def _expect(self) -> dict:
         keys = (
-            *("stage", "model", "teacher", "fingerprint", "windows", "variant", "vae"),
+            "stage",
+            "model",
+            "teacher",
+            "fingerprint",
+            "windows",
+            "variant",
+            "vae",
             "sample_pool",
         )
         # a checkpoint with an average and a run without one (or the reverse) are two runs
