@@ -234,18 +234,40 @@ def sampler_fields(specs: list[str]) -> dict:
     return out
 
 
+def sampled(pols: dict[str, str], sampler: dict, out: str | Path) -> dict[str, str]:
+    """``name -> folder`` of the policies to run: with sampler settings, each policy saved with
+    them (the same weights, sampled otherwise) under ``out/policies/name``; without, as given."""
+    if not sampler:
+        return dict(pols)
+    from dwamlib.policy import Policy
+
+    return {
+        n: str(
+            Policy.load(f)
+            .with_sampler(**sampler)
+            .save(Path(out) / "policies" / n, {"weights_from": f})
+        )
+        for n, f in pols.items()
+    }
+
+
+def add_sampler_argument(parser) -> None:
+    parser.add_argument(
+        "--sampler",
+        action="append",
+        default=[],
+        help="field=value of Policy.SAMPLER_FIELDS, e.g. action_noise_scale=0.5, sampling_steps=20 "
+        "(repeatable): the policies' weights, sampled otherwise",
+    )
+
+
 def evaluate(args) -> None:
     from dwamlib.eval import Protocol, success_table
     from dwamlib.eval.experiments.ablation import run_sync, strip
 
-    pols = dict(p.split("=", 1) for p in args.policy)
-    sampler, source = sampler_fields(args.sampler), dict(pols)
-    if sampler:  # the same weights, sampled otherwise
-        from dwamlib.policy import Policy
-
-        for n, folder in pols.items():
-            p = Policy.load(folder).with_sampler(**sampler)
-            pols[n] = str(p.save(Path(args.out) / "policies" / n, {"weights_from": folder}))
+    source = dict(p.split("=", 1) for p in args.policy)
+    sampler = sampler_fields(args.sampler)
+    pols = sampled(source, sampler, args.out)
     protocol = Protocol(
         Path(args.out),
         trials=args.trials,
@@ -321,7 +343,7 @@ def token(args) -> None:
     results = json.loads(out.read_text()) if out.exists() else {}
     for spec in args.policy:
         n, folder = spec.split("=", 1)
-        policy = Policy.load(folder)
+        policy = Policy.load(folder).with_sampler(**sampler_fields(args.sampler))
         if args.hold_start is not None:
             policy.with_hold_start(args.hold_start)
         try:
@@ -346,6 +368,8 @@ def token(args) -> None:
         )
         if args.visual_shift or args.tasks != "all":
             r = {"visual_shift": args.visual_shift, "tasks": args.tasks, **r}
+        if args.sampler:
+            r = {"sampler": sampler_fields(args.sampler), **r}
         results[n] = {"folder": folder, **r}
         print(n, json.dumps(r), flush=True)
         atomic_write_json(out, results)
@@ -602,6 +626,7 @@ def execution(args) -> None:
     from dwamlib.eval.experiments.execution import table as execution_table
 
     name, folder = args.policy.split("=", 1)
+    sampler = sampler_fields(args.sampler)
     protocol = Protocol(
         Path(args.out),
         trials=args.trials,
@@ -610,11 +635,15 @@ def execution(args) -> None:
         latency=args.latency,
     )
     res = execution_ablation(
-        folder, protocol, executions=tuple(args.executions.split(",")), guided_cost=args.guided_cost
+        sampled({name: folder}, sampler, args.out)[name],
+        protocol,
+        executions=tuple(args.executions.split(",")),
+        guided_cost=args.guided_cost,
     )
     print(execution_table(res["execution"]))
     entry = {
         "policy": folder,
+        **({"sampler": sampler} if sampler else {}),
         "latency": args.latency,
         "trials_per_task": args.trials,
         "max_seconds": args.max_seconds,
@@ -633,6 +662,8 @@ def latency(args) -> None:
     from dwamlib.eval.experiments.latency import table as latency_table
 
     policies = dict(p.split("=", 1) for p in args.policy)
+    sampler = sampler_fields(args.sampler)
+    run_as = sampled(policies, sampler, args.out)
     lats = tuple(float(x) for x in args.latencies.split(","))
     protocol = Protocol(
         Path(args.out),
@@ -641,11 +672,12 @@ def latency(args) -> None:
         workers=args.workers,
         latencies=lats,
     )
-    res = run(protocol, {n: Path(f) for n, f in policies.items()})  # references: sync alone
+    res = run(protocol, {n: Path(f) for n, f in run_as.items()})  # references: sync alone
     print(latency_table(res))
+    s = {"sampler": sampler} if sampler else {}
     kept = keep_results(
         args.results,
-        {n: {"policy": policies[n], "trials_per_task": args.trials, **res[n]} for n in res},
+        {n: {"policy": policies[n], **s, "trials_per_task": args.trials, **res[n]} for n in res},
         {"trials_per_task": args.trials, "max_seconds": args.max_seconds},
     )  # every policy's curves, this run's and the earlier ones, in one figure
     curves = {n: {e: v[e] for e in EXECUTIONS if e in v} for n, v in kept.items()}
@@ -664,6 +696,7 @@ def visual(args) -> None:
     from dwamlib.utils.io import atomic_write_text
 
     policies = dict(p.split("=", 1) for p in args.policy)
+    sampler = sampler_fields(args.sampler)
     tasks = tuple(TASKS) if args.tasks == "all" else LEVEL1
     protocol = Protocol(
         Path(args.out),
@@ -672,11 +705,12 @@ def visual(args) -> None:
         max_seconds=args.max_seconds,
         workers=args.workers,
     )
-    res = run(protocol, {n: Path(f) for n, f in policies.items()})
+    res = run(protocol, {n: Path(f) for n, f in sampled(policies, sampler, args.out).items()})
     run_protocol = {"tasks": list(tasks), "trials_per_task": args.trials}
+    s = {"sampler": sampler} if sampler else {}
     kept = keep_results(
         args.results,
-        {n: {"policy": policies[n], **run_protocol, **res[n]} for n in res},
+        {n: {"policy": policies[n], **s, **run_protocol, **res[n]} for n in res},
         {**run_protocol, "max_seconds": args.max_seconds},  # this run's
     )
     md = visual_table(kept)
@@ -731,6 +765,7 @@ def main() -> None:
         type=float,
         help="the policies first hold their start pose this many s (Policy.with_hold_start)",
     )
+    add_sampler_argument(k)
     rl = sub.add_parser("relabel", help=relabel.__doc__)
     rl.add_argument("--policy", required=True, help="the policy folder that drives")
     rl.add_argument("--data", required=True, help="the demonstrations the rollouts join")
@@ -926,12 +961,7 @@ def main() -> None:
     e.add_argument("--workers", type=int, default=2)
     e.add_argument("--log", default="results/levers.jsonl")
     e.add_argument("--note", default="")
-    e.add_argument(
-        "--sampler",
-        action="append",
-        default=[],
-        help="field=value of Policy.SAMPLER_FIELDS, e.g. action_noise_scale=0.5, sampling_steps=20",
-    )
+    add_sampler_argument(e)
     gr = sub.add_parser("grasp", help="when and how far from the target the gripper first shuts")
     gr.add_argument("--policy", action="append", default=[], help="name=folder")
     gr.add_argument("--seeds", type=int, default=2, help="evaluation seeds per task")
@@ -962,6 +992,7 @@ def main() -> None:
     x.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
     x.add_argument("--workers", type=int, default=2)
     x.add_argument("--results", default="results/execution_levers.json")
+    add_sampler_argument(x)
     la = sub.add_parser("latency", help=latency.__doc__)
     la.add_argument("--policy", action="append", required=True, help="name=folder")
     la.add_argument("--out", required=True, help="folder for the trials (a rerun resumes)")
@@ -970,6 +1001,7 @@ def main() -> None:
     la.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
     la.add_argument("--workers", type=int, default=2)
     la.add_argument("--results", default="results/latency_levers.json")
+    add_sampler_argument(la)
     vi = sub.add_parser("visual", help=visual.__doc__)
     vi.add_argument("--policy", action="append", required=True, help="name=folder")
     vi.add_argument("--out", required=True, help="folder for the trials (a rerun resumes)")
@@ -978,6 +1010,7 @@ def main() -> None:
     vi.add_argument("--max-seconds", type=float, default=LEVER_SECONDS)
     vi.add_argument("--workers", type=int, default=2)
     vi.add_argument("--results", default="results/visual_levers.json")
+    add_sampler_argument(vi)
     r = sub.add_parser("reference", help=reference.__doc__)
     r.add_argument("--name", default="oracle_token", help="a reference of dwamlib.baselines")
     r.add_argument("--data", required=True)

@@ -125,3 +125,28 @@ def test_action_samples_travel_with_the_checkpoint_and_refuse_a_prefix(tmp_path)
     prefix = make_prefix(np.ones((10, 8)), 4, RTCConfig(horizon=policy.cfg.chunk))
     with pytest.raises(ValueError, match="real-time chunking guides a single"):
         policy.query({}, np.zeros(8), None, "pick", prefix=prefix)
+
+
+def test_the_lever_scripts_sampler_saves_sampled_copies_of_the_same_weights(tmp_path):
+    """``lever.py``'s ``--sampler`` (eval, token, execution, latency, visual): each policy runs
+    as a copy saved with the settings, its weights and hold untouched; without settings the
+    folders are used as given."""
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "scripts" / "lever.py"
+    spec = importlib.util.spec_from_file_location("lever_script", script)
+    lever = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(lever)
+    src = Policy.untrained(seed=0).with_hold_start(0.4).save(tmp_path / "src")
+    fields = lever.sampler_fields(["action_noise_scale=0.5", "sampling_steps=20"])
+    assert fields == {"action_noise_scale": 0.5, "sampling_steps": 20}
+    assert lever.sampled({"a": str(src)}, {}, tmp_path / "out") == {"a": str(src)}
+    got = lever.sampled({"a": str(src)}, fields, tmp_path / "out")
+    assert Path(got["a"]) == tmp_path / "out" / "policies" / "a"
+    copy, orig = Policy.load(got["a"]), Policy.load(src)
+    assert (copy.cfg.action_noise_scale, copy.cfg.sampling_steps) == (0.5, 20)
+    assert orig.cfg.action_noise_scale == 1.0 and copy.hold_start == orig.hold_start == 0.4
+    assert copy.meta["weights_from"] == str(src)
+    a, b = copy.model.state_dict(), orig.model.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
