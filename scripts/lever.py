@@ -421,8 +421,11 @@ def estimator(args) -> None:
         )
         if b.aux_norm is None:  # the windows' truth must be standardised as the policy's
             raise SystemExit(f"{args.policy} records no target normaliser (meta['aux_norm'])")
+        cached = len(b.latents)
         demos = from_batcher(b)
         print(f"{len(demos)} training windows beside the rollouts", flush=True)
+        if args.cache_dir and len(b.latents) > cached:  # the next fit on them reads, not encodes
+            print(f"latent cache: {len(b.latents)} entries in {b.save_cache()}", flush=True)
     for r in range(args.rounds):
         folder, recs_path = out / f"round{r}" / "policy", out / f"records{r}.safetensors"
         if folder.exists() and recs_path.exists():  # done before: resume after it

@@ -163,3 +163,40 @@ def test_rollouts_in_randomised_scenes_see_the_scene_and_keep_the_truth(token_po
     env.close()
     torch.testing.assert_close(rnd.pixels()[:1], want, atol=1 / 255, rtol=0)
     assert (rnd.pixels()[:1] - clean.pixels()[:1]).abs().amax(1).gt(0.1).float().mean() > 0.3
+
+
+def test_the_lever_scripts_estimator_caches_the_training_windows_latents(
+    token_policy, demo_root, tmp_path
+):
+    """``lever.py estimator --data --cache-dir``: the training windows' latents, encoded for the
+    records beside the rollouts, are written to the cache, so the next fit on them reads them."""
+    import argparse
+    import importlib.util
+    from pathlib import Path
+
+    from dwamlib.dataset import DemoDataset
+    from dwamlib.train.data import LatentBatcher
+
+    script = Path(__file__).resolve().parents[2] / "scripts" / "lever.py"
+    spec = importlib.util.spec_from_file_location("lever_script", script)
+    lever = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(lever)
+    policy, _ = token_policy
+    src = policy.save(tmp_path / "policy")
+    cache = tmp_path / "cache"
+    args = argparse.Namespace(
+        policy=str(src), out=str(tmp_path / "out"), rounds=0, seeds=1, steps=1, lr=1e-3,
+        threads=1, data=str(demo_root), windows=1, cache_dir=str(cache), pixels=False,
+        past=False, shift=4, visual_shift=None, hold_start=None, records=[], first_seed=None,
+        no_state=False, only_pixels=False,
+    )  # fmt: skip
+    lever.estimator(args)
+    again = LatentBatcher.for_policy(
+        DemoDataset(demo_root, "train"), Policy.load(src), windows_per_episode=1,
+        resample_windows=False, cache_dir=cache,
+    )  # fmt: skip
+    assert list(cache.iterdir()) == [again.cache_path] and len(again.latents) > 0
+    before = len(again.latents)
+    items = again.stream.global_items(0, again.stream.per_epoch)
+    again.inputs(items)  # every window's latents come from the cache: nothing new is encoded
+    assert len(again.latents) == before
