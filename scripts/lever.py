@@ -341,9 +341,10 @@ def token(args) -> None:
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     results = json.loads(out.read_text()) if out.exists() else {}
+    sampler = sampler_fields(args.sampler)
     for spec in args.policy:
         n, folder = spec.split("=", 1)
-        policy = Policy.load(folder).with_sampler(**sampler_fields(args.sampler))
+        policy = Policy.load(folder).with_sampler(**sampler)
         if args.hold_start is not None:
             policy.with_hold_start(args.hold_start)
         try:
@@ -368,8 +369,8 @@ def token(args) -> None:
         )
         if args.visual_shift or args.tasks != "all":
             r = {"visual_shift": args.visual_shift, "tasks": args.tasks, **r}
-        if args.sampler:
-            r = {"sampler": sampler_fields(args.sampler), **r}
+        if sampler:
+            r = {"sampler": sampler, **r}
         results[n] = {"folder": folder, **r}
         print(n, json.dumps(r), flush=True)
         atomic_write_json(out, results)
