@@ -604,24 +604,30 @@ def run_with_probe(
     seeds,
     max_seconds: float,
     visual_shift: str | None = None,
+    desc: str | None = None,
 ) -> tuple:
     """Synchronous-protocol episodes of ``policy`` on ``tasks`` x ``seeds`` (in scenes changed
-    by ``visual_shift``) with ``probe`` installed: (successes, trials)."""
+    by ``visual_shift``) with ``probe`` installed: (successes, trials). With ``desc``, a
+    progress bar of that name shows the trials and the success rate so far."""
+    from tqdm.auto import tqdm
+
     wins = trials = 0
+    episodes = [(task, seed) for task in tasks for seed in seeds]
+    bar = tqdm(episodes, desc=desc, unit="trial", disable=desc is None)
     probe.install()
     try:
-        for task in tasks:
-            for seed in seeds:
-                res, _ = _sync_episode(
-                    policy,
-                    task,
-                    seed,
-                    max_seconds,
-                    on_env=lambda e: setattr(probe, "env", e),
-                    visual_shift=visual_shift,
-                )
-                wins += bool(res["success"])
-                trials += 1
+        for task, seed in bar:
+            res, _ = _sync_episode(
+                policy,
+                task,
+                seed,
+                max_seconds,
+                on_env=lambda e: setattr(probe, "env", e),
+                visual_shift=visual_shift,
+            )
+            wins += bool(res["success"])
+            trials += 1
+            bar.set_postfix(sr=f"{100 * wins / trials:.0f}%")
     finally:
         probe.remove()
     return wins, trials
@@ -659,7 +665,7 @@ def target_token_study(
     norm = target_norm or target_norm_of(policy)
     seeds_ = [EVAL_SEED_OFFSET + i for i in range(seeds)]
 
-    def run(oracle: bool, noise: float, fields: tuple[int, ...] = (), queries: int = 0):
+    def run(name: str, oracle: bool, noise: float, fields: tuple[int, ...] = (), queries=0):
         seed = int(1000 * noise) + 1
         probe = EstimateProbe(
             policy,
@@ -670,15 +676,20 @@ def target_token_study(
             truth_fields=fields,
             truth_queries=queries,
         )
-        wins, trials = run_with_probe(policy, probe, tasks, seeds_, max_seconds, visual_shift)
+        wins, trials = run_with_probe(
+            policy, probe, tasks, seeds_, max_seconds, visual_shift, desc=f"token {name}"
+        )
         return {"successes": wins, "trials": trials, "sr": wins / max(trials, 1), **probe.errors()}
 
-    out = {"learned": run(False, 0.0), "oracle": {str(s): run(True, s) for s in noises}}
+    out = {
+        "learned": run("learned", False, 0.0),
+        "oracle": {str(s): run(f"oracle {s}", True, s) for s in noises},
+    }
     if partial:
         out["partial"] = {
-            "position": run(False, 0.0, (0, 1, 2)),
-            "velocity": run(False, 0.0, (3, 4, 5)),
+            "position": run("true position", False, 0.0, (0, 1, 2)),
+            "velocity": run("true velocity", False, 0.0, (3, 4, 5)),
             # each episode's first query alone (without Policy.hold_start: t = 0, no history yet)
-            "velocity_first": run(False, 0.0, (3, 4, 5), 1),
+            "velocity_first": run("true velocity first", False, 0.0, (3, 4, 5), 1),
         }
     return out
