@@ -164,9 +164,7 @@ def train(args) -> None:
         items = batcher.stream.global_items(0, batcher.stream.per_epoch)
         for i in tqdm(range(0, len(items), 64), desc="latent cache", unit="batch"):
             batcher.inputs(items[i : i + 64], args.variant)
-        if args.cache_dir and len(batcher.latents) > cached:
-            print(f"latent cache: {len(batcher.latents)} entries in {batcher.save_cache()}")
-            cached = len(batcher.latents)
+        cached = save_new_latents(batcher, cached)
     if args.fresh_action:
         model = stages.build_policy_model(cfg, init.model.video.state_dict(), None)
     if args.action_ffn:  # more capacity, the same function to start from
@@ -194,8 +192,7 @@ def train(args) -> None:
         teacher_blind_start=args.teacher_blind_start,
         gripper_weight=args.gripper_weight,
     )
-    if args.cache_dir and len(batcher.latents) > cached:
-        print(f"latent cache: {len(batcher.latents)} entries in {batcher.save_cache()}")
+    save_new_latents(batcher, cached)
     if init.hold_start:  # the initial policy's start rule travels with the weights
         trained = Policy.load(Path(args.out) / "policy").with_hold_start(init.hold_start)
         trained.save(Path(args.out) / "policy")
@@ -232,6 +229,14 @@ def sampler_fields(specs: list[str]) -> dict:
         k, v = spec.split("=", 1)
         out[k] = int(v) if v.lstrip("-").isdigit() else float(v)
     return out
+
+
+def save_new_latents(batcher, cached: int) -> int:
+    """Write ``batcher``'s latent cache where it has one and it holds more than the ``cached``
+    entries it started with; returns the entries it holds now."""
+    if batcher.cache_path is not None and len(batcher.latents) > cached:
+        print(f"latent cache: {len(batcher.latents)} entries in {batcher.save_cache()}", flush=True)
+    return len(batcher.latents)
 
 
 def sampled(pols: dict[str, str], sampler: dict, out: str | Path) -> dict[str, str]:
@@ -425,8 +430,7 @@ def estimator(args) -> None:
         cached = len(b.latents)
         demos = from_batcher(b)
         print(f"{len(demos)} training windows beside the rollouts", flush=True)
-        if args.cache_dir and len(b.latents) > cached:  # the next fit on them reads, not encodes
-            print(f"latent cache: {len(b.latents)} entries in {b.save_cache()}", flush=True)
+        save_new_latents(b, cached)  # the next fit on these windows reads them, not encodes
     for r in range(args.rounds):
         folder, recs_path = out / f"round{r}" / "policy", out / f"records{r}.safetensors"
         if folder.exists() and recs_path.exists():  # done before: resume after it
