@@ -131,13 +131,11 @@ def test_the_lever_scripts_sampler_saves_sampled_copies_of_the_same_weights(tmp_
     """``lever.py``'s ``--sampler`` (eval, token, execution, latency, visual): each policy runs
     as a copy saved with the settings, its weights and hold untouched; without settings the
     folders are used as given."""
-    import importlib.util
     from pathlib import Path
 
-    script = Path(__file__).resolve().parents[2] / "scripts" / "lever.py"
-    spec = importlib.util.spec_from_file_location("lever_script", script)
-    lever = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(lever)
+    from tests.scripts import lever_script
+
+    lever = lever_script()
     src = Policy.untrained(seed=0).with_hold_start(0.4).save(tmp_path / "src")
     fields = lever.sampler_fields(["action_noise_scale=0.5", "sampling_steps=20"])
     assert fields == {"action_noise_scale": 0.5, "sampling_steps": 20}

@@ -171,16 +171,12 @@ def test_the_lever_scripts_estimator_caches_the_training_windows_latents(
     """``lever.py estimator --data --cache-dir``: the training windows' latents, encoded for the
     records beside the rollouts, are written to the cache, so the next fit on them reads them."""
     import argparse
-    import importlib.util
-    from pathlib import Path
 
     from dwamlib.dataset import DemoDataset
     from dwamlib.train.data import LatentBatcher
+    from tests.scripts import lever_script
 
-    script = Path(__file__).resolve().parents[2] / "scripts" / "lever.py"
-    spec = importlib.util.spec_from_file_location("lever_script", script)
-    lever = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(lever)
+    lever = lever_script()
     policy, _ = token_policy
     src = policy.save(tmp_path / "policy")
     cache = tmp_path / "cache"
