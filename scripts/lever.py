@@ -388,7 +388,13 @@ def estimator(args) -> None:
 
     from dwamlib.policy import Policy
     from dwamlib.sim import TASKS
-    from dwamlib.train.estimator import ESTIMATOR_SEED_OFFSET, EstimatorRecords, collect, grow
+    from dwamlib.train.estimator import (
+        ESTIMATOR_SEED_OFFSET,
+        EstimatorRecords,
+        collect,
+        collect_ticks,
+        grow,
+    )
     from dwamlib.train.estimator import fit as fit_estimator
     from dwamlib.utils.io import atomic_write_json
 
@@ -399,6 +405,14 @@ def estimator(args) -> None:
     policy, parts = Policy.load(args.policy), []
     if args.past and not args.pixels:
         raise SystemExit("--past feeds the pixel branch: add --pixels")
+    if args.every_tick and args.visual_shift:
+        raise SystemExit("--every-tick rollouts run in the plain scene: drop --visual-shift")
+    if args.every_step and not args.data:
+        raise SystemExit("--every-step picks the states of --data's demonstrations: add --data")
+    if args.every_step:  # thousands of episodes read in turn: keep the heap from fragmenting
+        from dwamlib.utils.memory import pin_mmap_threshold
+
+        pin_mmap_threshold()
     grown = {}
     if args.pixels:  # the estimator's pixel branch, zero-started: trained by the rounds alone
         grown.update(aux_target_pixels=True, aux_target_past=args.past)
@@ -428,8 +442,9 @@ def estimator(args) -> None:
         if b.aux_norm is None:  # the windows' truth must be standardised as the policy's
             raise SystemExit(f"{args.policy} records no target normaliser (meta['aux_norm'])")
         cached = len(b.latents)
-        demos = from_batcher(b)
-        print(f"{len(demos)} training windows beside the rollouts", flush=True)
+        items = b.stream.sampler.every_step(args.every_step) if args.every_step else None
+        demos = from_batcher(b, items).for_estimator(policy.cfg)
+        print(f"{len(demos)} demonstrated states beside the rollouts", flush=True)
         save_new_latents(b, cached)  # the next fit on these windows reads them, not encodes
     for r in range(args.rounds):
         folder, recs_path = out / f"round{r}" / "policy", out / f"records{r}.safetensors"
@@ -442,16 +457,15 @@ def estimator(args) -> None:
             recs = EstimatorRecords.load(recs_path).for_estimator(policy.cfg)
             info = report.get(f"rollouts{r}", {})
         else:
-            recs, info = collect(
-                policy,
-                list(TASKS),
-                range(first, first + args.seeds),
-                visual_shift=args.visual_shift,
-            )
+            seeds = range(first, first + args.seeds)
+            if args.every_tick:  # records between the queries too (pixels-only estimators)
+                recs, info = collect_ticks(policy, list(TASKS), seeds, stride=args.every_tick)
+            else:
+                recs, info = collect(policy, list(TASKS), seeds, visual_shift=args.visual_shift)
             recs.save(recs_path)
             report[f"rollouts{r}"] = info
             atomic_write_json(report_path, report)
-        parts.append(recs)
+        parts.append(recs.for_estimator(policy.cfg))
         pool = EstimatorRecords.cat(parts + ([demos] if demos is not None else []))
         rep = fit_estimator(policy, pool, steps=args.steps, lr=args.lr, shift=args.shift)
         policy.save(folder, {"estimator_round": r, "estimator_from": args.policy})
@@ -798,6 +812,20 @@ def main() -> None:
     e.add_argument("--threads", type=int, default=2)
     e.add_argument("--data", help="also fit on this dataset's fixed training windows")
     e.add_argument("--windows", type=int, default=10, help="fixed windows per episode (--data)")
+    e.add_argument(
+        "--every-tick",
+        type=int,
+        metavar="STRIDE",
+        help="record the rollouts every STRIDE ticks after the hold, not at the queries alone "
+        "(an estimator of the pixels alone; train.estimator.collect_ticks)",
+    )
+    e.add_argument(
+        "--every-step",
+        type=int,
+        metavar="STRIDE",
+        help="with --data, every STRIDE-th demonstrated state instead of the fixed windows "
+        "(an estimator of the pixels alone: no VAE, so all of them are cheap)",
+    )
     e.add_argument("--cache-dir", default="runs/levers/latent_cache")
     e.add_argument(
         "--pixels",

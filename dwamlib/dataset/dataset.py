@@ -193,6 +193,19 @@ class WindowSampler:
         lo = min(int(self._first[i]), n - 1)
         return lo, n - lo
 
+    def every_step(self, stride: int = 1) -> list[tuple[int, int]]:
+        """Every boundary windows may start at, in every episode, ``stride`` steps apart
+        (episode order; this rank's share as ``epoch_items``), e.g. all the demonstrated states
+        for a learner that needs no latents of them (``dwamlib.train.estimator.from_batcher``)."""
+        if not (isinstance(stride, int) and stride >= 1):
+            raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
+        items = []
+        for i in range(len(self.lengths)):
+            lo, m = self._span(i)
+            items.extend((i, s) for s in range(lo, lo + m, stride))
+        per_rank = len(items) // self.world_size
+        return items[self.rank * per_rank : (self.rank + 1) * per_rank]
+
     def epoch_items(self, epoch: int | None = None) -> list[tuple[int, int]]:
         epoch = self.epoch if epoch is None else epoch
         rng = np.random.default_rng([self.seed, epoch if self.resample else 0])

@@ -60,9 +60,14 @@ class EstimatorRecords:
 
     def for_estimator(self, cfg) -> EstimatorRecords:
         """The records without the optional inputs that ``cfg``'s estimator does not read (records
-        of an estimator with more branches can then join those of one with fewer)."""
+        of an estimator with more branches can then join those of one with fewer); an estimator
+        without the latents' branch (``aux_target_latents=False``) keeps their shape with no
+        channels, so records built without the VAE (``from_batcher``) join those of rollouts."""
         keep = {"frame": cfg.aux_target_frame, "image": cfg.aux_target_pixels}
-        return replace(self, **{k: None for k, read in keep.items() if not read})
+        out = replace(self, **{k: None for k, read in keep.items() if not read})
+        if not cfg.aux_target_latents:
+            out = replace(out, cond=self.cond[:, :0])
+        return out
 
     def pixels(self) -> torch.Tensor | None:
         """The observation frames in [0, 1] as the estimator reads them (None without)."""
@@ -115,13 +120,19 @@ def from_batcher(batcher, items=None, *, batch: int = 64, progress: bool = True)
     """Estimator records of a training set's windows (``LatentBatcher``; by default its fixed
     windows, all of them; cached latents make this fast): the demonstrated states beside the
     on-policy ones, so a fit on few rollouts does not forget them. The batcher's configuration
-    decides which inputs they carry (``aux_target_frame``, ``aux_target_pixels``)."""
+    decides which inputs they carry (``aux_target_frame``, ``aux_target_pixels``). An estimator
+    of the pixels alone (no latents' or frame branch) needs no VAE: its records come straight
+    from the episodes, so any number of states is cheap (``items=
+    batcher.stream.sampler.every_step(stride)``: every demonstrated state, not a few windows)."""
     from tqdm.auto import tqdm
 
-    if not batcher.cfg.aux_target_size:
+    cfg = batcher.cfg
+    if not cfg.aux_target_size:
         raise ValueError("the batcher's configuration has no auxiliary target (aux_target_size 0)")
     if items is None:
         items = batcher.stream.global_items(0, batcher.stream.per_epoch)
+    if not (cfg.aux_target_latents or cfg.aux_target_frame):
+        return _pixel_records(batcher, items, batch, progress)
     parts = []
     for i in tqdm(range(0, len(items), batch), desc="dataset windows", disable=not progress):
         chunk = items[i : i + batch]
@@ -138,6 +149,36 @@ def from_batcher(batcher, items=None, *, batch: int = 64, progress: bool = True)
             )
         )
     return EstimatorRecords.join(parts)
+
+
+def _pixel_records(batcher, items, batch: int, progress: bool) -> EstimatorRecords:
+    """``from_batcher`` for an estimator of the pixels alone: the episodes' frames and states,
+    no VAE; the frames go into one preallocated uint8 tensor (tens of thousands of states fit in
+    memory: each is (3 (1 + K), H', W') bytes, with no copy to join them)."""
+    from tqdm.auto import tqdm
+
+    from dwamlib.dataset import make_batch
+
+    cfg, enc = batcher.cfg, batcher.encoder()
+    frames = cfg.condition_latent_frames if cfg.uses_flow else 1
+    n, image, state = len(items), None, []
+    for i in tqdm(range(0, n, batch), desc="demonstrated states", disable=not progress):
+        chunk = items[i : i + batch]
+        b = make_batch(batcher.ds, chunk, batcher.batch_cfg)
+        img = enc.frame_image(b["images"], b["past_rgb"])
+        if image is None:
+            image = torch.empty((n, *img.shape[1:]), dtype=torch.uint8)
+        image[i : i + len(chunk)] = (255 * img).round().to(torch.uint8)
+        state.append(torch.from_numpy(batcher.state_norm.normalise(b["state"])).float())
+    return EstimatorRecords(
+        torch.zeros(n, 0, frames, *cfg.latent_grid),  # no latents: shape without channels
+        None,
+        torch.cat(state),
+        batcher.aux_targets(items).float(),
+        torch.tensor([t * CONTROL_DT for _, t in items], dtype=torch.float32),
+        torch.tensor([e for e, _ in items], dtype=torch.long),
+        image,
+    )
 
 
 def collect(
@@ -184,6 +225,94 @@ def collect(
     return recs, {"successes": wins, "trials": trials, **probe.errors()}
 
 
+def collect_ticks(
+    policy,
+    tasks: Sequence[str],
+    seeds: Sequence[int],
+    *,
+    stride: int = 2,
+    norm: Normalizer | None = None,
+    max_seconds: float = 8.0,
+    progress: bool = True,
+) -> tuple[EstimatorRecords, dict]:
+    """As ``collect``, but the records are taken every ``stride`` ticks of each rollout from the
+    start hold's end on, not at the policy's queries alone (one in 16 ticks in the synchronous
+    protocol): about 16 / ``stride`` times the on-policy states from the same rollouts, each the
+    frames, state and truth the estimator would have had were the policy queried at that tick.
+    For an estimator of the pixels alone (``aux_target_latents`` and ``aux_target_frame`` off:
+    no VAE runs for the records); the policy drives exactly as in ``collect``."""
+    from tqdm.auto import tqdm
+
+    from dwamlib.deploy.core import hold_ticks
+    from dwamlib.eval.diagnostics import _sync_episode, target_norm_of
+    from dwamlib.fr3 import relative_target
+
+    cfg = policy.cfg
+    if not (cfg.aux_target_size and cfg.aux_target_mode == "token"):
+        raise ValueError("the policy has no target-estimate token (aux_target_mode 'token')")
+    if cfg.aux_target_latents or cfg.aux_target_frame:
+        raise ValueError(
+            "records at every tick are for an estimator of the pixels alone "
+            "(aux_target_latents and aux_target_frame off): use collect()"
+        )
+    if not (isinstance(stride, int) and stride >= 1):
+        raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
+    norm = norm or target_norm_of(policy)
+    hold, enc = hold_ticks(policy, CONTROL_DT, None), policy.encoder
+    images, states, truth, times, episode = [], [], [], [], []
+    wins = trials = 0
+
+    new_history, episode_env = policy.new_history, {}
+
+    def recording_history():  # the episode's history: it records the frames it is pushed
+        history = new_history()
+        push = history.push
+
+        def recorded(frame, timestamp):
+            push(frame, timestamp)
+            tick, env = len(history) - 1, episode_env["env"]
+            if tick >= hold and (tick - hold) % stride == 0:
+                views = {c: frame if c == policy.camera else env.render(c) for c in cfg.views}
+                past = history.observation().past_rgb if cfg.aux_target_past else None
+                img = enc.frame_image(enc.views(views), None if past is None else past[None])
+                images.append((255 * img[0]).round().to(torch.uint8))
+                states.append(policy.state_norm.normalise(env.state()[None])[0])
+                truth.append(norm.normalise(relative_target(env.privileged_state())[None])[0])
+                times.append(tick * CONTROL_DT)
+                episode.append(episode_env["index"])
+
+        history.push = recorded
+        return history
+
+    jobs = [(t, s) for t in tasks for s in seeds]
+    own = vars(policy).get("new_history")  # an instance's own, if it had one
+    policy.new_history = recording_history
+    try:
+        bar = tqdm(jobs, desc="estimator rollouts", disable=not progress)
+        for i, (task, seed) in enumerate(bar):
+            episode_env["index"] = i
+            res, _ = _sync_episode(
+                policy, task, seed, max_seconds, on_env=lambda e: episode_env.update(env=e)
+            )
+            wins, trials = wins + bool(res["success"]), trials + 1
+    finally:
+        if own is None:
+            del policy.new_history  # the class's method again
+        else:
+            policy.new_history = own
+    frames = cfg.condition_latent_frames if cfg.uses_flow else 1
+    recs = EstimatorRecords(
+        torch.zeros(len(images), 0, frames, *cfg.latent_grid),  # no latents: no channels
+        None,
+        torch.from_numpy(np.stack(states)).float(),
+        torch.from_numpy(np.stack(truth)).float(),
+        torch.tensor(times, dtype=torch.float32),
+        torch.tensor(episode, dtype=torch.long),
+        torch.stack(images),
+    )
+    return recs, {"successes": wins, "trials": trials}
+
+
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
     """Each image (B, 3, H, W) shifted by up to ``pad`` pixels (edge-padded, then cropped)."""
     b, _, h, w = images.shape
@@ -202,11 +331,13 @@ def held_out_episodes(episode: torch.Tensor, share: float, generator: torch.Gene
     return torch.isin(episode, order[: int(round(share * len(episodes)))])
 
 
-def _mse(est, recs: EstimatorRecords, batch: int = 256) -> float:
+def _mse(est, recs: EstimatorRecords, idx: torch.Tensor, batch: int = 256) -> float:
+    """The estimate's mean squared error over the records ``idx`` (indexed a batch at a time:
+    the records are not copied)."""
     with torch.no_grad():
         err = [
             (est(r.cond, r.frame, r.state, r.pixels()) - r.truth).pow(2).mean(-1)
-            for r in (recs[i : i + batch] for i in range(0, len(recs), batch))
+            for r in (recs[idx[i : i + batch]] for i in range(0, len(idx), batch))
         ]
     return float(torch.cat(err).mean()) if err else float("nan")
 
@@ -237,15 +368,15 @@ def fit(
         raise ValueError("no records to fit the estimator on")
     g = torch.Generator().manual_seed(seed)
     val_mask = held_out_episodes(records.episode, held_out, g)
-    train, val = records[~val_mask], records[val_mask]
-    before = (_mse(est, train), _mse(est, val))
+    train, val = torch.nonzero(~val_mask)[:, 0], torch.nonzero(val_mask)[:, 0]
+    before = (_mse(est, records, train), _mse(est, records, val))
     opt = torch.optim.AdamW(est.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
     losses = []
     est.train()
     for _ in tqdm(range(steps), desc="estimator", disable=not progress):
         idx = torch.randint(len(train), (min(batch, len(train)),), generator=g)
-        r = train[idx]
+        r = records[train[idx]]
         img = r.pixels()
         if img is not None and shift:
             img = random_shift(img, shift, g)
@@ -257,8 +388,8 @@ def fit(
         losses.append(float(loss.detach()))
     est.eval()
     return {
-        "train_mse": [before[0], _mse(est, train)],
-        "held_out_mse": [before[1], _mse(est, val)],
+        "train_mse": [before[0], _mse(est, records, train)],
+        "held_out_mse": [before[1], _mse(est, records, val)],
         "losses": losses,
     }
 

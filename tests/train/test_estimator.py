@@ -184,7 +184,7 @@ def test_the_lever_scripts_estimator_caches_the_training_windows_latents(
         policy=str(src), out=str(tmp_path / "out"), rounds=0, seeds=1, steps=1, lr=1e-3,
         threads=1, data=str(demo_root), windows=1, cache_dir=str(cache), pixels=False,
         past=False, shift=4, visual_shift=None, hold_start=None, records=[], first_seed=None,
-        no_state=False, only_pixels=False,
+        no_state=False, only_pixels=False, every_step=None, every_tick=None,
     )  # fmt: skip
     lever.estimator(args)
     again = LatentBatcher.for_policy(
@@ -196,3 +196,76 @@ def test_the_lever_scripts_estimator_caches_the_training_windows_latents(
     items = again.stream.global_items(0, again.stream.per_epoch)
     again.inputs(items)  # every window's latents come from the cache: nothing new is encoded
     assert len(again.latents) == before
+
+
+def test_an_estimator_of_the_pixels_alone_reads_every_demonstrated_state_without_the_vae(
+    token_policy, demo_root
+):
+    """``from_batcher`` for an estimator of the pixels alone: every demonstrated state
+    (``WindowSampler.every_step``) without encoding a latent, the same frames, states and truth as
+    the training batches give, and records that join a rollout's."""
+    from dwamlib.dataset import DemoDataset
+    from dwamlib.train.data import LatentBatcher
+    from dwamlib.train.estimator import from_batcher
+
+    policy, _ = token_policy
+    alone = grow(
+        policy,
+        aux_target_pixels=True,
+        aux_target_past=True,
+        aux_target_state=False,
+        aux_target_latents=False,
+    )
+    b = LatentBatcher.for_policy(
+        DemoDataset(demo_root, "train"), alone, windows_per_episode=1, resample_windows=False
+    )
+    items = b.stream.sampler.every_step(2)
+    lengths = b.stream.sampler.lengths
+    assert items == [(e, t) for e, n in enumerate(lengths) for t in range(0, n, 2)]
+    with pytest.raises(ValueError, match="stride"):
+        b.stream.sampler.every_step(0)
+    recs = from_batcher(b, items, progress=False)
+    assert len(recs) == len(items) and len(b.latents) == 0  # no VAE ran
+    assert recs.cond.shape[1] == 0 and recs.image.dtype == torch.uint8
+    x, *_ = b.inputs(items[:3])  # the training batches' path, through the VAE
+    torch.testing.assert_close(recs.pixels()[:3], x.image, atol=1 / 255, rtol=0)
+    torch.testing.assert_close(recs.state[:3], x.state)
+    torch.testing.assert_close(recs.truth, b.aux_targets(items).float())
+    rollout, _ = collect(alone, ["line_cube"], [20004], max_seconds=0.1, progress=False)
+    assert rollout.cond.shape[1] > 0  # a rollout keeps the latents it computed
+    pool = EstimatorRecords.cat([rollout.for_estimator(alone.cfg), recs])
+    assert pool.cond.shape[1] == 0 and len(pool) == len(rollout) + len(recs)
+    report = fit(alone, pool, steps=2, held_out=0.25, progress=False)
+    assert np.isfinite(report["held_out_mse"]).all()
+
+
+def test_records_at_every_tick_hold_the_queries_records_and_the_ticks_between(token_policy):
+    """``collect_ticks``: the policy drives as in ``collect``; at the query ticks the records
+    are the queries' own (frames, state, truth), and between them they follow the stride."""
+    from dwamlib.train.estimator import collect_ticks
+
+    policy, _ = token_policy
+    alone = grow(
+        policy,
+        aux_target_pixels=True,
+        aux_target_past=True,
+        aux_target_state=False,
+        aux_target_latents=False,
+    ).with_hold_start(0.2)
+    hold, chunk = 4, alone.cfg.chunk  # 0.2 s at 20 Hz
+    at_queries, info = collect(alone, ["line_cube"], [20005], max_seconds=2.0, progress=False)
+    ticks, tinfo = collect_ticks(alone, ["line_cube"], [20005], stride=2, max_seconds=2.0)
+    assert tinfo["successes"] == info["successes"] and tinfo["trials"] == 1
+    assert "new_history" not in vars(alone)  # the policy's own history again
+    want_t = (hold + np.arange(0, 40 - hold, 2)) * CONTROL_DT
+    np.testing.assert_allclose(ticks.time.numpy(), want_t, atol=1e-6)
+    query = np.isclose(
+        ticks.time.numpy()[:, None], at_queries.time.numpy()[None], atol=1e-6
+    ).argmax(0)
+    assert len(at_queries) == len(range(hold, 40, chunk))
+    torch.testing.assert_close(ticks.image[query], at_queries.image)
+    torch.testing.assert_close(ticks.state[query], at_queries.state)
+    torch.testing.assert_close(ticks.truth[query], at_queries.truth)
+    assert not torch.equal(ticks.image[query[0] + 1], ticks.image[query[0]])  # a tick between
+    with pytest.raises(ValueError, match="pixels alone"):
+        collect_ticks(policy, ["line_cube"], [20005], progress=False)
