@@ -424,8 +424,14 @@ def estimator(args) -> None:
         policy = grow(policy, **grown)
     if args.hold_start is not None:  # it drives (and is saved) holding its start pose first
         policy.with_hold_start(args.hold_start)
+
+    def rollout_records(recs):  # as the fit reads them
+        if args.approach_only:  # before each gripper's first close
+            recs = recs.before_first_close(policy.state_norm)
+        return recs.for_estimator(policy.cfg)
+
     for extra in args.records:  # earlier rounds' records join every fit
-        parts.append(EstimatorRecords.load(extra).for_estimator(policy.cfg))
+        parts.append(rollout_records(EstimatorRecords.load(extra)))
     demos = None
     if args.data:  # the training windows beside the rollouts (cached latents: fast)
         from dwamlib.dataset import DemoDataset
@@ -450,11 +456,11 @@ def estimator(args) -> None:
         folder, recs_path = out / f"round{r}" / "policy", out / f"records{r}.safetensors"
         if folder.exists() and recs_path.exists():  # done before: resume after it
             policy = Policy.load(folder)
-            parts.append(EstimatorRecords.load(recs_path).for_estimator(policy.cfg))
+            parts.append(rollout_records(EstimatorRecords.load(recs_path)))
             continue
         first = (args.first_seed or ESTIMATOR_SEED_OFFSET) + r * args.seeds
         if recs_path.exists():  # collected before the fit was cut short: fit on them
-            recs = EstimatorRecords.load(recs_path).for_estimator(policy.cfg)
+            recs = EstimatorRecords.load(recs_path)
             info = report.get(f"rollouts{r}", {})
         else:
             seeds = range(first, first + args.seeds)
@@ -465,7 +471,7 @@ def estimator(args) -> None:
             recs.save(recs_path)
             report[f"rollouts{r}"] = info
             atomic_write_json(report_path, report)
-        parts.append(recs.for_estimator(policy.cfg))
+        parts.append(rollout_records(recs))
         pool = EstimatorRecords.cat(parts + ([demos] if demos is not None else []))
         rep = fit_estimator(policy, pool, steps=args.steps, lr=args.lr, shift=args.shift)
         policy.save(folder, {"estimator_round": r, "estimator_from": args.policy})
@@ -818,6 +824,12 @@ def main() -> None:
         metavar="STRIDE",
         help="record the rollouts every STRIDE ticks after the hold, not at the queries alone "
         "(an estimator of the pixels alone; train.estimator.collect_ticks)",
+    )
+    e.add_argument(
+        "--approach-only",
+        action="store_true",
+        help="fit on the rollouts' records before each gripper first closes "
+        "(EstimatorRecords.before_first_close)",
     )
     e.add_argument(
         "--every-step",

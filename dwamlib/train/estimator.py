@@ -69,6 +69,21 @@ class EstimatorRecords:
             out = replace(out, cond=self.cond[:, :0])
         return out
 
+    def before_first_close(self, state_norm: Normalizer, open_above: float = 0.95):
+        """The records of each episode before its gripper first closes (the opening, the state's
+        last entry in robot units via ``state_norm``, first falls to ``open_above`` or below):
+        the approach, where the estimate steers the grasp. After it the target rides in the hand
+        or was knocked away, and its velocity jumps with the contacts (the truth's velocity error
+        there is tens of times the approach's)."""
+        opening = torch.from_numpy(state_norm.denormalise(self.state.numpy())[:, -1])
+        keep = torch.zeros(len(self), dtype=torch.bool)
+        for e in torch.unique(self.episode):
+            idx = torch.nonzero(self.episode == e)[:, 0]
+            idx = idx[torch.argsort(self.time[idx], stable=True)]
+            shut = torch.nonzero(opening[idx] <= open_above)[:, 0]
+            keep[idx[: int(shut[0]) if len(shut) else len(idx)]] = True
+        return self[keep]
+
     def pixels(self) -> torch.Tensor | None:
         """The observation frames in [0, 1] as the estimator reads them (None without)."""
         return None if self.image is None else self.image.float() / 255.0

@@ -269,3 +269,26 @@ def test_records_at_every_tick_hold_the_queries_records_and_the_ticks_between(to
     assert not torch.equal(ticks.image[query[0] + 1], ticks.image[query[0]])  # a tick between
     with pytest.raises(ValueError, match="pixels alone"):
         collect_ticks(policy, ["line_cube"], [20005], progress=False)
+
+
+def test_the_approach_records_stop_at_each_episodes_first_close():
+    """``before_first_close``: per episode (in time order, whatever the records' order), the
+    records before the gripper's opening first falls to the threshold, none after it, even where
+    the gripper opens again (a retry: episode 0's last record)."""
+    norm = Normalizer(np.full(8, 0.5), np.full(8, 2.0))  # the state as the records hold it
+    opening = [1.0, 1.0, 0.9, 1.0, 1.0, 1.0, 1.0, 0.3]  # episode 0: shut at its third record
+    episode = [0, 0, 0, 0, 1, 1, 1, 1]  # episode 1: shut at its last record
+    time = [0.4, 0.5, 0.6, 0.7, 0.4, 0.5, 0.6, 0.7]
+    order = [3, 0, 6, 2, 1, 5, 7, 4]  # shuffled: time, not position, orders an episode
+    raw = np.zeros((8, 8))
+    raw[:, -1] = opening
+    recs = EstimatorRecords(
+        torch.zeros(8, 0, 2, 8, 8),
+        None,
+        torch.from_numpy(norm.normalise(raw)).float(),
+        torch.arange(8, dtype=torch.float32)[:, None].repeat(1, 6),
+        torch.tensor(time),
+        torch.tensor(episode),
+    )[torch.tensor(order)]
+    kept = recs.before_first_close(norm)
+    assert sorted(kept.truth[:, 0].int().tolist()) == [0, 1, 4, 5, 6]
