@@ -184,7 +184,7 @@ def test_the_lever_scripts_estimator_caches_the_training_windows_latents(
         policy=str(src), out=str(tmp_path / "out"), rounds=0, seeds=1, steps=1, lr=1e-3,
         threads=1, data=str(demo_root), windows=1, cache_dir=str(cache), pixels=False,
         past=False, shift=4, visual_shift=None, hold_start=None, records=[], first_seed=None,
-        no_state=False, only_pixels=False, every_step=None, every_tick=None,
+        no_state=False, only_pixels=False, every_step=None, every_tick=None, approach_only=False,
     )  # fmt: skip
     lever.estimator(args)
     again = LatentBatcher.for_policy(
