@@ -199,12 +199,14 @@ class Policy(StartHold):
         "action_noise_scale",
         "action_samples",
         "shift",
+        "estimate_shifts",
     )
 
     def with_sampler(self, **fields) -> Policy:
         """This policy sampling its chunks otherwise (``SAMPLER_FIELDS`` of its ``ModelConfig``,
-        e.g. ``action_noise_scale=0.0``); the weights are untouched. Changes it in place and
-        returns it; a saved policy keeps the setting."""
+        e.g. ``action_noise_scale=0.0``; ``estimate_shifts`` averages its target estimate over
+        shifted copies of the estimator's pixels); the weights are untouched. Changes it in
+        place and returns it; a saved policy keeps the setting."""
         bad = sorted(set(fields) - set(self.SAMPLER_FIELDS))
         if bad:
             raise ValueError(f"{bad} are not sampler settings; those are {self.SAMPLER_FIELDS}")

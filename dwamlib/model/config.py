@@ -90,6 +90,12 @@ class ModelConfig:
     # returns: a Monte-Carlo estimate of the mean chunk given the observation (1: the paper's
     # single draw; an inference-time lever of issue 15, not in the paper)
     action_samples: int = 1
+    # with the estimator's pixel branch: its estimate is the mean over the 3 x 3 copies of its
+    # input shifted by -n, 0 and n pixels (edge-padded), a test-time augmentation matching the
+    # fit's random shifts (the target and the grip point move together, so the truth is the
+    # same in every copy); 0: one pass. Inference only (training always reads one copy); a
+    # lever of issue 15, not in the paper
+    estimate_shifts: int = 0
     variant: str = "full"
     # the camera layout of the observation (the release's multi-view composite, DESIGN section
     # 4 "Observation layout"): the first view is the head camera, whose frames also feed the
@@ -171,6 +177,16 @@ class ModelConfig:
             isinstance(self.action_noise_scale, (int, float)) and self.action_noise_scale >= 0,
             "action_noise_scale",
             "must be a number >= 0",
+        )
+        need(
+            isinstance(self.estimate_shifts, int) and self.estimate_shifts >= 0,
+            "estimate_shifts",
+            "must be an integer >= 0 (pixels; 0: one pass)",
+        )
+        need(
+            not self.estimate_shifts or self.aux_target_pixels,
+            "estimate_shifts",
+            "shifts the estimator's pixel branch's input: needs aux_target_pixels",
         )
         need(
             self.action_layers == self.video_layers,

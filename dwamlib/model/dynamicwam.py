@@ -114,6 +114,7 @@ class TargetEstimator(nn.Module):
 
     def __init__(self, cfg: ModelConfig, width: int = 64):
         super().__init__()
+        self.cfg = cfg  # read at inference (``estimate_shifts``, a sampler setting)
         frames = cfg.condition_latent_frames if cfg.uses_flow else 1
         cin = cfg.latent_channels * frames
         h, w = cfg.latent_grid
@@ -195,12 +196,28 @@ class TargetEstimator(nn.Module):
             if image is None or state is None:
                 raise ValueError("this target estimator reads the frame's pixels and the state")
             n, _, ih, iw = image.shape
+            p = 0 if self.training else self.cfg.estimate_shifts
+            copies = shifted_copies(image, p) if p else image  # (S n, C, H', W'), S = 9 or 1
             ys = torch.linspace(-1, 1, ih, device=image.device, dtype=image.dtype)
             xs = torch.linspace(-1, 1, iw, device=image.device, dtype=image.dtype)
-            grid = torch.stack(torch.meshgrid(ys, xs, indexing="ij"))[None].expand(n, -1, -1, -1)
-            feat = self.pixel_net(torch.cat([image - 0.5, grid], dim=1))  # centred colours
-            out = out + self.pixel_mlp(self._with_state(feat, state))
+            grid = torch.stack(torch.meshgrid(ys, xs, indexing="ij"))[None]
+            grid = grid.expand(len(copies), -1, -1, -1)
+            feat = self.pixel_net(torch.cat([copies - 0.5, grid], dim=1))  # centred colours
+            s = len(copies) // n
+            pix = self.pixel_mlp(self._with_state(feat, state.repeat(s, 1)))
+            out = out + pix.reshape(s, n, -1).mean(0)
         return out
+
+
+def shifted_copies(images: torch.Tensor, pixels: int) -> torch.Tensor:
+    """The 3 x 3 copies of ``images`` (B, C, H, W) shifted by -``pixels``, 0 and ``pixels`` in
+    each direction, edge-padded (as the estimator's fit shifts them): (9 B, C, H, W), copy-major
+    (``out[k * B + i]`` is image i's k-th copy; the unshifted one is k = 4)."""
+    p = pixels
+    _, _, h, w = images.shape
+    padded = torch.nn.functional.pad(images, (p,) * 4, mode="replicate")
+    offsets = [(dy, dx) for dy in (-p, 0, p) for dx in (-p, 0, p)]
+    return torch.cat([padded[:, :, p + dy : p + dy + h, p + dx : p + dx + w] for dy, dx in offsets])
 
 
 @dataclass

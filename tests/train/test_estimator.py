@@ -292,3 +292,43 @@ def test_the_approach_records_stop_at_each_episodes_first_close():
     )[torch.tensor(order)]
     kept = recs.before_first_close(norm)
     assert sorted(kept.truth[:, 0].int().tolist()) == [0, 1, 4, 5, 6]
+
+
+def test_shift_averaged_estimates_are_the_mean_over_the_shifted_copies(token_policy, tmp_path):
+    """``estimate_shifts=n`` (a sampler setting): at inference the pixel branch's estimate is the
+    mean of its one-pass estimates of the 3 x 3 copies shifted by -n, 0, n pixels; training reads
+    one copy; a saved policy keeps it; an estimator without pixels refuses it."""
+    from dwamlib.model.dynamicwam import shifted_copies
+
+    policy, _ = token_policy
+    alone = grow(
+        policy,
+        aux_target_pixels=True,
+        aux_target_past=True,
+        aux_target_state=False,
+        aux_target_latents=False,
+    )
+    est = alone.model.action.target_estimator
+    for p in est.pixel_mlp[-1].parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    cfg = alone.cfg
+    torch.manual_seed(2)
+    image = torch.rand(2, 3 * (1 + cfg.history_count), *cfg.frame_size)
+    cond = torch.zeros(2, 0, cfg.condition_latent_frames, *cfg.latent_grid)
+    state = torch.randn(2, 8)
+    copies = shifted_copies(image, 3)
+    torch.testing.assert_close(copies[4 * 2 : 5 * 2], image)  # the unshifted copy is k = 4
+    torch.testing.assert_close(copies[0, :, 3:, 3:], image[0, :, :-3, :-3])  # (-3, -3): moved
+    one = [est(cond, None, state, copies[2 * k : 2 * k + 2]) for k in range(9)]
+    plain = est(cond, None, state, image)
+    alone.with_sampler(estimate_shifts=3)
+    with torch.no_grad():
+        torch.testing.assert_close(est(cond, None, state, image), torch.stack(one).mean(0))
+        assert not torch.allclose(est(cond, None, state, image), plain)
+    est.train()
+    torch.testing.assert_close(est(cond, None, state, image), plain)  # training: one copy
+    est.eval()
+    again = Policy.load(alone.save(tmp_path / "shifted"))
+    assert again.cfg.estimate_shifts == 3
+    with pytest.raises(ValueError, match="estimate_shifts"):
+        policy.with_sampler(estimate_shifts=2)  # no pixel branch
