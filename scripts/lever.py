@@ -448,6 +448,11 @@ def estimator(args) -> None:
         if b.aux_norm is None:  # the windows' truth must be standardised as the policy's
             raise SystemExit(f"{args.policy} records no target normaliser (meta['aux_norm'])")
         cached = len(b.latents)
+        if args.every_step and (policy.cfg.aux_target_latents or policy.cfg.aux_target_frame):
+            raise SystemExit(
+                "--every-step is for an estimator of the pixels alone (its records need no "
+                "VAE): this one reads latents"
+            )
         items = b.stream.sampler.every_step(args.every_step) if args.every_step else None
         demos = from_batcher(b, items).for_estimator(policy.cfg)
         print(f"{len(demos)} demonstrated states beside the rollouts", flush=True)

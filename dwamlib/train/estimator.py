@@ -146,6 +146,8 @@ def from_batcher(batcher, items=None, *, batch: int = 64, progress: bool = True)
         raise ValueError("the batcher's configuration has no auxiliary target (aux_target_size 0)")
     if items is None:
         items = batcher.stream.global_items(0, batcher.stream.per_epoch)
+    if not len(items):
+        raise ValueError("no windows to take records of (items is empty)")
     if not (cfg.aux_target_latents or cfg.aux_target_frame):
         return _pixel_records(batcher, items, batch, progress)
     parts = []
@@ -315,6 +317,10 @@ def collect_ticks(
             del policy.new_history  # the class's method again
         else:
             policy.new_history = own
+    if not images:
+        raise ValueError(
+            f"no records: every rollout ended before the start hold's {hold} ticks were over"
+        )
     frames = cfg.condition_latent_frames if cfg.uses_flow else 1
     recs = EstimatorRecords(
         torch.zeros(len(images), 0, frames, *cfg.latent_grid),  # no latents: no channels

@@ -31,6 +31,18 @@ def records(token_policy):
     return collect(policy, ["line_cube"], [20000, 20001], max_seconds=1.0, progress=False)
 
 
+def pixels_alone(policy) -> Policy:
+    """``policy`` with an estimator of the pixels alone (current and past head frames, no
+    latents, no state), the kind the records without the VAE are for."""
+    return grow(
+        policy,
+        aux_target_pixels=True,
+        aux_target_past=True,
+        aux_target_state=False,
+        aux_target_latents=False,
+    )
+
+
 def test_records_carry_the_truth_of_each_query(token_policy, records):
     policy, norm = token_policy
     recs, info = records
@@ -209,13 +221,7 @@ def test_an_estimator_of_the_pixels_alone_reads_every_demonstrated_state_without
     from dwamlib.train.estimator import from_batcher
 
     policy, _ = token_policy
-    alone = grow(
-        policy,
-        aux_target_pixels=True,
-        aux_target_past=True,
-        aux_target_state=False,
-        aux_target_latents=False,
-    )
+    alone = pixels_alone(policy)
     b = LatentBatcher.for_policy(
         DemoDataset(demo_root, "train"), alone, windows_per_episode=1, resample_windows=False
     )
@@ -226,6 +232,8 @@ def test_an_estimator_of_the_pixels_alone_reads_every_demonstrated_state_without
         b.stream.sampler.every_step(0)
     recs = from_batcher(b, items, progress=False)
     assert len(recs) == len(items) and len(b.latents) == 0  # no VAE ran
+    with pytest.raises(ValueError, match="empty"):
+        from_batcher(b, [], progress=False)
     assert recs.cond.shape[1] == 0 and recs.image.dtype == torch.uint8
     x, *_ = b.inputs(items[:3])  # the training batches' path, through the VAE
     torch.testing.assert_close(recs.pixels()[:3], x.image, atol=1 / 255, rtol=0)
@@ -245,13 +253,7 @@ def test_records_at_every_tick_hold_the_queries_records_and_the_ticks_between(to
     from dwamlib.train.estimator import collect_ticks
 
     policy, _ = token_policy
-    alone = grow(
-        policy,
-        aux_target_pixels=True,
-        aux_target_past=True,
-        aux_target_state=False,
-        aux_target_latents=False,
-    ).with_hold_start(0.2)
+    alone = pixels_alone(policy).with_hold_start(0.2)
     hold, chunk = 4, alone.cfg.chunk  # 0.2 s at 20 Hz
     at_queries, info = collect(alone, ["line_cube"], [20005], max_seconds=2.0, progress=False)
     ticks, tinfo = collect_ticks(alone, ["line_cube"], [20005], stride=2, max_seconds=2.0)
@@ -301,13 +303,7 @@ def test_shift_averaged_estimates_are_the_mean_over_the_shifted_copies(token_pol
     from dwamlib.model.dynamicwam import shifted_copies
 
     policy, _ = token_policy
-    alone = grow(
-        policy,
-        aux_target_pixels=True,
-        aux_target_past=True,
-        aux_target_state=False,
-        aux_target_latents=False,
-    )
+    alone = pixels_alone(policy)
     est = alone.model.action.target_estimator
     for p in est.pixel_mlp[-1].parameters():
         torch.nn.init.normal_(p, std=0.1)
