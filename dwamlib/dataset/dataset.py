@@ -193,6 +193,11 @@ class WindowSampler:
         lo = min(int(self._first[i]), n - 1)
         return lo, n - lo
 
+    def _rank_share(self, items: list) -> list:
+        """This rank's equally long share of ``items`` (the remainder is dropped)."""
+        per_rank = len(items) // self.world_size
+        return items[self.rank * per_rank : (self.rank + 1) * per_rank]
+
     def every_step(self, stride: int = 1) -> list[tuple[int, int]]:
         """Every boundary windows may start at, in every episode, ``stride`` steps apart
         (episode order; this rank's share as ``epoch_items``), e.g. all the demonstrated states
@@ -203,8 +208,7 @@ class WindowSampler:
         for i in range(len(self.lengths)):
             lo, m = self._span(i)
             items.extend((i, s) for s in range(lo, lo + m, stride))
-        per_rank = len(items) // self.world_size
-        return items[self.rank * per_rank : (self.rank + 1) * per_rank]
+        return self._rank_share(items)
 
     def epoch_items(self, epoch: int | None = None) -> list[tuple[int, int]]:
         epoch = self.epoch if epoch is None else epoch
@@ -218,8 +222,7 @@ class WindowSampler:
             rng = np.random.default_rng([self.seed, epoch, 1])
         order = rng.permutation(len(items))
         items = [items[j] for j in order]
-        per_rank = len(items) // self.world_size
-        return items[self.rank * per_rank : (self.rank + 1) * per_rank]
+        return self._rank_share(items)
 
     def __iter__(self):
         return iter(self.epoch_items())

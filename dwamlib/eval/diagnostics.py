@@ -552,12 +552,14 @@ class EstimateProbe:
         self.episode_queries += 1
         self.rows.append((self.env.time, truth[0], est[0].detach().cpu().numpy()))
         if self.keep_inputs:
+            from dwamlib.train.estimator import frame_bytes  # the records' uint8 frames
+
             self.inputs.append(
                 (
                     cond_latents[0].detach().cpu(),
                     None if frame is None else frame[0].detach().cpu(),
                     state[0].detach().cpu(),
-                    None if image is None else (255 * image[0]).round().to(torch.uint8).cpu(),
+                    None if image is None else frame_bytes(image[0]).cpu(),
                 )
             )
         return est

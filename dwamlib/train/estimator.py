@@ -131,6 +131,18 @@ class EstimatorRecords:
         return cls(*(t.get(k) for k in cls.FIELDS))
 
 
+def frame_bytes(image: torch.Tensor) -> torch.Tensor:
+    """Observation frames in [0, 1] as the records keep them: uint8 (``pixels`` undoes it)."""
+    return (255 * image).round().to(torch.uint8)
+
+
+def no_latents(cfg, n: int) -> torch.Tensor:
+    """The condition latents of ``n`` records for an estimator without the latents' branch:
+    their shape with no channels (N, 0, Fc, h, w), so such records join those of rollouts."""
+    frames = cfg.condition_latent_frames if cfg.uses_flow else 1
+    return torch.zeros(n, 0, frames, *cfg.latent_grid)
+
+
 def from_batcher(batcher, items=None, *, batch: int = 64, progress: bool = True):
     """Estimator records of a training set's windows (``LatentBatcher``; by default its fixed
     windows, all of them; cached latents make this fast): the demonstrated states beside the
@@ -162,7 +174,7 @@ def from_batcher(batcher, items=None, *, batch: int = 64, progress: bool = True)
                 batcher.aux_targets(chunk).float(),
                 torch.tensor([t * CONTROL_DT for _, t in chunk], dtype=torch.float32),
                 torch.tensor([e for e, _ in chunk], dtype=torch.long),
-                None if x.image is None else (255 * x.image).round().to(torch.uint8),
+                None if x.image is None else frame_bytes(x.image),
             )
         )
     return EstimatorRecords.join(parts)
@@ -177,7 +189,6 @@ def _pixel_records(batcher, items, batch: int, progress: bool) -> EstimatorRecor
     from dwamlib.dataset import make_batch
 
     cfg, enc = batcher.cfg, batcher.encoder()
-    frames = cfg.condition_latent_frames if cfg.uses_flow else 1
     n, image, state = len(items), None, []
     for i in tqdm(range(0, n, batch), desc="demonstrated states", disable=not progress):
         chunk = items[i : i + batch]
@@ -185,10 +196,10 @@ def _pixel_records(batcher, items, batch: int, progress: bool) -> EstimatorRecor
         img = enc.frame_image(b["images"], b["past_rgb"])
         if image is None:
             image = torch.empty((n, *img.shape[1:]), dtype=torch.uint8)
-        image[i : i + len(chunk)] = (255 * img).round().to(torch.uint8)
+        image[i : i + len(chunk)] = frame_bytes(img)
         state.append(torch.from_numpy(batcher.state_norm.normalise(b["state"])).float())
     return EstimatorRecords(
-        torch.zeros(n, 0, frames, *cfg.latent_grid),  # no latents: shape without channels
+        no_latents(cfg, n),
         None,
         torch.cat(state),
         batcher.aux_targets(items).float(),
@@ -292,7 +303,7 @@ def collect_ticks(
                 views = {c: frame if c == policy.camera else env.render(c) for c in cfg.views}
                 past = history.observation().past_rgb if cfg.aux_target_past else None
                 img = enc.frame_image(enc.views(views), None if past is None else past[None])
-                images.append((255 * img[0]).round().to(torch.uint8))
+                images.append(frame_bytes(img[0]))
                 states.append(policy.state_norm.normalise(env.state()[None])[0])
                 truth.append(norm.normalise(relative_target(env.privileged_state())[None])[0])
                 times.append(tick * CONTROL_DT)
@@ -321,9 +332,8 @@ def collect_ticks(
         raise ValueError(
             f"no records: every rollout ended before the start hold's {hold} ticks were over"
         )
-    frames = cfg.condition_latent_frames if cfg.uses_flow else 1
     recs = EstimatorRecords(
-        torch.zeros(len(images), 0, frames, *cfg.latent_grid),  # no latents: no channels
+        no_latents(cfg, len(images)),
         None,
         torch.from_numpy(np.stack(states)).float(),
         torch.from_numpy(np.stack(truth)).float(),
