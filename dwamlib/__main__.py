@@ -106,6 +106,17 @@ def _parser() -> argparse.ArgumentParser:
         "colours and lights drawn from its seed (default: the clean scene)",
     )
 
+    rer = sub.add_parser(
+        "rerender", help="a dataset's frames rendered again at another size, from its qpos"
+    )
+    rer.add_argument("--data", required=True, help="the dataset to re-render")
+    rer.add_argument("--out", required=True, help="the new dataset's folder (resumed if present)")
+    rer.add_argument("--image-size", type=POSITIVE_INT, required=True, help="square resolution")
+    rer.add_argument("--cameras", default=None, help="comma-separated (default: the recorded)")
+    rer.add_argument(
+        "--workers", type=POSITIVE_INT, default=None, help="processes (default: all cores)"
+    )
+
     view = sub.add_parser("view", help="serve the viser 3D viewer on localhost")
     view.add_argument("--task", default="tt_cube")
     view.add_argument("--seed", type=int, default=0)
@@ -276,6 +287,20 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{summary['episodes']} episodes in {summary['out']} ({summary['successes']} "
             f"successful; {summary['collected']} new, {summary['skipped']} already there)"
+        )
+    elif args.command == "rerender":
+        from dwamlib.dataset.rerender import rerender_dataset
+
+        summary = rerender_dataset(
+            args.data,
+            args.out,
+            (args.image_size, args.image_size),
+            cameras=None if args.cameras is None else tuple(args.cameras.split(",")),
+            workers=args.workers,
+        )
+        print(
+            f"{summary['episodes']} episodes in {summary['out']} ({summary['rendered']} "
+            "rendered now, the rest already there)"
         )
     elif args.command == "train":
         from dwamlib.train.cli import train_command

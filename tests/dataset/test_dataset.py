@@ -205,3 +205,50 @@ def test_derived_motion_recomputes_the_history_on_the_same_episodes(dataset_dir,
     assert derive_motion(dataset_dir, out, mcfg, workers=1, progress=False)["computed"] == 0
     with pytest.raises(FileNotFoundError, match="dwamlib dataset"):
         derive_motion(tmp_path / "nothing", tmp_path / "x", mcfg)
+
+
+def test_rerendered_frames_equal_the_recorded_ones():
+    """Re-rendered from the recorded qpos at the recorded size, an episode's frames are the ones
+    it recorded: exactly at the reset, and after a step up to the edge pixels of the physics
+    substep (2 ms) the simulator's frames lag its qpos; at another size they are that size."""
+    from dwamlib.dataset.rerender import rerender
+
+    ep = record_episode("line_car", 3, CFG)
+    for cam in ("head", "side"):
+        again = rerender(ep, cam, (32, 32)).astype(int)
+        rec = ep.images[cam].astype(int)
+        np.testing.assert_array_equal(again[0], rec[0])
+        close = (np.abs(again - rec).max(-1) <= 8).mean()
+        assert close > 0.99, (cam, close)
+        # not the same frames shifted by a step: the frames move
+        assert (np.abs(again[1:] - rec[:-1]).max(-1) <= 8).mean() < close
+    fine = rerender(ep, "head", (64, 48), [0, len(ep) - 1])
+    assert fine.shape == (2, 64, 48, 3) and fine.dtype == np.uint8
+    with pytest.raises(IndexError, match="outside"):
+        rerender(ep, "head", (32, 32), [len(ep)])
+    ep.qpos = ep.qpos[:, :-1]
+    with pytest.raises(ValueError, match="another scene"):
+        rerender(ep, "head", (32, 32), [0])
+
+
+def test_a_rerendered_dataset_serves_the_same_episodes_at_the_new_size(dataset_dir, tmp_path):
+    from dwamlib.__main__ import main
+
+    out = tmp_path / "fine"
+    args = ["rerender", "--data", str(dataset_dir), "--out", str(out), "--image-size", "48"]
+    assert main([*args, "--cameras", "head", "--workers", "1"]) in (0, None)
+    src, fine = DemoDataset(dataset_dir, "all"), DemoDataset(out, "all")
+    assert len(fine) == len(src) and fine.manifest["image_size"] == [48, 48]
+    assert fine.manifest["cameras"] == ["head"] and fine.flow_camera == src.flow_camera
+    (ep0, em0), (ep1, em1) = src[0], fine[0]
+    assert ep1.images["head"].shape == (len(ep0), 48, 48, 3) and "side" not in ep1.images
+    np.testing.assert_array_equal(ep1.qpos, ep0.qpos)
+    np.testing.assert_array_equal(ep1.action, ep0.action)
+    np.testing.assert_array_equal(em1.observation(5).features, em0.observation(5).features)
+    # resumed: nothing rendered again
+    from dwamlib.dataset.rerender import rerender_dataset
+
+    again = rerender_dataset(dataset_dir, out, (48, 48), cameras=("head",), progress=False)
+    assert again["rendered"] == 0 and again["episodes"] == len(src.manifest["episodes"])
+    with pytest.raises(ValueError, match="flow camera"):
+        rerender_dataset(dataset_dir, tmp_path / "x", (48, 48), cameras=("side",))
