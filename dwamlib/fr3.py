@@ -22,6 +22,10 @@ DQ_MAX = np.array([2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26])
 # a ready pose with the hand pointing down over the workspace
 HOME_Q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785398])
 
+# the cameras' frame size (H, W), the simulator's and the datasets' default, unless a policy
+# asks for finer frames (``Policy.image_size``)
+DEFAULT_IMAGE_SIZE = (64, 64)
+
 # the entries of dwamlib.sim.MovingTargetEnv.privileged_state(), in order
 PRIVILEGED_FIELDS = (
     "target_x",

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dwamlib.fr3 import DEFAULT_IMAGE_SIZE
 from dwamlib.model.checkpoint import load_checkpoint, load_state_strict, save_checkpoint
 from dwamlib.model.config import ModelConfig
 from dwamlib.model.dynamicwam import DynamicWAM
@@ -232,6 +233,13 @@ class Policy(StartHold):
             camera=self.camera,
             meta=dict(self.meta),
         )
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(H, W) the cameras render at for this policy: finer than the simulator's default
+        where its estimator's pixel branch asks for it (``ModelConfig.render_size``; every other
+        path resizes from there), else the default."""
+        return self.cfg.render_size or DEFAULT_IMAGE_SIZE
 
     def new_history(self) -> MotionHistory:
         keep = self.cfg.history_kind == "rgb" or self.cfg.aux_target_past

@@ -394,6 +394,7 @@ def estimator(args) -> None:
         collect,
         collect_ticks,
         grow,
+        restart_pixel_branch,
     )
     from dwamlib.train.estimator import fit as fit_estimator
     from dwamlib.utils.io import atomic_write_json
@@ -420,8 +421,12 @@ def estimator(args) -> None:
         grown.update(aux_target_state=False)
     if args.only_pixels:  # the pixel branch alone: the latent and frame branches go
         grown.update(aux_target_latents=False, aux_target_frame=False)
+    if args.image_size:  # a new pixel branch on a finer head view
+        grown.update(aux_target_image_size=(args.image_size, args.image_size))
     if grown:
         policy = grow(policy, **grown)
+    if args.restart_pixels:
+        restart_pixel_branch(policy)
     if args.hold_start is not None:  # it drives (and is saved) holding its start pose first
         policy.with_hold_start(args.hold_start)
 
@@ -438,8 +443,16 @@ def estimator(args) -> None:
         from dwamlib.train.data import LatentBatcher
         from dwamlib.train.estimator import from_batcher
 
+        ds = DemoDataset(args.data, "train")
+        have, want = tuple(ds.manifest.get("image_size", (0, 0))), policy.image_size
+        if have[0] < want[0] or have[1] < want[1]:
+            raise SystemExit(
+                f"{args.data} holds {have[0]}x{have[1]} frames, the estimator reads "
+                f"{want[0]}x{want[1]}: python -m dwamlib rerender --data {args.data} "
+                f"--out OUT --image-size {want[0]}"
+            )
         b = LatentBatcher.for_policy(
-            DemoDataset(args.data, "train"),
+            ds,
             policy,
             windows_per_episode=args.windows,
             resample_windows=False,
@@ -457,6 +470,19 @@ def estimator(args) -> None:
         demos = from_batcher(b, items).for_estimator(policy.cfg)
         print(f"{len(demos)} demonstrated states beside the rollouts", flush=True)
         save_new_latents(b, cached)  # the next fit on these windows reads them, not encodes
+    if args.prefit:  # the demonstrations and earlier records alone, before any rollout
+        folder = out / "prefit" / "policy"
+        if folder.exists():
+            policy = Policy.load(folder)
+        else:
+            if demos is None and not parts:
+                raise SystemExit("--prefit fits on --data or --records: give one")
+            pool = EstimatorRecords.cat(parts + ([demos] if demos is not None else []))
+            rep = fit_estimator(policy, pool, steps=args.steps, lr=args.lr, shift=args.shift)
+            policy.save(folder, {"estimator_round": -1, "estimator_from": args.policy})
+            report["prefit"] = {k: v for k, v in rep.items() if k != "losses"}
+            print("prefit", json.dumps(report["prefit"]), flush=True)
+            atomic_write_json(report_path, report)
     for r in range(args.rounds):
         folder, recs_path = out / f"round{r}" / "policy", out / f"records{r}.safetensors"
         if folder.exists() and recs_path.exists():  # done before: resume after it
@@ -855,6 +881,25 @@ def main() -> None:
         help="the pixel branch also reads the K past head frames (ModelConfig.aux_target_past)",
     )
     e.add_argument("--shift", type=int, default=4, help="random-shift augmentation (pixels)")
+    e.add_argument(
+        "--image-size",
+        type=int,
+        metavar="N",
+        help="a new pixel branch on an N x N head view (ModelConfig.aux_target_image_size; the "
+        "cameras render at N; --data must hold frames that fine: python -m dwamlib rerender)",
+    )
+    e.add_argument(
+        "--restart-pixels",
+        action="store_true",
+        help="draw the pixel branch anew, silent (train.estimator.restart_pixel_branch): the "
+        "control of a new branch on another view (--image-size)",
+    )
+    e.add_argument(
+        "--prefit",
+        action="store_true",
+        help="fit on --data and --records alone before the first round's rollouts (a new "
+        "branch is silent: its first rollouts would be driven blind)",
+    )
     e.add_argument(
         "--visual-shift",
         choices=[RANDOMISED],

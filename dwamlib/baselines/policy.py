@@ -21,7 +21,7 @@ import torch
 
 from dwamlib.baselines.data import TASK_NAMES
 from dwamlib.baselines.nets import ChunkMLP, KeypointEncoder
-from dwamlib.fr3 import PRIVILEGED_FIELDS
+from dwamlib.fr3 import DEFAULT_IMAGE_SIZE, PRIVILEGED_FIELDS
 from dwamlib.model.checkpoint import load_checkpoint, load_state_strict, save_checkpoint
 from dwamlib.model.inputs import Normalizer
 from dwamlib.policy import StartHold
@@ -142,6 +142,7 @@ class ReferencePolicy(StartHold):
         self.privileged_norm = privileged_norm
         self.camera = self.cfg.camera
         self.cameras = () if self.camera is None else (self.camera,)
+        self.image_size = DEFAULT_IMAGE_SIZE  # the cameras' frames (bc_image reads them)
         self.needs_privileged = self.cfg.inputs == "state"
         self.guided_sampling = False  # no sampler to guide: RTC joins its chunk naively
         self.meta = meta or {}

@@ -83,7 +83,13 @@ def run(quick: bool = False, tasks: tuple[str, ...] | None = None, seeds: int = 
         gaps, jerks = [], []
         for task in tasks:
             for i in range(seeds):
-                env = make_env(task, seed=10_000 + i, clock="realtime", cameras=policy.cameras)
+                env = make_env(
+                    task,
+                    seed=10_000 + i,
+                    clock="realtime",
+                    cameras=policy.cameras,
+                    image_size=policy.image_size,
+                )
                 out, _ = simulate_execution(
                     policy,
                     env,
@@ -127,7 +133,13 @@ def run(quick: bool = False, tasks: tuple[str, ...] | None = None, seeds: int = 
     for rep in range(1 if quick else 3):
         before = _alone(policy, 5 if quick else 20)
         robot = MujocoRobot(
-            make_env(tasks[0], seed=10_000 + rep, clock="realtime", cameras=policy.cameras)
+            make_env(
+                tasks[0],
+                seed=10_000 + rep,
+                clock="realtime",
+                cameras=policy.cameras,
+                image_size=policy.image_size,
+            )
         )
         core = RealCore(
             policy, robot, robot.instruction, execution="realcore", seed=rep, threads=threads

@@ -71,7 +71,9 @@ def deploy(
             "`python -m dwamlib train --pipeline ...` (it writes <run>/<variant>_s3/policy)"
         )
     policy = Policy.load(ckpt)
-    env = make_env(task, seed=seed, clock="realtime", cameras=policy.cameras)
+    env = make_env(
+        task, seed=seed, clock="realtime", cameras=policy.cameras, image_size=policy.image_size
+    )
     kw = {} if execution_horizon is None else {"execution_horizon": execution_horizon}
     rtc = RTCConfig.for_execution(execution, horizon=policy.cfg.chunk, **kw)
     view = None

@@ -193,6 +193,7 @@ def _sync_episode(
         seed=seed,
         clock="frozen",
         cameras=policy.cameras,
+        image_size=policy.image_size,
         instructions="held_out",
         visual_shift=visual_shift,
     )

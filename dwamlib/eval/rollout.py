@@ -103,6 +103,7 @@ def run_trial(job: tuple) -> dict:
         seed=seed,
         clock=cfg.clock,
         cameras=policy.cameras,
+        image_size=policy.image_size,
         visual_shift=cfg.visual_shift,
         instructions=cfg.instructions,
     )

@@ -126,6 +126,12 @@ class ModelConfig:
     # target's displacement between them is its velocity, which neither the current frame nor
     # the frozen VAE's latents of the flow renderings give the estimator (a lever of issue 15)
     aux_target_past: bool = False
+    # with the pixel branch: the head view's (H, W) in the frame it reads (the other views tiled
+    # below at half that, as ``frame_size``'s); None: the VAE's frame itself. A size finer than
+    # the VAE's asks the cameras for finer frames (``render_size``), which the VAE's path
+    # resizes to its own: the estimator sees the target at a finer grain than the video tokens
+    # (a lever of issue 15, not in the paper)
+    aux_target_image_size: tuple[int, int] | None = None
     # whether the estimator's frame and pixel branches also read the robot state (False: the
     # images alone). On demonstrations the expert's arm chases the target, so an estimator that
     # reads the arm's state can read the target's motion off it, a shortcut that fails once the
@@ -222,6 +228,25 @@ class ModelConfig:
             "aux_target_latents",
             "the target estimator needs a branch: the latents, the frame or the pixels",
         )
+        size = self.aux_target_image_size
+        need(
+            size is None
+            or (
+                self.aux_target_pixels
+                and len(size) == 2
+                and all(isinstance(v, int) and v >= 8 and v % 2 == 0 for v in size)
+            ),
+            "aux_target_image_size",
+            "the pixel branch's head view: None or (H, W), even and >= 8, with aux_target_pixels",
+        )
+        if size is not None and self.aux_target_pixels:
+            fh, fw = self.estimator_frame_size
+            r = pixel_fold((fh, fw))
+            need(
+                fh % r == 0 and fw % r == 0,
+                "aux_target_image_size",
+                f"the pixel branch folds its {fh}x{fw} frame into {r}x{r} cells: both must divide",
+            )
         need(
             not self.aux_target_past or self.aux_target_pixels,
             "aux_target_past",
@@ -330,6 +355,29 @@ class ModelConfig:
         with the other views in a row of half-size tiles below it (``compose_views``)."""
         return _frame_size(self.vae, self.views)
 
+    @property
+    def estimator_frame_size(self) -> tuple[int, int]:
+        """(H, W) of the frame the estimator's pixel branch reads: ``frame_size``'s composite
+        with the head view at ``aux_target_image_size`` (or ``frame_size`` itself)."""
+        size = self.aux_target_image_size
+        return (
+            self.frame_size
+            if size is None
+            else _frame_size(replace(self.vae, image_size=size), self.views)
+        )
+
+    @property
+    def render_size(self) -> tuple[int, int] | None:
+        """The (H, W) the cameras should render at for this model: the pixel branch's head view
+        where it asks for one finer than the VAE's (every path resizes from there), else None
+        (the simulator's default; the VAE's path resizes as ever)."""
+        size = self.aux_target_image_size
+        if size is None or (
+            size[0] <= self.vae.image_size[0] and size[1] <= self.vae.image_size[1]
+        ):
+            return None
+        return tuple(size)
+
     def with_views(self, views: tuple[str, ...]) -> ModelConfig:
         """The same model on another camera layout (its latent grid follows the frame size)."""
         return replace(self, **_fit_views(self.vae, tuple(views)))
@@ -385,8 +433,8 @@ class ModelConfig:
             v = dict(d["vae"])
             v["image_size"] = tuple(v["image_size"])
             d["vae"] = VAEConfig(**v)
-        for k in ("patch", "latent_grid", "views"):
-            if k in d:
+        for k in ("patch", "latent_grid", "views", "aux_target_image_size"):
+            if d.get(k) is not None:
                 d[k] = tuple(d[k])
         return cls(**d)
 
@@ -428,6 +476,17 @@ def _fit_condition(base: dict, overrides: dict) -> dict:
         vae = out.get("vae", ModelConfig.__dataclass_fields__["vae"].default)
         out.update(_fit_views(vae, tuple(overrides["views"])))
     return out
+
+
+def pixel_fold(size: tuple[int, int]) -> int:
+    """The side r of the r x r cells of pixels the estimator's pixel branch folds along channels
+    before its convolutions (``nn.PixelUnshuffle``): 1 below 128 px (a 64 px frame, a 96 x 64
+    composite: as ever), 2 from 128 px, 4 from 256 px, so the convolutions see the grid of a
+    64 px frame. A folded frame's sides must divide by r."""
+    r = 1
+    while max(size) >= 128 * r:
+        r *= 2
+    return r
 
 
 def _fit_views(vae: VAEConfig, views: tuple[str, ...]) -> dict:

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from dwamlib.model.blocks import ActionBlock, TimeEmbedding, VideoBlock, joint_attention
-from dwamlib.model.config import ModelConfig
+from dwamlib.model.config import ModelConfig, pixel_fold
 from dwamlib.model.flow_matching import add_noise, sample_sigmas, velocity_target
 from dwamlib.model.inputs import WAMInputs
 from dwamlib.model.rope import rope_angles
@@ -144,13 +144,19 @@ class TargetEstimator(nn.Module):
         # the robot state, zero-started as the second
         self.pixel_net = None
         if cfg.aux_target_pixels:
-            fh, fw = cfg.frame_size
+            fh, fw = cfg.estimator_frame_size
             # the current frame (and with ``aux_target_past`` the K past head frames) + 2 coords;
             # the shape of ``scripts/probe.py``'s regressor: three stride-2 convolutions, two
-            # more at 1/8 of the frame (a sub-pixel displacement between the frames must survive)
+            # more at 1/8 of the frame (a sub-pixel displacement between the frames must
+            # survive); a frame of 128 px or more is first folded into 2 x 2 (4 x 4, ...) cells
+            # of pixels along channels (``pixel_fold``), losslessly, so the convolutions run on
+            # the grid of a 64 px frame: the finer view at little more cost
             cin = 3 * (1 + (cfg.history_count if cfg.aux_target_past else 0)) + 2
+            r = pixel_fold(cfg.estimator_frame_size)
+            fold = [nn.PixelUnshuffle(r)] if r > 1 else []
             self.pixel_net = nn.Sequential(
-                nn.Conv2d(cin, 64, 3, 2, 1),
+                *fold,
+                nn.Conv2d(cin * r * r, 64, 3, 2, 1),
                 nn.GELU(),
                 nn.Conv2d(64, 64, 3, 2, 1),
                 nn.GELU(),
@@ -162,6 +168,7 @@ class TargetEstimator(nn.Module):
                 nn.GELU(),
                 nn.Flatten(),
             )
+            fh, fw = -(-fh // r), -(-fw // r)
             for _ in range(3):  # three stride-2 convolutions
                 fh, fw = (fh + 1) // 2, (fw + 1) // 2
             flat = 128 * fh * fw

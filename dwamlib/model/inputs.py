@@ -107,20 +107,23 @@ def _resize(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return out.reshape(*frames.shape[:-3], size[0], size[1], 3)
 
 
-def compose_views(views: np.ndarray, cfg: ModelConfig) -> np.ndarray:
+def compose_views(
+    views: np.ndarray, cfg: ModelConfig, head_size: tuple[int, int] | None = None
+) -> np.ndarray:
     """The observation frame of ``cfg.views``: (..., V, H, W, 3) uint8 -> (..., H', W', 3).
 
     One view is resized to ``cfg.vae.image_size``. Several follow the release's multi-view
     composite: the head view on top at that size, the others below it side by side at half its
     height and width (the head exactly twice a tile's size), the row centred and black where no
-    tile fills it. The frame is ``cfg.frame_size``.
+    tile fills it. The frame is ``cfg.frame_size`` (with ``head_size`` in place of the VAE's
+    image size: the estimator's ``cfg.estimator_frame_size``).
     """
     views = np.asarray(views)
     if views.ndim < 4 or views.shape[-4] != len(cfg.views) or views.shape[-1] != 3:
         raise ValueError(
             f"views must be (..., V={len(cfg.views)}, H, W, 3) for {cfg.views}, got {views.shape}"
         )
-    h, w = cfg.vae.image_size
+    h, w = head_size or cfg.vae.image_size
     head = _resize(views[..., 0, :, :, :], (h, w))
     if len(cfg.views) == 1:
         return head
@@ -253,7 +256,9 @@ class ObservationEncoder:
         ``aux_target_past`` the K past head frames ``past_rgb`` (B, K, H, W, 3) uint8 (the
         history's interval starts, ``MotionObservation.past_rgb``), resized to the frame, follow
         along channels: (B, 3 (1 + K), H', W')."""
-        cur = _to_tensor(compose_views(_current_views(views, self.cfg), self.cfg)[:, None])[:, 0]
+        cfg = self.cfg
+        frame = compose_views(_current_views(views, cfg), cfg, cfg.aux_target_image_size)
+        cur = _to_tensor(frame[:, None])[:, 0]
         if not self.cfg.aux_target_past:
             return cur
         k = self.cfg.history_count
@@ -264,7 +269,9 @@ class ObservationEncoder:
                 f"past_rgb must be (B, K={k}, H, W, 3) uint8 (MotionHistory(keep_rgb=True)), "
                 f"got {got}"
             )
-        past = _to_tensor(_resize(np.asarray(past_rgb), self.cfg.frame_size))  # (B, K, 3, H', W')
+        past = _to_tensor(
+            _resize(np.asarray(past_rgb), cfg.estimator_frame_size)
+        )  # (B, K, 3, H', W')
         return torch.cat([cur, past.flatten(1, 2)], dim=1)
 
     @torch.no_grad()

@@ -432,7 +432,10 @@ def grow(policy, **fields):
     them. ``aux_target_state=False`` takes the robot state away from the frame and pixel
     branches: their heads restart (silent: the estimate is the condition latents' branch alone
     until ``fit`` trains them). ``aux_target_latents=False`` / ``aux_target_frame=False`` drop
-    those branches (the estimate then changes: ``fit`` it)."""
+    those branches (the estimate then changes: ``fit`` it). ``aux_target_image_size=(H, W)``
+    gives the pixel branch a head view of that size: a new branch, zero-started (its
+    convolutions do not fit the old frame), and the cameras render at it
+    (``Policy.image_size``)."""
     from dataclasses import replace
 
     from dwamlib.model import DynamicWAM
@@ -443,6 +446,7 @@ def grow(policy, **fields):
         "aux_target_past",
         "aux_target_state",
         "aux_target_latents",
+        "aux_target_image_size",
     )
     bad = sorted(set(fields) - set(branches))
     if bad:
@@ -461,6 +465,8 @@ def grow(policy, **fields):
     skip = []  # weights not to load
     if policy.cfg.aux_target_state and not cfg.aux_target_state:  # heads that read the state
         skip += ["frame_mlp.", "pixel_mlp."]
+    if cfg.estimator_frame_size != policy.cfg.estimator_frame_size:  # a new pixel branch
+        skip += ["pixel_"]
     # branches switched off: their weights go
     skip += [
         b
@@ -474,3 +480,20 @@ def grow(policy, **fields):
     if unexpected or any(not k.startswith(new) for k in missing):
         raise ValueError(f"the policy does not fit {fields}: {missing} {unexpected}")
     return policy.with_model(model)
+
+
+def restart_pixel_branch(policy, seed: int = 0):
+    """``policy`` (changed in place and returned) with its estimator's pixel branch drawn anew
+    from ``seed``, its head zero-started (silent until ``fit`` trains it): the control for a
+    branch grown on another view (``grow(aux_target_image_size=...)``), trained from zero on the
+    same data and steps."""
+    from dwamlib.model.dynamicwam import TargetEstimator
+
+    est = policy.model.action.target_estimator
+    if est is None or est.pixel_net is None:
+        raise ValueError("the policy's estimator has no pixel branch (aux_target_pixels)")
+    torch.manual_seed(seed)
+    fresh = TargetEstimator(policy.cfg)
+    est.pixel_net.load_state_dict(fresh.pixel_net.state_dict())
+    est.pixel_mlp.load_state_dict(fresh.pixel_mlp.state_dict())
+    return policy

@@ -133,3 +133,23 @@ def test_a_takeover_is_refused_where_it_cannot_label(tmp_path):
     policy = Policy.untrained(seed=0).save(tmp_path / "policy")
     with pytest.raises(ValueError, match="start hold"):
         record_relabelled_episode(policy, "line_cube", 0, CollectConfig(hold_start=0.4), takeover=4)
+
+
+def test_a_policy_of_finer_frames_is_not_relabelled_onto_coarser_ones(tmp_path):
+    from dataclasses import replace
+
+    from dwamlib.dataset.relabel import record_relabelled_episode
+    from dwamlib.model.config import ModelConfig
+
+    cfg = replace(
+        ModelConfig.tiny(variant="full"),
+        aux_target_size=6,
+        aux_target_mode="token",
+        aux_target_pixels=True,
+        aux_target_image_size=(128, 128),
+    )
+    policy = Policy.untrained(cfg, seed=0)
+    policy.meta["aux_norm"] = {"mean": [0.0] * 6, "std": [1.0] * 6}
+    folder = policy.save(tmp_path / "fine")
+    with pytest.raises(ValueError, match="rerender"):
+        record_relabelled_episode(folder, "line_cube", 0, CollectConfig(hold_start=0.4))

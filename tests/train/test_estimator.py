@@ -13,7 +13,14 @@ from dwamlib.model.config import AUX_TARGET_FIELDS, ModelConfig
 from dwamlib.model.inputs import Normalizer
 from dwamlib.policy import Policy
 from dwamlib.sim import make_env
-from dwamlib.train.estimator import EstimatorRecords, collect, fit, grow, random_shift
+from dwamlib.train.estimator import (
+    EstimatorRecords,
+    collect,
+    fit,
+    grow,
+    random_shift,
+    restart_pixel_branch,
+)
 
 
 @pytest.fixture(scope="module")
@@ -197,6 +204,7 @@ def test_the_lever_scripts_estimator_caches_the_training_windows_latents(
         threads=1, data=str(demo_root), windows=1, cache_dir=str(cache), pixels=False,
         past=False, shift=4, visual_shift=None, hold_start=None, records=[], first_seed=None,
         no_state=False, only_pixels=False, every_step=None, every_tick=None, approach_only=False,
+        image_size=None, restart_pixels=False, prefit=False,
     )  # fmt: skip
     lever.estimator(args)
     again = LatentBatcher.for_policy(
@@ -328,3 +336,90 @@ def test_shift_averaged_estimates_are_the_mean_over_the_shifted_copies(token_pol
     assert again.cfg.estimate_shifts == 3
     with pytest.raises(ValueError, match="estimate_shifts"):
         policy.with_sampler(estimate_shifts=2)  # no pixel branch
+
+
+def test_pixel_branch_folds_a_finer_frame_onto_the_same_grid():
+    """A 64 px frame and a 96 x 64 composite keep their layers (and so every saved estimator
+    its weights' names); a 128 px frame is folded losslessly into 2 x 2 cells of pixels along
+    channels first, so the same convolutions run on the same 8 x 8 grid and its head is no
+    wider; the fold keeps every pixel (a pixel's change reaches the estimate)."""
+    from dwamlib.model.config import pixel_fold
+    from dwamlib.model.dynamicwam import TargetEstimator
+
+    assert [pixel_fold(s) for s in [(64, 64), (96, 64), (127, 127)]] == [1, 1, 1]
+    assert [pixel_fold(s) for s in [(128, 128), (255, 96), (256, 256)]] == [2, 2, 4]
+    cfg = replace(
+        ModelConfig.tiny(variant="full"),
+        aux_target_size=6,
+        aux_target_mode="token",
+        aux_target_pixels=True,
+        aux_target_past=True,
+        aux_target_state=False,
+        aux_target_latents=False,
+    )
+    est = TargetEstimator(cfg)
+    assert not isinstance(est.pixel_net[0], torch.nn.PixelUnshuffle)
+    assert cfg.frame_size == (64, 64)
+    fine = replace(cfg, aux_target_image_size=(128, 128))
+    big = TargetEstimator(fine)
+    assert isinstance(big.pixel_net[0], torch.nn.PixelUnshuffle)
+    convs = [m for m in big.pixel_net if isinstance(m, torch.nn.Conv2d)]
+    k = 3 * (1 + cfg.history_count)
+    assert convs[0].in_channels == 4 * (k + 2) and [c.stride[0] for c in convs] == [2, 2, 2, 1, 1]
+    assert big.pixel_mlp[0].in_features == est.pixel_mlp[0].in_features == 128 * 8 * 8
+    for p in big.pixel_mlp[-1].parameters():
+        torch.nn.init.normal_(p)
+    image = torch.rand(1, k, 128, 128)
+    zeros, state = torch.zeros(1, 0, 1, *cfg.latent_grid), torch.zeros(1, 8)
+    a = big(zeros, None, state, image)
+    image[0, 0, 0, 1] += 1.0  # one pixel
+    assert a.shape == (1, 6) and not torch.allclose(a, big(zeros, None, state, image))
+
+
+def test_a_finer_pixel_view_asks_the_cameras_for_finer_frames(token_policy, tmp_path):
+    """``aux_target_image_size``: the pixel branch reads the head at that size, the cameras render
+    at it (``Policy.image_size``), the VAE's frame stays; the records of a rollout carry the
+    finer frames the simulator rendered; the setting survives a save."""
+    policy, _ = token_policy
+    alone = pixels_alone(policy)
+    fine = grow(alone, aux_target_image_size=(128, 128))
+    assert alone.image_size == (64, 64) and fine.image_size == (128, 128)
+    assert fine.cfg.frame_size == (64, 64) and fine.cfg.estimator_frame_size == (128, 128)
+    est = fine.model.action.target_estimator
+    k = 3 * (1 + fine.cfg.history_count)
+    image = torch.rand(2, k, 128, 128)
+    zeros = torch.zeros(2, 0, 1, *fine.cfg.latent_grid)
+    out = est(zeros, None, torch.zeros(2, 8), image).detach()
+    assert float(out.abs().max()) == 0.0  # a new branch, silent
+    recs, _ = collect(fine, ["line_cube"], [20004], max_seconds=0.3, progress=False)
+    assert recs.image.shape[1:] == (k, 128, 128)
+    env = make_env("line_cube", seed=20004, cameras=fine.cameras, image_size=fine.image_size)
+    env.reset(20004)
+    first = env.render("head")
+    env.close()
+    np.testing.assert_array_equal(recs.image[0, :3].permute(1, 2, 0).numpy(), first)
+    back = Policy.load(fine.save(tmp_path / "fine"))
+    assert back.cfg.aux_target_image_size == (128, 128) and back.image_size == (128, 128)
+    with pytest.raises(ValueError, match="aux_target_image_size"):
+        replace(policy.cfg, aux_target_image_size=(128, 128))  # no pixel branch
+    with pytest.raises(ValueError, match="aux_target_image_size"):
+        replace(alone.cfg, aux_target_image_size=(127, 128))
+
+
+def test_a_restarted_pixel_branch_is_silent_and_drawn_from_its_seed(token_policy):
+    policy, _ = token_policy
+    a, b = pixels_alone(policy), pixels_alone(policy)
+    est = a.model.action.target_estimator
+    for p in est.pixel_mlp[-1].parameters():  # a trained head: the estimate is not zero
+        torch.nn.init.normal_(p)
+    k = 3 * (1 + a.cfg.history_count)
+    args = (torch.zeros(2, 0, 1, *a.cfg.latent_grid), None, torch.zeros(2, 8))
+    image = torch.rand(2, k, *a.cfg.frame_size)
+    assert float(est(*args, image).detach().abs().max()) > 0
+    restart_pixel_branch(a, seed=3)
+    restart_pixel_branch(b, seed=3)
+    assert float(est(*args, image).detach().abs().max()) == 0.0
+    for x, y in zip(est.parameters(), b.model.action.target_estimator.parameters(), strict=True):
+        torch.testing.assert_close(x, y)
+    with pytest.raises(ValueError, match="no pixel branch"):
+        restart_pixel_branch(policy)

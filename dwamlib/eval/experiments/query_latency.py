@@ -22,7 +22,7 @@ def measure(policy: Path, queries: int) -> dict:
 
     torch.set_num_threads(2)
     pol = Policy.load(policy)
-    env = make_env("tt_cube", cameras=pol.cameras)
+    env = make_env("tt_cube", cameras=pol.cameras, image_size=pol.image_size)
     parts = {k: [] for k in ("motion", "vae", "text", "denoise", "total")}
     seed, n = EVAL_SEED_OFFSET, -3
     while n < queries:
