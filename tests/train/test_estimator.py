@@ -423,3 +423,31 @@ def test_a_restarted_pixel_branch_is_silent_and_drawn_from_its_seed(token_policy
         torch.testing.assert_close(x, y)
     with pytest.raises(ValueError, match="no pixel branch"):
         restart_pixel_branch(policy)
+
+
+def test_the_resolution_probe_fits_the_same_branch_at_two_sizes(token_policy, demo_root, tmp_path):
+    """``scripts/probe_resolution.py``: the recorded 64 px frames as the policy's encoder builds
+    them (the script checks), the finer ones re-rendered; one report row per size, resumed."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    policy, _ = token_policy
+    folder = pixels_alone(policy).save(tmp_path / "pixels")
+    out = tmp_path / "probe.json"
+    script = Path(__file__).resolve().parents[2] / "scripts" / "probe_resolution.py"
+    cmd = [sys.executable, str(script), "--data", str(demo_root), "--policy", str(folder)]
+    cmd += ["--steps", "2", "--per-episode", "2", "--held-out", "0.5", "--workers", "1"]
+    cmd += ["--threads", "1", "--out", str(out), "--sizes", "64", "128"]
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    report = json.loads(out.read_text())
+    assert report["states"] == 2 * 4 and set(report["sizes"]) == {"64", "128"}
+    for row in report["sizes"].values():
+        assert row["errors"]["all"]["n"] > 0 and np.isfinite(row["errors"]["all"]["position_cm"])
+    assert report["sizes"]["128"]["parameters"] > report["sizes"]["64"]["parameters"]
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert res.returncode == 0 and json.loads(out.read_text())["sizes"] == report["sizes"]
