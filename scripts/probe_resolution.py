@@ -26,7 +26,6 @@ import time
 from dataclasses import replace
 from multiprocessing import get_context
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -38,7 +37,12 @@ from dwamlib.fr3 import CONTROL_DT, relative_target
 from dwamlib.model.dynamicwam import TargetEstimator
 from dwamlib.motion.history import past_frames
 from dwamlib.policy import Policy
-from dwamlib.train.estimator import EstimatorRecords, fit, held_out_episodes, no_latents
+from dwamlib.train.estimator import (
+    EstimatorRecords,
+    fit_target_estimator,
+    held_out_episodes,
+    no_latents,
+)
 from dwamlib.utils.io import atomic_write_json
 
 NEAR_CM = 5.0
@@ -186,9 +190,8 @@ def main() -> None:
         t1 = time.time()
         torch.manual_seed(args.seed)
         est = TargetEstimator(cfg)
-        shim = SimpleNamespace(model=SimpleNamespace(action=SimpleNamespace(target_estimator=est)))
-        fitted = fit(
-            shim,
+        fitted = fit_target_estimator(
+            est,
             recs,
             steps=args.steps,
             batch=args.batch,

@@ -390,11 +390,37 @@ def fit(
     place. Records with images are augmented by random shifts of up to ``shift`` pixels (the
     target and the grip point move together in the frame). Returns {"train_mse": [before,
     after], "held_out_mse": [before, after], "losses"}."""
-    from tqdm.auto import tqdm
-
     est = policy.model.action.target_estimator
     if est is None:
         raise ValueError("the policy has no target-estimate token (aux_target_mode 'token')")
+    return fit_target_estimator(
+        est,
+        records,
+        steps=steps,
+        batch=batch,
+        lr=lr,
+        held_out=held_out,
+        seed=seed,
+        shift=shift,
+        progress=progress,
+    )
+
+
+def fit_target_estimator(
+    est,
+    records: EstimatorRecords,
+    *,
+    steps: int = 1500,
+    batch: int = 64,
+    lr: float = 1e-3,
+    held_out: float = 0.1,
+    seed: int = 0,
+    shift: int = 4,
+    progress: bool = True,
+) -> dict:
+    """``fit`` for a ``TargetEstimator`` on its own (one outside a policy: a probe's)."""
+    from tqdm.auto import tqdm
+
     if not len(records):
         raise ValueError("no records to fit the estimator on")
     g = torch.Generator().manual_seed(seed)
