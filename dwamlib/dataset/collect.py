@@ -26,13 +26,14 @@ from dwamlib.dataset.format import (
     save_episode,
     split_of,
 )
+from dwamlib.fr3 import DEFAULT_IMAGE_SIZE
 from dwamlib.motion import DescriptorStats, EpisodeMotion, MotionConfig, precompute_episode
 from dwamlib.utils.io import atomic_write_json
 
 
 @dataclass(frozen=True)
 class CollectConfig:
-    image_size: tuple[int, int] = (64, 64)
+    image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE
     cameras: tuple[str, ...] = ("head", "side")
     trajectory: str | None = None  # None: each task's own carrier path; "domino-1|2|3"
     visual_shift: str | None = None
