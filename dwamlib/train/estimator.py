@@ -373,37 +373,14 @@ def _mse(est, recs: EstimatorRecords, idx: torch.Tensor, batch: int = 256) -> fl
     return float(torch.cat(err).mean()) if err else float("nan")
 
 
-def fit(
-    policy,
-    records: EstimatorRecords,
-    *,
-    steps: int = 1500,
-    batch: int = 64,
-    lr: float = 1e-3,
-    held_out: float = 0.1,
-    seed: int = 0,
-    shift: int = 4,
-    progress: bool = True,
-) -> dict:
-    """Train the token ``policy``'s estimator alone (AdamW, MSE on the standardised truth) on
-    ``records``, keeping the episodes of a ``held_out`` share aside; the policy is changed in
-    place. Records with images are augmented by random shifts of up to ``shift`` pixels (the
-    target and the grip point move together in the frame). Returns {"train_mse": [before,
-    after], "held_out_mse": [before, after], "losses"}."""
+def fit(policy, records: EstimatorRecords, **kw) -> dict:
+    """Train the token ``policy``'s estimator alone on ``records`` (``fit_target_estimator``
+    and its keywords: ``steps``, ``batch``, ``lr``, ``held_out``, ``seed``, ``shift``,
+    ``progress``); the policy is changed in place."""
     est = policy.model.action.target_estimator
     if est is None:
         raise ValueError("the policy has no target-estimate token (aux_target_mode 'token')")
-    return fit_target_estimator(
-        est,
-        records,
-        steps=steps,
-        batch=batch,
-        lr=lr,
-        held_out=held_out,
-        seed=seed,
-        shift=shift,
-        progress=progress,
-    )
+    return fit_target_estimator(est, records, **kw)
 
 
 def fit_target_estimator(
@@ -418,7 +395,11 @@ def fit_target_estimator(
     shift: int = 4,
     progress: bool = True,
 ) -> dict:
-    """``fit`` for a ``TargetEstimator`` on its own (one outside a policy: a probe's)."""
+    """Train a ``TargetEstimator`` (a policy's, ``fit``, or one on its own: a probe's) with
+    AdamW on the MSE to the standardised truth of ``records``, keeping the episodes of a
+    ``held_out`` share aside. Records with images are augmented by random shifts of up to
+    ``shift`` pixels (the target and the grip point move together in the frame). Returns
+    {"train_mse": [before, after], "held_out_mse": [before, after], "losses"}."""
     from tqdm.auto import tqdm
 
     if not len(records):
