@@ -444,8 +444,8 @@ def estimator(args) -> None:
         from dwamlib.train.estimator import from_batcher
 
         ds = DemoDataset(args.data, "train")
-        have, want = tuple(ds.manifest.get("image_size", (0, 0))), policy.image_size
-        if have[0] < want[0] or have[1] < want[1]:
+        have, want = tuple(ds.manifest.get("image_size", (0, 0))), policy.cfg.render_size
+        if want is not None and (have[0] < want[0] or have[1] < want[1]):  # finer frames
             raise SystemExit(
                 f"{args.data} holds {have[0]}x{have[1]} frames, the estimator reads "
                 f"{want[0]}x{want[1]}: python -m dwamlib rerender --data {args.data} "
