@@ -444,13 +444,11 @@ def estimator(args) -> None:
         from dwamlib.train.estimator import from_batcher
 
         ds = DemoDataset(args.data, "train")
-        have, want = tuple(ds.manifest.get("image_size", (0, 0))), policy.cfg.render_size
-        if want is not None and (have[0] < want[0] or have[1] < want[1]):  # finer frames
-            raise SystemExit(
-                f"{args.data} holds {have[0]}x{have[1]} frames, the estimator reads "
-                f"{want[0]}x{want[1]}: python -m dwamlib rerender --data {args.data} "
-                f"--out OUT --image-size {want[0]}"
-            )
+        try:
+            have = tuple(ds.manifest.get("image_size", (0, 0)))
+            policy.cfg.check_frames(have, args.data, data=args.data)
+        except ValueError as err:
+            raise SystemExit(str(err)) from None
         b = LatentBatcher.for_policy(
             ds,
             policy,

@@ -67,13 +67,8 @@ def record_relabelled_episode(
     label_hold = int(round(cfg.hold_start / CONTROL_DT))  # the demonstrations' own hold
     torch.set_num_threads(1)
     policy = load_any_policy(policy_folder)
-    want = getattr(getattr(policy, "cfg", None), "render_size", None)  # finer frames
-    if want is not None and tuple(want) != tuple(cfg.image_size):
-        raise ValueError(
-            f"{policy_folder} reads {want[0]}x{want[1]} frames, the rollouts would record "
-            f"{cfg.image_size[0]}x{cfg.image_size[1]}: relabel onto a dataset of its size "
-            "(python -m dwamlib rerender)"
-        )
+    if hasattr(policy, "cfg"):  # a learned policy: the rollouts must feed its pixel branch
+        policy.cfg.check_frames(tuple(cfg.image_size), "the rollouts (the base dataset's size)")
     rec = EpisodeRecorder(task, seed, cfg)
     env = rec.env
     expert = ScriptedExpert(env)

@@ -378,6 +378,19 @@ class ModelConfig:
             return None
         return tuple(size)
 
+    def check_frames(self, have: tuple[int, int], source: str, data: str = "DATA") -> None:
+        """Refuse frames of (H, W) ``have`` from ``source`` (a dataset, the rollouts) where they
+        are coarser than ``render_size`` asks for: a finer pixel branch cannot be fed from them,
+        while finer frames are resized down by every path. The error names the command that
+        renders the dataset ``data`` again at the size wanted."""
+        want = self.render_size
+        if want is not None and (have[0] < want[0] or have[1] < want[1]):
+            raise ValueError(
+                f"{source} holds {have[0]}x{have[1]} frames, the estimator's pixel branch reads "
+                f"{want[0]}x{want[1]}: python -m dwamlib rerender --data {data} --out OUT "
+                f"--image-size {want[0]}"
+            )
+
     def with_views(self, views: tuple[str, ...]) -> ModelConfig:
         """The same model on another camera layout (its latent grid follows the frame size)."""
         return replace(self, **_fit_views(self.vae, tuple(views)))

@@ -404,6 +404,11 @@ def test_a_finer_pixel_view_asks_the_cameras_for_finer_frames(token_policy, tmp_
         replace(policy.cfg, aux_target_image_size=(128, 128))  # no pixel branch
     with pytest.raises(ValueError, match="aux_target_image_size"):
         replace(alone.cfg, aux_target_image_size=(127, 128))
+    fine.cfg.check_frames((128, 128), "d")  # frames of its size, or finer, serve it
+    fine.cfg.check_frames((256, 256), "d")
+    alone.cfg.check_frames((64, 64), "d")  # no finer view asked for: any frames
+    with pytest.raises(ValueError, match=r"d holds 64x64.*rerender --data d"):
+        fine.cfg.check_frames((64, 64), "d", data="d")
 
 
 def test_a_restarted_pixel_branch_is_silent_and_drawn_from_its_seed(token_policy):
