@@ -74,10 +74,9 @@ def _frames(job):
         frames = dict(zip(need, ep.images["head"][need], strict=True))
     else:
         frames = dict(zip(need, rerender(ep, "head", (size, size), need), strict=True))
-    black = np.zeros((size, size, 3), np.uint8)
     out = []
     for _, t, starts, *_ in states:
-        seq = [frames[t]] + [frames[s] if s >= 0 else black for s in starts]
+        seq = [frames[t], *past_frames(frames.__getitem__, starts, (size, size, 3))]
         out.append(np.concatenate([f.transpose(2, 0, 1) for f in seq]))
     return out
 
