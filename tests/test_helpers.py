@@ -60,3 +60,24 @@ def test_kinematic_attention_needs_kinematic_tokens():
     obs, hist = expert_history("line_cube", 10_000, 8, static.new_history())
     with pytest.raises(ValueError, match="no kinematic tokens"):
         kinematic_attention(static, obs.images["head"], obs.state, hist.observation(), "x")
+
+
+def test_shift_crop_is_a_crop_of_the_edge_padded_frames_in_any_dtype():
+    import torch
+    import torch.nn.functional as F
+
+    from dwamlib.utils.augment import shift_crop
+
+    g = torch.Generator().manual_seed(0)
+    img = torch.randint(0, 256, (5, 2, 3, 12, 10), generator=g, dtype=torch.uint8)
+    dy, dx = torch.tensor([0, 6, 3, 1, 6]), torch.tensor([6, 0, 3, 5, 2])
+    padded = F.pad(img.float().reshape(5, 6, 12, 10), (3,) * 4, mode="replicate")
+    want = torch.stack(
+        [padded[i, :, y : y + 12, x : x + 10] for i, (y, x) in enumerate(zip(dy, dx, strict=True))]
+    )
+    got = shift_crop(img, dy, dx, 3)
+    assert got.dtype == torch.uint8 and got.shape == img.shape
+    torch.testing.assert_close(got.float(), want.reshape(img.shape), rtol=0, atol=0)
+    # the centre offset is the frame itself, and a float frame is cropped the same
+    assert torch.equal(shift_crop(img, torch.full((5,), 3), torch.full((5,), 3), 3), img)
+    assert torch.equal(shift_crop(img.float() / 255, dy, dx, 3), got.float() / 255)

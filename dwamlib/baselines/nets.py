@@ -4,8 +4,9 @@ with spatial-softmax keypoints (robomimic / diffusion policy style)."""
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
+
+from dwamlib.utils.augment import shift_crop
 
 
 class ChunkMLP(nn.Module):
@@ -67,10 +68,8 @@ class KeypointEncoder(nn.Module):
 
 def random_shift(frames: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
     """DrQ-style augmentation: pad by replication and crop back at a random offset per sample
-    (the same offset for every frame of a sample)."""
-    b, f, c, h, w = frames.shape
-    x = F.pad(frames.reshape(b, f * c, h, w), (pad,) * 4, mode="replicate")
+    (the same offset for every frame of a sample; ``shift_crop``)."""
+    b = frames.shape[0]
     dx = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
     dy = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
-    out = torch.stack([x[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(b)])
-    return out.view(b, f, c, h, w)
+    return shift_crop(frames, dy, dx, pad)

@@ -27,6 +27,7 @@ import torch
 
 from dwamlib.fr3 import CONTROL_DT
 from dwamlib.model.inputs import Normalizer
+from dwamlib.utils.augment import shift_crop
 
 # seeds of estimator rollouts: apart from the demonstrations' (0..) and the evaluation's (10000..)
 ESTIMATOR_SEED_OFFSET = 20000
@@ -345,13 +346,10 @@ def collect_ticks(
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
-    """Each image (B, 3, H, W) shifted by up to ``pad`` pixels (edge-padded, then cropped)."""
-    b, _, h, w = images.shape
-    padded = torch.nn.functional.pad(images, (pad,) * 4, mode="replicate")
-    off = torch.randint(0, 2 * pad + 1, (b, 2), generator=generator)
-    return torch.stack(
-        [padded[i, :, y : y + h, x : x + w] for i, (y, x) in enumerate(off.tolist())]
-    )
+    """Each image (B, C, H, W; uint8 or float) shifted by up to ``pad`` pixels (edge-padded,
+    then cropped; ``shift_crop``)."""
+    off = torch.randint(0, 2 * pad + 1, (images.shape[0], 2), generator=generator)
+    return shift_crop(images, off[:, 0], off[:, 1], pad)
 
 
 def held_out_episodes(episode: torch.Tensor, share: float, generator: torch.Generator):
@@ -415,9 +413,9 @@ def fit_target_estimator(
     for _ in tqdm(range(steps), desc="estimator", disable=not progress):
         idx = torch.randint(len(train), (min(batch, len(train)),), generator=g)
         r = records[train[idx]]
-        img = r.pixels()
-        if img is not None and shift:
-            img = random_shift(img, shift, g)
+        img = r.image  # shifted as uint8, then made float: the same values, less to copy
+        if img is not None:
+            img = (random_shift(img, shift, g) if shift else img).float() / 255.0
         loss = (est(r.cond, r.frame, r.state, img) - r.truth).pow(2).mean()
         opt.zero_grad()
         loss.backward()
