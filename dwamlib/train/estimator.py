@@ -430,7 +430,7 @@ def fit_target_estimator(
     }
 
 
-def grow(policy, **fields):
+def grow(policy, seed: int = 0, **fields):
     """``policy`` with its estimator grown by the branches ``fields`` switch on
     (``aux_target_frame``, ``aux_target_pixels``, with the latter ``aux_target_past``): the same
     weights, the new branches zero-started, so it acts exactly as before until ``fit`` trains
@@ -440,7 +440,8 @@ def grow(policy, **fields):
     those branches (the estimate then changes: ``fit`` it). ``aux_target_image_size=(H, W)``
     gives the pixel branch a head view of that size: a new branch, zero-started (its
     convolutions do not fit the old frame), and the cameras render at it
-    (``Policy.image_size``)."""
+    (``Policy.image_size``). The new branches' weights are drawn from ``seed`` (the global
+    generator untouched): the same call grows the same policy."""
     from dataclasses import replace
 
     from dwamlib.model import DynamicWAM
@@ -465,7 +466,9 @@ def grow(policy, **fields):
         if fields.get(what, False) and not getattr(policy.cfg, what):
             raise ValueError(f"{what}: the estimator cannot be given it back (train anew)")
     cfg = replace(policy.cfg, **fields)
-    model = DynamicWAM(cfg)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = DynamicWAM(cfg)
     state = policy.model.state_dict()
     skip = []  # weights not to load
     if policy.cfg.aux_target_state and not cfg.aux_target_state:  # heads that read the state

@@ -383,6 +383,15 @@ def test_a_finer_pixel_view_asks_the_cameras_for_finer_frames(token_policy, tmp_
     policy, _ = token_policy
     alone = pixels_alone(policy)
     fine = grow(alone, aux_target_image_size=(128, 128))
+    # the new branch is drawn from grow's seed alone: the same call, the same weights
+    torch.manual_seed(123)
+    again, other = (
+        grow(alone, aux_target_image_size=(128, 128)),
+        grow(alone, seed=1, aux_target_image_size=(128, 128)),
+    )
+    conv = "action.target_estimator.pixel_net.1.weight"
+    assert torch.equal(again.model.state_dict()[conv], fine.model.state_dict()[conv])
+    assert not torch.equal(other.model.state_dict()[conv], fine.model.state_dict()[conv])
     assert alone.image_size == (64, 64) and fine.image_size == (128, 128)
     assert fine.cfg.frame_size == (64, 64) and fine.cfg.estimator_frame_size == (128, 128)
     est = fine.model.action.target_estimator
