@@ -85,9 +85,16 @@ class EstimatorRecords:
             keep[idx[: int(shut[0]) if len(shut) else len(idx)]] = True
         return self[keep]
 
-    def pixels(self) -> torch.Tensor | None:
-        """The observation frames in [0, 1] as the estimator reads them (None without)."""
-        return None if self.image is None else self.image.float() / 255.0
+    def pixels(
+        self, shift: int = 0, generator: torch.Generator | None = None
+    ) -> torch.Tensor | None:
+        """The observation frames in [0, 1] as the estimator reads them (None without); with
+        ``shift``, each shifted by up to that many pixels (``random_shift``, drawn from
+        ``generator``) while still uint8: the same values, less to copy."""
+        if self.image is None:
+            return None
+        img = random_shift(self.image, shift, generator) if shift else self.image
+        return img.float() / 255.0
 
     @classmethod
     def join(cls, parts: Sequence[EstimatorRecords]) -> EstimatorRecords:
@@ -413,10 +420,7 @@ def fit_target_estimator(
     for _ in tqdm(range(steps), desc="estimator", disable=not progress):
         idx = torch.randint(len(train), (min(batch, len(train)),), generator=g)
         r = records[train[idx]]
-        img = r.image  # shifted as uint8, then made float: the same values, less to copy
-        if img is not None:
-            img = (random_shift(img, shift, g) if shift else img).float() / 255.0
-        loss = (est(r.cond, r.frame, r.state, img) - r.truth).pow(2).mean()
+        loss = (est(r.cond, r.frame, r.state, r.pixels(shift, g)) - r.truth).pow(2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()

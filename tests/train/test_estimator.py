@@ -115,6 +115,9 @@ def test_a_grown_pixel_branch_starts_silent_and_records_keep_the_frames(token_po
     assert not torch.allclose(a, b)
     img = recs.pixels()
     assert random_shift(img, 4, torch.Generator().manual_seed(0)).shape == img.shape
+    # the fit's shifted frames: the uint8 frames shifted, then made float, by the same draws
+    shifted = recs.pixels(4, torch.Generator().manual_seed(0))
+    assert torch.equal(shifted, random_shift(img, 4, torch.Generator().manual_seed(0)))
     with pytest.raises(ValueError, match="not estimator branches"):
         grow(policy, chunk=8)
 
