@@ -15,6 +15,8 @@ evaluate any policies on the study's fixed small protocol.
     python scripts/lever.py token --policy L18=data/levers/L18  # the estimate; the truth instead
     python scripts/lever.py relabel --policy data/levers/L18 --data runs/levers/hold200 \\
         --out runs/levers/hold200_dagger --episodes 20   # the policy drives, the expert labels
+    python scripts/lever.py transplant --policy runs/levers/L24/policy --estimator \\
+        runs/levers/L18f128/round0/policy --out runs/levers/L24_f128   # another's estimator
     python scripts/lever.py execution --policy L18=data/levers/L18 --out runs/levers/exec \\
         --latency 0.4 --executions sync,rtc     # realtime clock: synchronous vs RTC
     python scripts/lever.py latency --policy L18=data/levers/L18 --policy \\
@@ -509,6 +511,19 @@ def estimator(args) -> None:
         atomic_write_json(report_path, report)
 
 
+def transplant(args) -> None:
+    """--policy's action and video experts with --estimator's target estimator (its branches,
+    e.g. a 128 px pixel branch, and weights; ``estimator.transplant_estimator``), saved to
+    --out: which estimator feeds which action expert, measured by ``eval``. The two must share
+    the variant and the state and target normalisation (``train --keep-norm`` along a chain)."""
+    from dwamlib.policy import Policy
+    from dwamlib.train.estimator import transplant_estimator
+
+    policy = transplant_estimator(Policy.load(args.policy), Policy.load(args.estimator))
+    policy.save(args.out, {"estimator_from": args.estimator})
+    print(f"{args.policy} with the estimator of {args.estimator} -> {args.out}")
+
+
 def relabel(args) -> None:
     """On-policy relabelling of the actions (DAgger): the policy drives new seeds as in
     evaluation, the re-planning expert labels every step (holding where the demonstrations
@@ -789,6 +804,7 @@ COMMANDS = {
     "token": token,
     "derive": derive,
     "relabel": relabel,
+    "transplant": transplant,
 }
 
 
@@ -837,6 +853,10 @@ def main() -> None:
         help="the expert drives from this tick on (e.g. 24: the policy's second query after a "
         "0.4 s hold); the episode's windows start there",
     )
+    tp = sub.add_parser("transplant", help=transplant.__doc__)
+    tp.add_argument("--policy", required=True, help="the policy folder whose action expert acts")
+    tp.add_argument("--estimator", required=True, help="the policy folder whose estimator reads")
+    tp.add_argument("--out", required=True)
     e = sub.add_parser("estimator", help=estimator.__doc__)
     e.add_argument("--policy", required=True, help="a token policy folder")
     e.add_argument("--out", required=True)

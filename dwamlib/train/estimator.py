@@ -494,6 +494,54 @@ def grow(policy, seed: int = 0, **fields):
     return policy.with_model(model)
 
 
+# the fields that shape a target estimator (its branches and their input); a transplant carries
+# them from the donor
+ESTIMATOR_FIELDS = (
+    "aux_target_frame",
+    "aux_target_pixels",
+    "aux_target_past",
+    "aux_target_state",
+    "aux_target_latents",
+    "aux_target_image_size",
+)
+_ESTIMATOR = "action.target_estimator."
+
+
+def transplant_estimator(policy, donor):
+    """``policy``'s action expert, video expert and settings with ``donor``'s target estimator
+    (its branches, ``ESTIMATOR_FIELDS``, and weights): which estimator feeds which action expert
+    is then a factor of its own (e.g. a 128 px pixel branch fitted on one policy's rollouts
+    driving a better action expert). Both must be token policies of one variant with the same
+    state and target normalisation (``train --keep-norm`` keeps them along a chain), or the
+    donor's estimate would read in other units; anything else is refused, naming what differs.
+    ``policy`` is untouched; the new policy's meta says where its estimator came from."""
+    from dwamlib.model import DynamicWAM
+
+    for who, p in (("policy", policy), ("donor", donor)):
+        if not (p.cfg.aux_target_size and p.cfg.aux_target_mode == "token"):
+            raise ValueError(f"transplant_estimator: the {who} is not a token policy")
+    a, b = policy.cfg, donor.cfg
+    shape = ("variant", "history_count", "condition_latent_frames", "latent_grid", "state_size")
+    differ = [f for f in shape if getattr(a, f) != getattr(b, f)]
+    if policy.state_norm.to_dict() != donor.state_norm.to_dict():
+        differ.append("state_norm")
+    if "aux_norm" not in policy.meta or policy.meta["aux_norm"] != donor.meta.get("aux_norm"):
+        differ.append("aux_norm (meta)")
+    if differ:
+        raise ValueError(f"transplant_estimator: the policy and the donor differ in {differ}")
+    cfg = replace(a, **{f: getattr(b, f) for f in ESTIMATOR_FIELDS})
+    if cfg.estimate_shifts and not cfg.aux_target_pixels:
+        cfg = replace(cfg, estimate_shifts=0)  # a sampler setting the new estimator cannot take
+    with torch.random.fork_rng(devices=[]):  # every weight is loaded below: the draw is moot
+        model = DynamicWAM(cfg)
+    state = {k: v for k, v in policy.model.state_dict().items() if not k.startswith(_ESTIMATOR)}
+    state |= {k: v for k, v in donor.model.state_dict().items() if k.startswith(_ESTIMATOR)}
+    model.load_state_dict(state)  # strict: every weight from one of the two
+    new = policy.with_model(model)
+    new.meta["estimator_transplanted_from"] = donor.source if donor.source else "in memory"
+    return new
+
+
 def restart_pixel_branch(policy, seed: int = 0):
     """``policy`` (changed in place and returned) with its estimator's pixel branch drawn anew
     from ``seed``, its head zero-started (silent until ``fit`` trains it): the control for a

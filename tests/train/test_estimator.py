@@ -20,6 +20,7 @@ from dwamlib.train.estimator import (
     grow,
     random_shift,
     restart_pixel_branch,
+    transplant_estimator,
 )
 
 
@@ -440,6 +441,44 @@ def test_a_restarted_pixel_branch_is_silent_and_drawn_from_its_seed(token_policy
         torch.testing.assert_close(x, y)
     with pytest.raises(ValueError, match="no pixel branch"):
         restart_pixel_branch(policy)
+
+
+def test_a_transplanted_estimator_reads_as_the_donors_and_the_rest_stays_the_policys(
+    token_policy, tmp_path
+):
+    policy, norm = token_policy
+    donor = grow(pixels_alone(policy), aux_target_image_size=(128, 128))
+    for p in donor.model.action.target_estimator.pixel_mlp[-1].parameters():  # not silent
+        torch.nn.init.normal_(p)
+    other = Policy.untrained(policy.cfg, seed=1)  # another action expert, the same units
+    other.meta["aux_norm"] = norm.to_dict()
+    new = transplant_estimator(other, donor)
+    assert new.image_size == (128, 128) and new.cfg.aux_target_past
+    assert not new.cfg.aux_target_latents and other.cfg.aux_target_latents  # other untouched
+    k = 3 * (1 + new.cfg.history_count)
+    args = (torch.zeros(2, 0, 1, *new.cfg.latent_grid), None, torch.zeros(2, 8))
+    image = torch.rand(2, k, 128, 128)
+    est, want = new.model.action.target_estimator, donor.model.action.target_estimator
+    torch.testing.assert_close(est(*args, image), want(*args, image))
+    mine, theirs = new.model.state_dict(), other.model.state_dict()
+    rest = [k for k in theirs if not k.startswith("action.target_estimator.")]
+    assert rest and all(torch.equal(mine[k], theirs[k]) for k in rest)
+    given = donor.model.state_dict()
+    assert any(not torch.equal(theirs[k], given[k]) for k in rest)  # two action experts
+    back = Policy.load(new.save(tmp_path / "new"))
+    assert back.cfg.aux_target_image_size == (128, 128)
+    torch.testing.assert_close(back.model.action.target_estimator(*args, image), want(*args, image))
+    # another target normalisation or variant: the donor's estimate would read in other units
+    wide = Policy.untrained(policy.cfg, seed=2)
+    wide.meta["aux_norm"] = Normalizer(np.zeros(6), np.ones(6)).to_dict()
+    with pytest.raises(ValueError, match="aux_norm"):
+        transplant_estimator(wide, donor)
+    static = Policy.untrained(policy.cfg.with_variant("static"), seed=0)
+    static.meta["aux_norm"] = norm.to_dict()
+    with pytest.raises(ValueError, match="variant"):
+        transplant_estimator(static, donor)
+    with pytest.raises(ValueError, match="not a token policy"):
+        transplant_estimator(Policy.untrained(ModelConfig.tiny(variant="full")), donor)
 
 
 def test_the_resolution_probe_fits_the_same_branch_at_two_sizes(token_policy, demo_root, tmp_path):
