@@ -520,7 +520,7 @@ def transplant(args) -> None:
     from dwamlib.train.estimator import transplant_estimator
 
     policy = transplant_estimator(Policy.load(args.policy), Policy.load(args.estimator))
-    policy.save(args.out, {"estimator_from": args.estimator})
+    policy.save(args.out)
     print(f"{args.policy} with the estimator of {args.estimator} -> {args.out}")
 
 

@@ -434,6 +434,19 @@ def fit_target_estimator(
     }
 
 
+# the fields that shape a target estimator (its branches and their input); grow switches them,
+# a transplant carries them from the donor
+ESTIMATOR_FIELDS = (
+    "aux_target_frame",
+    "aux_target_pixels",
+    "aux_target_past",
+    "aux_target_state",
+    "aux_target_latents",
+    "aux_target_image_size",
+)
+_ESTIMATOR = "action.target_estimator."
+
+
 def grow(policy, seed: int = 0, **fields):
     """``policy`` with its estimator grown by the branches ``fields`` switch on
     (``aux_target_frame``, ``aux_target_pixels``, with the latter ``aux_target_past``): the same
@@ -450,17 +463,9 @@ def grow(policy, seed: int = 0, **fields):
 
     from dwamlib.model import DynamicWAM
 
-    branches = (
-        "aux_target_frame",
-        "aux_target_pixels",
-        "aux_target_past",
-        "aux_target_state",
-        "aux_target_latents",
-        "aux_target_image_size",
-    )
-    bad = sorted(set(fields) - set(branches))
+    bad = sorted(set(fields) - set(ESTIMATOR_FIELDS))
     if bad:
-        raise ValueError(f"{bad} are not estimator branches {branches}")
+        raise ValueError(f"{bad} are not estimator branches {ESTIMATOR_FIELDS}")
     if fields.get("aux_target_past") and policy.cfg.aux_target_pixels:
         raise ValueError(
             "the policy's pixel branch reads the current frame alone; the past frames need a new "
@@ -485,26 +490,13 @@ def grow(policy, seed: int = 0, **fields):
         for b, on in (("net.", cfg.aux_target_latents), ("frame_", cfg.aux_target_frame))
         if not on
     ]
-    skip = tuple(f"action.target_estimator.{b}" for b in skip)
+    skip = tuple(f"{_ESTIMATOR}{b}" for b in skip)
     state = {k: v for k, v in state.items() if not (skip and k.startswith(skip))}
     missing, unexpected = model.load_state_dict(state, strict=False)
-    new = ("action.target_estimator.frame_", "action.target_estimator.pixel_")
+    new = (f"{_ESTIMATOR}frame_", f"{_ESTIMATOR}pixel_")
     if unexpected or any(not k.startswith(new) for k in missing):
         raise ValueError(f"the policy does not fit {fields}: {missing} {unexpected}")
     return policy.with_model(model)
-
-
-# the fields that shape a target estimator (its branches and their input); a transplant carries
-# them from the donor
-ESTIMATOR_FIELDS = (
-    "aux_target_frame",
-    "aux_target_pixels",
-    "aux_target_past",
-    "aux_target_state",
-    "aux_target_latents",
-    "aux_target_image_size",
-)
-_ESTIMATOR = "action.target_estimator."
 
 
 def transplant_estimator(policy, donor):
@@ -538,7 +530,11 @@ def transplant_estimator(policy, donor):
     state |= {k: v for k, v in donor.model.state_dict().items() if k.startswith(_ESTIMATOR)}
     model.load_state_dict(state)  # strict: every weight from one of the two
     new = policy.with_model(model)
-    new.meta["estimator_transplanted_from"] = donor.source if donor.source else "in memory"
+    for k in ("estimator_from", "estimator_round"):  # the estimator's history is the donor's
+        new.meta.pop(k, None)
+        if k in donor.meta:
+            new.meta[k] = donor.meta[k]
+    new.meta["estimator_transplanted_from"] = donor.source or "in memory"
     return new
 
 

@@ -465,6 +465,7 @@ def test_a_transplanted_estimator_reads_as_the_donors_and_the_rest_stays_the_pol
     assert rest and all(torch.equal(mine[k], theirs[k]) for k in rest)
     given = donor.model.state_dict()
     assert any(not torch.equal(theirs[k], given[k]) for k in rest)  # two action experts
+    assert new.meta["estimator_transplanted_from"] == "in memory"
     back = Policy.load(new.save(tmp_path / "new"))
     assert back.cfg.aux_target_image_size == (128, 128)
     torch.testing.assert_close(back.model.action.target_estimator(*args, image), want(*args, image))
