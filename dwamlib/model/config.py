@@ -216,7 +216,7 @@ class ModelConfig:
             "aux_target_mode",
             f"must be one of {AUX_TARGET_MODES}",
         )
-        token = bool(self.aux_target_size) and self.aux_target_mode == "token"
+        token = self.target_token
         for branch in ("aux_target_frame", "aux_target_pixels"):
             need(
                 not getattr(self, branch) or token,
@@ -341,6 +341,13 @@ class ModelConfig:
     @property
     def uses_kinematic_tokens(self) -> bool:
         return self.variant in ("kinematic_only", "full")
+
+    @property
+    def target_token(self) -> bool:
+        """Whether the model estimates the target's state and feeds it to the state token
+        (``aux_target_size`` with ``aux_target_mode`` "token": a token policy with a target
+        estimator), rather than regressing it as a training-only head or not at all."""
+        return bool(self.aux_target_size) and self.aux_target_mode == "token"
 
     @property
     def estimator_reads_latents(self) -> bool:

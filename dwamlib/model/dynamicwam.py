@@ -359,7 +359,7 @@ class ActionExpert(nn.Module):
         # training only (a deviation from the paper, issue 15): the target's state relative to
         # the grip point regressed from the state token's last hidden state
         # ("head"), or estimated from the condition latents and fed to the state token ("token")
-        token = bool(cfg.aux_target_size) and cfg.aux_target_mode == "token"
+        token = cfg.target_token
         head = bool(cfg.aux_target_size) and not token
         self.aux_head = nn.Linear(d, cfg.aux_target_size) if head else None
         self.target_estimator = TargetEstimator(cfg) if token else None

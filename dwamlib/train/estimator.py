@@ -284,7 +284,7 @@ def collect_ticks(
     from dwamlib.fr3 import relative_target
 
     cfg = policy.cfg
-    if not (cfg.aux_target_size and cfg.aux_target_mode == "token"):
+    if not cfg.target_token:
         raise ValueError("the policy has no target-estimate token (aux_target_mode 'token')")
     if cfg.aux_target_latents or cfg.aux_target_frame:
         raise ValueError(
@@ -510,7 +510,7 @@ def transplant_estimator(policy, donor):
     from dwamlib.model import DynamicWAM
 
     for who, p in (("policy", policy), ("donor", donor)):
-        if not (p.cfg.aux_target_size and p.cfg.aux_target_mode == "token"):
+        if not p.cfg.target_token:
             raise ValueError(f"transplant_estimator: the {who} is not a token policy")
     a, b = policy.cfg, donor.cfg
     shape = ("variant", "history_count", "condition_latent_frames", "latent_grid", "state_size")
