@@ -808,7 +808,9 @@ COMMANDS = {
 }
 
 
-def main() -> None:
+def parser() -> argparse.ArgumentParser:
+    """The command line of every lever command (``main`` runs one; the recipe scripts' calls
+    are checked against it by the tests)."""
     from dwamlib.choices import RANDOMISED, SCENE_CHOICES  # the scene's own names
     from dwamlib.dataset.relabel import RELABEL_SEED_OFFSET
 
@@ -1160,7 +1162,11 @@ def main() -> None:
     tb.add_argument("--log", default="results/levers.jsonl")
     tb.add_argument("--out", default="results/levers.md")
     tb.add_argument("--summary", default="", help="also write the rows into this summary.json")
-    args = p.parse_args()
+    return p
+
+
+def main() -> None:
+    args = parser().parse_args()
     COMMANDS[args.cmd](args)
 
 
