@@ -50,7 +50,7 @@ def recorded_calls(script: Path, tmp_path: Path) -> list[list[str]]:
 
 
 def test_the_recipes_are_found():
-    assert {"recipe_l18.sh", "recipe_l29.sh", "recipe_variant.sh"} <= {r.name for r in RECIPES}
+    assert {"recipe_l18.sh", "recipe_l30.sh", "recipe_variant.sh"} <= {r.name for r in RECIPES}
 
 
 @pytest.mark.parametrize("script", RECIPES, ids=[r.name for r in RECIPES])

@@ -1,11 +1,12 @@
 #!/bin/sh
-# The recipe of L29, the lever log's best policy (README "Competent policies: the lever log",
-# "The action expert trained longer"): from the shipped L18, 12,500 more Stage-3 steps on the
-# demonstrations that watch 0.4 s first (L19c: teacher forcing 0.1; L21: 0.02; L24 and L29:
-# 0.02 and a moving average of the weights), the target estimator fitted once more on L21's own
-# rollouts between them (L21e), then 240 trials at half the initial action noise. About 2 h on
-# 2 cores with the latent cache warm (its first epoch encodes every window: 10 min more); every
-# step resumes (collect, the estimator round) or is skipped once its policy exists.
+# The recipe of L30, the lever log's best policy (README "Competent policies: the lever log",
+# "The action expert trained longer"): from the shipped L18, 17,500 more Stage-3 steps on the
+# demonstrations that watch 0.4 s first (L19c: teacher forcing 0.1; L21: 0.02; L24, L29 and
+# L30: 0.02 and a moving average of the weights), the target estimator fitted once more on
+# L21's own rollouts between them (L21e), then 240 trials of L29 and of L30 at half the initial
+# action noise. About 2.5 h on 2 cores with the latent cache warm (its first epoch encodes every
+# window: 10 min more); every step resumes (collect, the estimator round) or is skipped once its
+# policy exists.
 set -e
 export MUJOCO_GL=egl HF_HUB_OFFLINE=1
 R=${RUNS:-runs/levers}
@@ -24,5 +25,8 @@ python scripts/lever.py estimator --policy $R/L21/policy --out $R/L21e --rounds 
     --out $R/L24 --steps 2500 --teacher-noise 0.02 --ema 0.999 --cache-dir $C
 [ -f $R/L29/policy/meta.json ] || python scripts/lever.py train $S3 --init $R/L24/policy \
     --out $R/L29 --steps 5000 --teacher-noise 0.02 --ema 0.999 --cache-dir $C
+[ -f $R/L30/policy/meta.json ] || python scripts/lever.py train $S3 --init $R/L29/policy \
+    --out $R/L30 --steps 5000 --teacher-noise 0.02 --ema 0.999 --cache-dir $C
 python scripts/lever.py eval --trials 20 --policy L29_n05_240=$R/L29/policy \
-    --sampler action_noise_scale=0.5 --out $R/eval240 --log $R/log.jsonl
+    --policy L30_n05_240=$R/L30/policy --sampler action_noise_scale=0.5 --out $R/eval240 \
+    --log $R/log.jsonl
