@@ -49,17 +49,12 @@ def recorded_calls(script: Path, tmp_path: Path) -> list[list[str]]:
     return [line.split("\x1f")[:-1] for line in lines]
 
 
-def test_the_recipes_are_found():
-    assert {"recipe_l18.sh", "recipe_l30.sh", "recipe_variant.sh"} <= {r.name for r in RECIPES}
-
-
-@pytest.mark.parametrize("script", RECIPES, ids=[r.name for r in RECIPES])
-def test_a_recipe_calls_its_commands_with_arguments_they_accept(script, tmp_path):
-    calls = recorded_calls(script, tmp_path)
+def refused(script: Path, calls: list[list[str]]) -> list[str]:
+    """The recorded calls that the command line they name refuses (argparse exits on an unknown
+    flag or a missing value); a call to python that is neither lever.py nor dwamlib fails."""
     lever = lever_script().parser()
     dwamlib = dwamlib_parser()
-    assert calls, f"{script.name} called nothing"
-    assert any(c[:1] == ["scripts/lever.py"] for c in calls), f"{script.name} never calls lever.py"
+    out = []
     for call in calls:
         if call[:1] == ["scripts/lever.py"]:
             parse, argv = lever.parse_args, call[1:]
@@ -69,14 +64,30 @@ def test_a_recipe_calls_its_commands_with_arguments_they_accept(script, tmp_path
             raise AssertionError(f"{script.name} calls python with {call}: not a known command")
         try:
             parse(argv)
-        except SystemExit as e:  # argparse's refusal: an unknown flag, a missing value
-            raise AssertionError(f"{script.name}: {' '.join(call)} is refused") from e
+        except SystemExit:
+            out.append(" ".join(call))
+    return out
+
+
+def test_the_recipes_are_found():
+    assert {"recipe_l18.sh", "recipe_l30.sh", "recipe_variant.sh"} <= {r.name for r in RECIPES}
+
+
+@pytest.mark.parametrize("script", RECIPES, ids=[r.name for r in RECIPES])
+def test_a_recipe_calls_its_commands_with_arguments_they_accept(script, tmp_path):
+    calls = recorded_calls(script, tmp_path)
+    assert calls, f"{script.name} called nothing"
+    assert any(c[:1] == ["scripts/lever.py"] for c in calls), f"{script.name} never calls lever.py"
+    assert refused(script, calls) == [], f"{script.name}: these calls are refused"
 
 
 def test_a_flag_the_parser_does_not_know_is_caught(tmp_path):
-    """The check itself can fail: a recipe with a misspelt flag is refused."""
+    """The check itself can fail: of a recipe's two calls, the one with a misspelt flag is
+    refused, the right one is not."""
     bad = tmp_path / "recipe_bad.sh"
-    bad.write_text("python scripts/lever.py eval --policy a=b --out x --trails 20\n")
-    (call,) = recorded_calls(bad, tmp_path)
-    with pytest.raises(SystemExit):
-        lever_script().parser().parse_args(call[1:])
+    bad.write_text(
+        "python scripts/lever.py eval --policy a=b --out x --trials 20\n"
+        "python scripts/lever.py eval --policy a=b --out x --trails 20\n"
+    )
+    calls = recorded_calls(bad, tmp_path)
+    assert refused(bad, calls) == ["scripts/lever.py eval --policy a=b --out x --trails 20"]
