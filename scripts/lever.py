@@ -106,6 +106,7 @@ def train(args) -> None:
     from dwamlib.policy import Policy
     from dwamlib.train import stages
     from dwamlib.train.data import LatentBatcher
+    from dwamlib.train.estimator import ESTIMATOR_PREFIX
 
     torch.set_num_threads(args.threads)
     init = Policy.load(args.init)
@@ -132,7 +133,7 @@ def train(args) -> None:
     if cfg != init.cfg.with_variant(args.variant):
         moved = DynamicWAM(cfg)
         missing, unexpected = moved.load_state_dict(model.state_dict(), strict=False)
-        new = ("action.aux_head.", "action.target_estimator.", "action.target_in.")
+        new = ("action.aux_head.", ESTIMATOR_PREFIX, "action.target_in.")
         if unexpected or any(not k.startswith(new) for k in missing):
             raise SystemExit(f"{args.init} does not fit {cfg}: {missing} {unexpected}")
         model = moved

@@ -444,7 +444,7 @@ ESTIMATOR_FIELDS = (
     "aux_target_latents",
     "aux_target_image_size",
 )
-_ESTIMATOR = "action.target_estimator."
+ESTIMATOR_PREFIX = "action.target_estimator."
 
 
 def grow(policy, seed: int = 0, **fields):
@@ -490,10 +490,10 @@ def grow(policy, seed: int = 0, **fields):
         for b, on in (("net.", cfg.aux_target_latents), ("frame_", cfg.aux_target_frame))
         if not on
     ]
-    skip = tuple(f"{_ESTIMATOR}{b}" for b in skip)
+    skip = tuple(f"{ESTIMATOR_PREFIX}{b}" for b in skip)
     state = {k: v for k, v in state.items() if not (skip and k.startswith(skip))}
     missing, unexpected = model.load_state_dict(state, strict=False)
-    new = (f"{_ESTIMATOR}frame_", f"{_ESTIMATOR}pixel_")
+    new = (f"{ESTIMATOR_PREFIX}frame_", f"{ESTIMATOR_PREFIX}pixel_")
     if unexpected or any(not k.startswith(new) for k in missing):
         raise ValueError(f"the policy does not fit {fields}: {missing} {unexpected}")
     return policy.with_model(model)
@@ -526,8 +526,9 @@ def transplant_estimator(policy, donor):
         cfg = replace(cfg, estimate_shifts=0)  # a sampler setting the new estimator cannot take
     with torch.random.fork_rng(devices=[]):  # every weight is loaded below: the draw is moot
         model = DynamicWAM(cfg)
-    state = {k: v for k, v in policy.model.state_dict().items() if not k.startswith(_ESTIMATOR)}
-    state |= {k: v for k, v in donor.model.state_dict().items() if k.startswith(_ESTIMATOR)}
+    own, theirs = policy.model.state_dict(), donor.model.state_dict()
+    state = {k: v for k, v in own.items() if not k.startswith(ESTIMATOR_PREFIX)}
+    state |= {k: v for k, v in theirs.items() if k.startswith(ESTIMATOR_PREFIX)}
     model.load_state_dict(state)  # strict: every weight from one of the two
     new = policy.with_model(model)
     for k in ("estimator_from", "estimator_round"):  # the estimator's history is the donor's
@@ -542,14 +543,16 @@ def restart_pixel_branch(policy, seed: int = 0):
     """``policy`` (changed in place and returned) with its estimator's pixel branch drawn anew
     from ``seed``, its head zero-started (silent until ``fit`` trains it): the control for a
     branch grown on another view (``grow(aux_target_image_size=...)``), trained from zero on the
-    same data and steps."""
+    same data and steps. The draw forks the global generator: the caller's stream of random
+    numbers is the same whether or not it restarts a branch."""
     from dwamlib.model.dynamicwam import TargetEstimator
 
     est = policy.model.action.target_estimator
     if est is None or est.pixel_net is None:
         raise ValueError("the policy's estimator has no pixel branch (aux_target_pixels)")
-    torch.manual_seed(seed)
-    fresh = TargetEstimator(policy.cfg)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        fresh = TargetEstimator(policy.cfg)
     est.pixel_net.load_state_dict(fresh.pixel_net.state_dict())
     est.pixel_mlp.load_state_dict(fresh.pixel_mlp.state_dict())
     return policy

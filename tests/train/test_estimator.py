@@ -434,7 +434,10 @@ def test_a_restarted_pixel_branch_is_silent_and_drawn_from_its_seed(token_policy
     args = (torch.zeros(2, 0, 1, *a.cfg.latent_grid), None, torch.zeros(2, 8))
     image = torch.rand(2, k, *a.cfg.frame_size)
     assert float(est(*args, image).detach().abs().max()) > 0
+    torch.manual_seed(11)
+    before = torch.get_rng_state()
     restart_pixel_branch(a, seed=3)
+    assert torch.equal(torch.get_rng_state(), before)  # the caller's generator is untouched
     restart_pixel_branch(b, seed=3)
     assert float(est(*args, image).detach().abs().max()) == 0.0
     for x, y in zip(est.parameters(), b.model.action.target_estimator.parameters(), strict=True):
