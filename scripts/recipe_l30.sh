@@ -1,6 +1,7 @@
 #!/bin/sh
-# The recipe of L30, the lever log's best policy (README "Competent policies: the lever log",
-# "The action expert trained longer"): from the shipped L18, 17,500 more Stage-3 steps on the
+# The recipe of L30, where the lever log's action expert levels off (README "Competent policies:
+# the lever log", "The action expert trained longer"; L31, L32 and L30e further are level with
+# it, "Past 17,500 steps ..."): from the shipped L18, 17,500 more Stage-3 steps on the
 # demonstrations that watch 0.4 s first (L19c: teacher forcing 0.1; L21: 0.02; L24, L29 and
 # L30: 0.02 and a moving average of the weights), the target estimator fitted once more on
 # L21's own rollouts between them (L21e), then 240 trials of L29 and of L30 at half the initial
