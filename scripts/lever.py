@@ -373,6 +373,7 @@ def token(args) -> None:
             target_norm=norm,
             max_seconds=args.max_seconds,
             partial=args.partial,
+            near=args.near,
             visual_shift=args.visual_shift,
         )
         if args.visual_shift or args.tasks != "all":
@@ -479,7 +480,9 @@ def estimator(args) -> None:
             if demos is None and not parts:
                 raise SystemExit("--prefit fits on --data or --records: give one")
             pool = EstimatorRecords.cat(parts + ([demos] if demos is not None else []))
-            rep = fit_estimator(policy, pool, steps=args.steps, lr=args.lr, shift=args.shift)
+            rep = fit_estimator(
+                policy, pool, steps=args.steps, lr=args.lr, shift=args.shift, jitter=args.jitter
+            )
             policy.save(folder, {"estimator_round": -1, "estimator_from": args.policy})
             report["prefit"] = {k: v for k, v in rep.items() if k != "losses"}
             print("prefit", json.dumps(report["prefit"]), flush=True)
@@ -505,7 +508,9 @@ def estimator(args) -> None:
             atomic_write_json(report_path, report)
         parts.append(rollout_records(recs))
         pool = EstimatorRecords.cat(parts + ([demos] if demos is not None else []))
-        rep = fit_estimator(policy, pool, steps=args.steps, lr=args.lr, shift=args.shift)
+        rep = fit_estimator(
+            policy, pool, steps=args.steps, lr=args.lr, shift=args.shift, jitter=args.jitter
+        )
         policy.save(folder, {"estimator_round": r, "estimator_from": args.policy})
         report[str(r)] = {"rollouts": info, **{k: v for k, v in rep.items() if k != "losses"}}
         print(r, json.dumps(report[str(r)]), flush=True)
@@ -837,6 +842,14 @@ def parser() -> argparse.ArgumentParser:
         help="also the estimate with the true position, and with the true velocity, in its place",
     )
     k.add_argument(
+        "--near",
+        type=float,
+        default=None,
+        metavar="M",
+        help="also the truth in the token at the queries whose target lies within M m of the grip "
+        "point alone, and beyond it alone",
+    )
+    k.add_argument(
         "--hold-start",
         type=float,
         help="the policies first hold their start pose this many s (Policy.with_hold_start)",
@@ -902,6 +915,13 @@ def parser() -> argparse.ArgumentParser:
         help="the pixel branch also reads the K past head frames (ModelConfig.aux_target_past)",
     )
     e.add_argument("--shift", type=int, default=4, help="random-shift augmentation (pixels)")
+    e.add_argument(
+        "--jitter",
+        type=float,
+        default=0.0,
+        help="colour-jitter augmentation of the pixel branch's frames, this strength "
+        "(utils.augment.colour_jitter; 0: none)",
+    )
     e.add_argument(
         "--image-size",
         type=int,

@@ -477,14 +477,16 @@ def target_norm_of(policy) -> Normalizer:
 
 class EstimateProbe:
     """Wraps a token policy's ``TargetEstimator`` while it drives: at every query it records the
-    truth (the environment's target state relative to the grip point, standardised with
-    ``norm``) beside the estimate, with ``keep_inputs`` also the estimator's inputs (for
-    ``dwamlib.train.estimator``), and with ``oracle`` returns the truth plus N(0, noise^2)
-    instead of the estimate; with ``truth_fields`` (indices into ``AUX_TARGET_FIELDS``) it
-    returns the estimate with those fields replaced by the truth (which of the estimate's errors
-    cost the grasps?), with ``truth_queries`` = n only at each episode's first n queries (is it
-    the first query's error?). ``install()`` / ``remove()`` swap it in and out; set ``env`` to the
-    episode's environment before it runs."""
+    truth (the environment's target state relative to the grip point, standardised with ``norm``)
+    beside the estimate, with ``keep_inputs`` also the estimator's inputs (for
+    ``dwamlib.train.estimator``), and with ``oracle`` returns the truth plus N(0, noise^2) instead
+    of the estimate; with ``truth_fields`` (indices into ``AUX_TARGET_FIELDS``) it returns the
+    estimate with those fields replaced by the truth (which of the estimate's errors cost the
+    grasps?), with ``truth_queries`` = n only at each episode's first n queries (is it the first
+    query's error?), and with ``truth_range`` = (lo, hi) m the truth in every field at the queries
+    whose target lies that far from the grip point alone (is it the estimate of the final approach,
+    where the arm hides the target from the head camera?). ``install()`` / ``remove()`` swap it in
+    and out; set ``env`` to the episode's environment before it runs."""
 
     def __init__(
         self,
@@ -497,6 +499,7 @@ class EstimateProbe:
         keep_inputs: bool = False,
         truth_fields: tuple[int, ...] = (),
         truth_queries: int = 0,
+        truth_range: tuple[float, float] | None = None,
     ):
         import torch
 
@@ -510,6 +513,15 @@ class EstimateProbe:
             raise ValueError("an oracle probe returns the truth in every field: no truth_fields")
         if self.truth_queries < 0:
             raise ValueError(f"truth_queries must be >= 0 (0: every query), got {truth_queries!r}")
+        if truth_range is not None:
+            if oracle or self.truth_fields:
+                raise ValueError("truth_range replaces every field by range: no oracle or fields")
+            lo, hi = truth_range
+            if not 0 <= lo < hi:
+                raise ValueError(
+                    f"truth_range must be (lo, hi) m with 0 <= lo < hi, got {truth_range}"
+                )
+        self.truth_range = truth_range
         self.rng = np.random.default_rng(seed)
         self._env, self.episode_queries = None, 0
         self.rows: list[tuple[float, np.ndarray, np.ndarray]] = []  # (time, truth, estimate)
@@ -538,7 +550,8 @@ class EstimateProbe:
 
         from dwamlib.fr3 import relative_target
 
-        truth = self.norm.normalise(relative_target(self.env.privileged_state())[None])
+        rel = relative_target(self.env.privileged_state())
+        truth = self.norm.normalise(rel[None])
         if self.oracle:
             est = torch.as_tensor(
                 truth + self.noise * self.rng.standard_normal(truth.shape), dtype=torch.float32
@@ -550,6 +563,10 @@ class EstimateProbe:
                 est = est.detach().clone()
                 f = self.truth_fields
                 est[0, f] = torch.as_tensor(truth[0, f], dtype=est.dtype, device=est.device)
+            if self.truth_range is not None:
+                lo, hi = self.truth_range
+                if lo <= float(np.linalg.norm(rel[:3])) < hi:
+                    est = torch.as_tensor(truth, dtype=est.dtype).to(est.device)
         self.episode_queries += 1
         self.rows.append((self.env.time, truth[0], est[0].detach().cpu().numpy()))
         if self.keep_inputs:
@@ -645,6 +662,7 @@ def target_token_study(
     target_norm: Normalizer | None = None,
     max_seconds: float = 8.0,
     partial: bool = False,
+    near: float | None = None,
     visual_shift: str | None = None,
 ) -> dict:
     """A token policy's learned estimate in closed loop against the truth, and its success with
@@ -656,7 +674,10 @@ def target_token_study(
     {"partial": {"position": block, "velocity": block, "velocity_first": block}}: the estimate
     with the true position (its velocity kept), with the true velocity (its position kept), and
     with the true velocity at each episode's first query alone (at t = 0 no history exists yet),
-    so the study tells which of the errors costs the grasps. A block has successes, trials, sr,
+    so the study tells which of the errors costs the grasps; with ``near`` = r (m) also
+    {"near": {"within": block, "beyond": block}}: the truth in the token at the queries whose
+    target lies within r of the grip point alone, and at those beyond it alone (which part of
+    the approach the estimate's errors cost). A block has successes, trials, sr,
     and the estimate's errors as ``EstimateProbe.errors`` gives them (``error_std``,
     ``position_cm``, and per query time ``position_cm_by_time``, ``velocity_cm_s_by_time``,
     ``along_cm_by_time``)."""
@@ -668,7 +689,9 @@ def target_token_study(
     norm = target_norm or target_norm_of(policy)
     seeds_ = [EVAL_SEED_OFFSET + i for i in range(seeds)]
 
-    def run(name: str, oracle: bool, noise: float, fields: tuple[int, ...] = (), queries=0):
+    def run(
+        name: str, oracle: bool, noise: float, fields: tuple[int, ...] = (), queries=0, rng=None
+    ):
         seed = int(1000 * noise) + 1
         probe = EstimateProbe(
             policy,
@@ -678,6 +701,7 @@ def target_token_study(
             seed=seed,
             truth_fields=fields,
             truth_queries=queries,
+            truth_range=rng,
         )
         wins, trials = run_with_probe(
             policy, probe, tasks, seeds_, max_seconds, visual_shift, desc=f"token {name}"
@@ -694,5 +718,10 @@ def target_token_study(
             "velocity": run("true velocity", False, 0.0, (3, 4, 5)),
             # each episode's first query alone (without Policy.hold_start: t = 0, no history yet)
             "velocity_first": run("true velocity first", False, 0.0, (3, 4, 5), 1),
+        }
+    if near is not None:
+        out["near"] = {
+            "within": run(f"truth within {near} m", False, 0.0, rng=(0.0, near)),
+            "beyond": run(f"truth beyond {near} m", False, 0.0, rng=(near, float("inf"))),
         }
     return out

@@ -27,7 +27,7 @@ import torch
 
 from dwamlib.fr3 import CONTROL_DT
 from dwamlib.model.inputs import Normalizer
-from dwamlib.utils.augment import shift_crop
+from dwamlib.utils.augment import colour_jitter, shift_crop
 
 # seeds of estimator rollouts: apart from the demonstrations' (0..) and the evaluation's (10000..)
 ESTIMATOR_SEED_OFFSET = 20000
@@ -381,7 +381,7 @@ def _mse(est, recs: EstimatorRecords, idx: torch.Tensor, batch: int = 256) -> fl
 def fit(policy, records: EstimatorRecords, **kw) -> dict:
     """Train the token ``policy``'s estimator alone on ``records`` (``fit_target_estimator``
     and its keywords: ``steps``, ``batch``, ``lr``, ``held_out``, ``seed``, ``shift``,
-    ``progress``); the policy is changed in place."""
+    ``jitter``, ``progress``); the policy is changed in place."""
     est = policy.model.action.target_estimator
     if est is None:
         raise ValueError("the policy has no target-estimate token (aux_target_mode 'token')")
@@ -398,12 +398,15 @@ def fit_target_estimator(
     held_out: float = 0.1,
     seed: int = 0,
     shift: int = 4,
+    jitter: float = 0.0,
     progress: bool = True,
 ) -> dict:
     """Train a ``TargetEstimator`` (a policy's, ``fit``, or one on its own: a probe's) with
     AdamW on the MSE to the standardised truth of ``records``, keeping the episodes of a
     ``held_out`` share aside. Records with images are augmented by random shifts of up to
-    ``shift`` pixels (the target and the grip point move together in the frame). Returns
+    ``shift`` pixels (the target and the grip point move together in the frame) and, with
+    ``jitter``, by ``colour_jitter`` of that strength (one draw for a sample's frames: a lever
+    against the scenes' lights and colours, issue 15). Returns
     {"train_mse": [before, after], "held_out_mse": [before, after], "losses"}."""
     from tqdm.auto import tqdm
 
@@ -420,7 +423,10 @@ def fit_target_estimator(
     for _ in tqdm(range(steps), desc="estimator", disable=not progress):
         idx = torch.randint(len(train), (min(batch, len(train)),), generator=g)
         r = records[train[idx]]
-        loss = (est(r.cond, r.frame, r.state, r.pixels(shift, g)) - r.truth).pow(2).mean()
+        image = r.pixels(shift, g)
+        if image is not None and jitter:
+            image = colour_jitter(image, jitter, g)
+        loss = (est(r.cond, r.frame, r.state, image) - r.truth).pow(2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()

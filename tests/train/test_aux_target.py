@@ -161,7 +161,7 @@ def test_the_token_study_feeds_the_truth_and_measures_the_estimate(token_batcher
     assert "aux_norm" in policy.meta
     folder = policy.save(tmp_path / "p")
     out = target_token_study(
-        folder, ["line_cube"], seeds=1, noises=(0.0, 0.5), max_seconds=1.0, partial=True
+        folder, ["line_cube"], seeds=1, noises=(0.0, 0.5), max_seconds=1.0, partial=True, near=10.0
     )
     learned, exact, noisy = out["learned"], out["oracle"]["0.0"], out["oracle"]["0.5"]
     assert exact["error_std"] == pytest.approx(0.0, abs=1e-6) and exact["position_cm"] < 1e-4
@@ -178,6 +178,16 @@ def test_the_token_study_feeds_the_truth_and_measures_the_estimate(token_batcher
     assert noisy["error_std"] == pytest.approx(0.5, rel=0.35)
     assert learned["error_std"] > 0.05  # five steps do not make an estimator
     assert learned["trials"] == 1 and set(learned["position_cm_by_time"]) >= {"0.00", "0.80"}
+    # the truth by range: every query lies within 10 m (the truth throughout), none beyond (the
+    # estimate throughout, as the learned run drives)
+    within, beyond = out["near"]["within"], out["near"]["beyond"]
+    assert within["position_cm"] < 1e-4 and max(within["velocity_cm_s_by_time"].values()) < 1e-4
+    assert beyond["position_cm_by_time"] == pytest.approx(learned["position_cm_by_time"])
+    from dwamlib.eval.diagnostics import EstimateProbe, target_norm_of
+
+    for bad in (dict(truth_range=(0.1, 0.05)), dict(truth_range=(0, 1), oracle=True)):
+        with pytest.raises(ValueError, match="truth_range"):
+            EstimateProbe(policy, target_norm_of(policy), **bad)
     head = token_batcher.cfg.from_dict({**token_batcher.cfg.to_dict(), "aux_target_mode": "head"})
     with pytest.raises(ValueError, match="no target-estimate token"):
         target_token_study(token_batcher.policy(DynamicWAM(head)), ["line_cube"], 1)

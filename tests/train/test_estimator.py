@@ -119,6 +119,15 @@ def test_a_grown_pixel_branch_starts_silent_and_records_keep_the_frames(token_po
     # the fit's shifted frames: the uint8 frames shifted, then made float, by the same draws
     shifted = recs.pixels(4, torch.Generator().manual_seed(0))
     assert torch.equal(shifted, random_shift(img, 4, torch.Generator().manual_seed(0)))
+    # the fit's colour jitter reaches the branch: the same seed without it fits other weights
+    plain, again, jittered = (grow(policy, aux_target_pixels=True) for _ in range(3))
+    many = EstimatorRecords.cat([recs] * 4)
+    for p, jitter in ((plain, 0.0), (again, 0.0), (jittered, 0.4)):
+        fit(p, many, steps=5, held_out=0.25, jitter=jitter, progress=False)
+    a, a2, b = (
+        p.model.action.target_estimator.pixel_mlp[0].weight for p in (plain, again, jittered)
+    )
+    assert torch.equal(a, a2) and not torch.allclose(a, b)
     with pytest.raises(ValueError, match="not estimator branches"):
         grow(policy, chunk=8)
 
@@ -208,7 +217,7 @@ def test_the_lever_scripts_estimator_caches_the_training_windows_latents(
         threads=1, data=str(demo_root), windows=1, cache_dir=str(cache), pixels=False,
         past=False, shift=4, visual_shift=None, hold_start=None, records=[], first_seed=None,
         no_state=False, only_pixels=False, every_step=None, every_tick=None, approach_only=False,
-        image_size=None, restart_pixels=False, prefit=False,
+        image_size=None, restart_pixels=False, prefit=False, jitter=0.0,
     )  # fmt: skip
     lever.estimator(args)
     again = LatentBatcher.for_policy(
