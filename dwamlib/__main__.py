@@ -111,8 +111,15 @@ def _parser() -> argparse.ArgumentParser:
     )
     rer.add_argument("--data", required=True, help="the dataset to re-render")
     rer.add_argument("--out", required=True, help="the new dataset's folder (resumed if present)")
-    rer.add_argument("--image-size", type=POSITIVE_INT, required=True, help="square resolution")
+    rer.add_argument("--image-size", type=POSITIVE_INT, default=None, help="square resolution")
     rer.add_argument("--cameras", default=None, help="comma-separated (default: the recorded)")
+    rer.add_argument(
+        "--add-camera",
+        default=None,
+        metavar="CAMERAS",
+        help="comma-separated cameras the dataset did not record (e.g. wrist), rendered at its "
+        "size beside its episodes, which stay as they are (dataset.rerender.add_cameras)",
+    )
     rer.add_argument(
         "--workers", type=POSITIVE_INT, default=None, help="processes (default: all cores)"
     )
@@ -289,15 +296,24 @@ def main(argv: list[str] | None = None) -> int:
             f"successful; {summary['collected']} new, {summary['skipped']} already there)"
         )
     elif args.command == "rerender":
-        from dwamlib.dataset.rerender import rerender_dataset
+        from dwamlib.dataset.rerender import add_cameras, rerender_dataset
 
-        summary = rerender_dataset(
-            args.data,
-            args.out,
-            (args.image_size, args.image_size),
-            cameras=None if args.cameras is None else tuple(args.cameras.split(",")),
-            workers=args.workers,
-        )
+        if (args.add_camera is None) == (args.image_size is None):
+            raise SystemExit("rerender: give --image-size (frames at a new size) or --add-camera")
+        if args.add_camera is not None:
+            if args.cameras is not None:
+                raise SystemExit("rerender: --add-camera keeps the recorded cameras: no --cameras")
+            summary = add_cameras(
+                args.data, args.out, tuple(args.add_camera.split(",")), workers=args.workers
+            )
+        else:
+            summary = rerender_dataset(
+                args.data,
+                args.out,
+                (args.image_size, args.image_size),
+                cameras=None if args.cameras is None else tuple(args.cameras.split(",")),
+                workers=args.workers,
+            )
         print(
             f"{summary['episodes']} episodes in {summary['out']} ({summary['rendered']} "
             "rendered now, the rest already there)"

@@ -189,8 +189,10 @@ class Policy(StartHold):
 
     @property
     def cameras(self) -> tuple[str, ...]:
-        """The cameras a query reads (``ModelConfig.views``; the head camera first)."""
-        return self.cfg.views
+        """The cameras a query reads (``ModelConfig.views``, the head camera first; and the wrist
+        camera where only the pixel estimator reads it, ``aux_target_wrist``)."""
+        views = self.cfg.views
+        return views + (("wrist",) if self.cfg.aux_target_wrist and "wrist" not in views else ())
 
     # shift: the sigma schedule's (the paper's 5); at inference it spaces the Euler steps, but
     # a policy trained on from here also draws its training sigmas with it

@@ -425,6 +425,8 @@ def estimator(args) -> None:
         grown.update(aux_target_state=False)
     if args.only_pixels:  # the pixel branch alone: the latent and frame branches go
         grown.update(aux_target_latents=False, aux_target_frame=False)
+    if args.wrist:  # a zero-started branch on the wrist camera's frame beside the pixel branch
+        grown.update(aux_target_wrist=True)
     if args.image_size:  # a new pixel branch on a finer head view
         grown.update(aux_target_image_size=(args.image_size, args.image_size))
     if grown:
@@ -915,6 +917,13 @@ def parser() -> argparse.ArgumentParser:
         help="the pixel branch also reads the K past head frames (ModelConfig.aux_target_past)",
     )
     e.add_argument("--shift", type=int, default=4, help="random-shift augmentation (pixels)")
+    e.add_argument(
+        "--wrist",
+        action="store_true",
+        help="grow a branch on the wrist camera's frame beside the pixel branch "
+        "(ModelConfig.aux_target_wrist; --data must hold the wrist camera: python -m dwamlib "
+        "rerender --add-camera wrist)",
+    )
     e.add_argument(
         "--jitter",
         type=float,

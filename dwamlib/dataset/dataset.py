@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import os
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +28,9 @@ class BatchConfig:
     future_frames: int = 4  # future frames of the cameras for the video target
     future_stride: int = 4  # policy steps between future frames
     cameras: tuple[str, ...] = ("head",)  # the views handed to the model (ModelConfig.views)
+    # the wrist camera's current frame too, for a pixel estimator that reads it
+    # (ModelConfig.aux_target_wrist; the batch's "wrist")
+    wrist: bool = False
 
     def __post_init__(self) -> None:
         for name in ("chunk", "future_stride"):
@@ -95,6 +98,13 @@ class DemoDataset:
             return self._cache[i]
         name = self.entries[i]["name"]
         ep = load_episode(self.root / "episodes" / f"{name}.npz")
+        added = self.root / "views" / f"{name}.npz"  # cameras added later (rerender.add_cameras)
+        if added.exists():
+            with np.load(added, allow_pickle=False) as z:
+                extra = {k[len("image_") :]: z[k] for k in z.files if k.startswith("image_")}
+            if any(len(v) != len(ep) for v in extra.values()):
+                raise ValueError(f"{added}: its frames do not match the episode's {len(ep)} steps")
+            ep = replace(ep, images={**ep.images, **extra})
         em = EpisodeMotion.load(self.root / "motion" / f"{name}.npz", self.motion_cfg)
         if len(em) != len(ep):
             raise ValueError(f"{name}: motion has {len(em)} steps, the episode {len(ep)}")
@@ -249,6 +259,7 @@ def make_batch(
         actions (B, H, 8) float32          the chunk a_t..a_{t+H-1}, the last action repeated
         action_mask (B, H) bool            False where the chunk ran past the episode's end
         future (B, F, V, H, W, 3) uint8    the cameras' frames at t + stride, ..., t + F stride
+        wrist (B, H, W, 3) uint8           the wrist camera's current frames (``cfg.wrist`` only)
         instruction, task: lists of str; episode, step: (B,) int64
     """
     out: dict[str, list] = {
@@ -289,6 +300,13 @@ def make_batch(
         out["action_mask"].append(idx < n)
         fut = np.minimum(t + cfg.future_stride * np.arange(1, cfg.future_frames + 1), n - 1)
         out["future"].append(np.stack([ep.images[c][fut] for c in cfg.cameras], axis=1))
+        if cfg.wrist:
+            if "wrist" not in ep.images:
+                raise ValueError(
+                    f"episode {i} of {dataset.root} has no wrist camera frames (recorded: "
+                    f"{sorted(ep.images)}): python -m dwamlib rerender --add-camera wrist"
+                )
+            out.setdefault("wrist", []).append(ep.images["wrist"][t])
         out["instruction"].append(ep.instruction)
         out["task"].append(ep.task)
         out["episode"].append(i)

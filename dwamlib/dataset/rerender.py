@@ -153,3 +153,81 @@ def rerender_dataset(
     new = manifest | dict(image_size=list(size), cameras=list(cameras), rerendered_from=str(src))
     atomic_write_json(out / "manifest.json", new)
     return {"episodes": len(manifest["episodes"]), "rendered": len(jobs), "out": str(out)}
+
+
+VIEWS_DIR = "views"  # an added camera's frames, one file per episode (``add_cameras``)
+
+
+def _add_cameras_work(job: tuple) -> str:
+    src, dst, size, cameras = job
+    ep = load_episode(src)
+    arrays = {f"image_{c}": rerender(ep, c, size) for c in cameras}
+    tmp = dst.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, dst)  # atomic: a crash never leaves a half-written file
+    return str(dst)
+
+
+def add_cameras(
+    src: str | os.PathLike,
+    out: str | os.PathLike,
+    cameras: Sequence[str] = ("wrist",),
+    *,
+    workers: int | None = None,
+    progress: bool = True,
+) -> dict:
+    """The dataset ``src`` with ``cameras`` it did not record (e.g. the wrist camera on the FR3
+    hand) rendered from its ``qpos`` at its own frame size into ``out``, without copying or
+    changing its episodes: ``out``'s episode and motion files link to ``src``'s, the new
+    cameras' frames lie in ``out/views/<episode>.npz`` and join each episode's images when
+    ``DemoDataset`` loads it. So the episodes keep their digests, and the latents cached for
+    ``src``'s training windows serve ``out``'s (``LatentBatcher(cache_dir=...)``): a pixel
+    estimator that reads the wrist camera (``ModelConfig.aux_target_wrist``) trains on the
+    demonstrations already encoded. Resumable; the manifest is written last. Returns
+    {"episodes", "rendered", "out"}."""
+    from tqdm.auto import tqdm
+
+    from dwamlib.dataset.collect import _pool_context
+
+    src, out = Path(src).resolve(), Path(out)
+    mpath = src / "manifest.json"
+    if not mpath.exists():
+        raise FileNotFoundError(f"{mpath} not found: {src} is not a dwamlib dataset")
+    if out.resolve() == src:
+        raise ValueError("out must be another folder than the dataset it adds cameras to")
+    manifest = json.loads(mpath.read_text())
+    cameras = tuple(cameras)
+    have = [c for c in cameras if c in manifest["cameras"]]
+    if have or not cameras:
+        raise ValueError(f"{src} records the cameras {manifest['cameras']}: add others, got {have}")
+    size = tuple(int(v) for v in manifest["image_size"])
+    for sub in ("episodes", "motion", VIEWS_DIR):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    jobs = []
+    for e in manifest["episodes"]:
+        name = f"{e['name']}.npz"
+        for sub in ("episodes", "motion"):
+            link = out / sub / name
+            if not link.exists():
+                link.symlink_to((src / sub / name).resolve())
+        if not (out / VIEWS_DIR / name).exists():
+            jobs.append((src / "episodes" / name, out / VIEWS_DIR / name, size, cameras))
+    n = workers or os.cpu_count() or 1
+    bar = tqdm(total=len(jobs), desc=f"render {','.join(cameras)}", disable=not progress)
+    if n == 1 or len(jobs) <= 1:
+        for j in jobs:
+            _add_cameras_work(j)
+            bar.update()
+    else:
+        with _pool_context().Pool(n) as pool:
+            for _ in pool.imap_unordered(_add_cameras_work, jobs, chunksize=4):
+                bar.update()
+    bar.close()
+    for extra in ("descriptor_stats.json", "collect.json"):
+        if (src / extra).exists():
+            shutil.copyfile(src / extra, out / extra)
+    new = manifest | dict(
+        cameras=[*manifest["cameras"], *cameras], added_cameras=list(cameras), cameras_from=str(src)
+    )
+    atomic_write_json(out / "manifest.json", new)
+    return {"episodes": len(manifest["episodes"]), "rendered": len(jobs), "out": str(out)}

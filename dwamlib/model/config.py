@@ -141,6 +141,13 @@ class ModelConfig:
     # (False, with the pixel branch: the estimate is the pixels' alone; the latents of the flow
     # renderings also show the expert's arm chasing the target, the same shortcut as the state)
     aux_target_latents: bool = True
+    # with the pixel branch: a fourth branch, zero-started, on the wrist camera's current frame
+    # (mounted on the FR3 hand, ``make_env(wrist_camera=True)``), resized to the head view's
+    # size in the estimator's frame and read after its channels (``WAMInputs.image``'s last
+    # three): in the final approach the arm hides the target from the head camera while the
+    # wrist camera sees it large and centred between the fingers. Only the estimator reads it;
+    # the VAE's observation keeps ``views`` (a lever of issue 15, not in the paper)
+    aux_target_wrist: bool = False
     # with the "token": a direct path from the state and the token's target to the chunk (a lever
     # of issue 15, not in the paper): an MLP of this width (0: none) regresses the mean chunk
     # from the robot state, the target the token reads and the instruction's mean embedding, and
@@ -247,6 +254,11 @@ class ModelConfig:
                 "aux_target_image_size",
                 f"the pixel branch folds its {fh}x{fw} frame into {r}x{r} cells: both must divide",
             )
+        need(
+            not self.aux_target_wrist or self.aux_target_pixels,
+            "aux_target_wrist",
+            "the wrist frame joins the estimator's pixel branch's input: needs aux_target_pixels",
+        )
         need(
             not self.aux_target_past or self.aux_target_pixels,
             "aux_target_past",

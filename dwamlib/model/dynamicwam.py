@@ -110,7 +110,8 @@ class TargetEstimator(nn.Module):
     branches on the current frame's latent (``aux_target_frame``) and on the pixels of the
     current and past head frames (``aux_target_pixels``, ``aux_target_past``) add to it; with
     ``aux_target_latents`` off the latents' branch goes, and ``aux_target_state`` decides
-    whether the branches also read the robot state."""
+    whether the branches also read the robot state; ``aux_target_wrist`` adds a branch on the
+    wrist camera's frame."""
 
     def __init__(self, cfg: ModelConfig, width: int = 64):
         super().__init__()
@@ -142,37 +143,15 @@ class TargetEstimator(nn.Module):
         # ``aux_target_pixels``: a third branch on the observation frame's pixels (CoordConv:
         # the pixel coordinates join the colour channels, so position is easy to read out) and
         # the robot state, zero-started as the second
-        self.pixel_net = None
+        self.pixel_net = self.wrist_net = None
         if cfg.aux_target_pixels:
-            fh, fw = cfg.estimator_frame_size
-            # the current frame (and with ``aux_target_past`` the K past head frames) + 2 coords;
-            # the shape of ``scripts/probe.py``'s regressor: three stride-2 convolutions, two
-            # more at 1/8 of the frame (a sub-pixel displacement between the frames must
-            # survive); a frame of 128 px or more is first folded into 2 x 2 (4 x 4, ...) cells
-            # of pixels along channels (``pixel_fold``), losslessly, so the convolutions run on
-            # the grid of a 64 px frame: the finer view at little more cost
+            # the current frame (and with ``aux_target_past`` the K past head frames) + 2 coords
             cin = 3 * (1 + (cfg.history_count if cfg.aux_target_past else 0)) + 2
-            r = pixel_fold(cfg.estimator_frame_size)
-            fold = [nn.PixelUnshuffle(r)] if r > 1 else []
-            self.pixel_net = nn.Sequential(
-                *fold,
-                nn.Conv2d(cin * r * r, 64, 3, 2, 1),
-                nn.GELU(),
-                nn.Conv2d(64, 64, 3, 2, 1),
-                nn.GELU(),
-                nn.Conv2d(64, 64, 3, 2, 1),
-                nn.GELU(),
-                nn.Conv2d(64, 128, 3, 1, 1),
-                nn.GELU(),
-                nn.Conv2d(128, 128, 3, 1, 1),
-                nn.GELU(),
-                nn.Flatten(),
-            )
-            fh, fw = -(-fh // r), -(-fw // r)
-            for _ in range(3):  # three stride-2 convolutions
-                fh, fw = (fh + 1) // 2, (fw + 1) // 2
-            flat = 128 * fh * fw
+            self.pixel_net, flat = _pixel_trunk(cin, cfg.estimator_frame_size)
             self.pixel_mlp = _silent_head(flat + self.state_in, 4 * width, cfg.aux_target_size)
+            if cfg.aux_target_wrist:  # a fourth on the wrist camera's frame, zero-started too
+                self.wrist_net, flat = _pixel_trunk(3 + 2, cfg.estimator_frame_size)
+                self.wrist_mlp = _silent_head(flat + self.state_in, 4 * width, cfg.aux_target_size)
 
     def _with_state(self, feat: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         return torch.cat([feat, state.to(feat)], dim=-1) if self.state_in else feat
@@ -187,8 +166,8 @@ class TargetEstimator(nn.Module):
         """The estimate (B, aux_target_size) from the condition latents (B, C, Fc, h, w); with
         ``aux_target_frame`` also the frame's own latent (B, C, 1, h, w) and the state (B, S);
         with ``aux_target_pixels`` also the observation frame (B, 3, H', W'; with
-        ``aux_target_past`` (B, 3 (1 + K), H', W'), ``ObservationEncoder.frame_image``) and the
-        state."""
+        ``aux_target_past`` (B, 3 (1 + K), H', W'), with ``aux_target_wrist`` three channels more,
+        the wrist frame's; ``ObservationEncoder.frame_image``) and the state."""
         b, c, f, h, w = cond_latents.shape
         if self.net is not None:
             out = self.net(cond_latents.reshape(b, c * f, h, w))
@@ -209,11 +188,47 @@ class TargetEstimator(nn.Module):
             xs = torch.linspace(-1, 1, iw, device=image.device, dtype=image.dtype)
             grid = torch.stack(torch.meshgrid(ys, xs, indexing="ij"))[None]
             grid = grid.expand(len(copies), -1, -1, -1)
-            feat = self.pixel_net(torch.cat([copies - 0.5, grid], dim=1))  # centred colours
-            s = len(copies) // n
-            pix = self.pixel_mlp(self._with_state(feat, state.repeat(s, 1)))
-            out = out + pix.reshape(s, n, -1).mean(0)
+            s, states = len(copies) // n, state.repeat(len(copies) // n, 1)
+            branches = [(self.pixel_net, self.pixel_mlp, copies)]
+            if self.wrist_net is not None:  # the wrist frame: the input's last three channels
+                branches = [
+                    (self.pixel_net, self.pixel_mlp, copies[:, :-3]),
+                    (self.wrist_net, self.wrist_mlp, copies[:, -3:]),
+                ]
+            for net, mlp, x in branches:
+                feat = net(torch.cat([x - 0.5, grid], dim=1))  # centred colours
+                out = out + mlp(self._with_state(feat, states)).reshape(s, n, -1).mean(0)
         return out
+
+
+def _pixel_trunk(cin: int, size: tuple[int, int]) -> tuple[nn.Sequential, int]:
+    """A pixel branch's convolutions on a (cin, H, W) input and their flattened output size: the
+    shape of ``scripts/probe.py``'s regressor, three stride-2 convolutions and two more at 1/8 of
+    the frame (a sub-pixel displacement between frames must survive); a frame of 128 px or more
+    is first folded into 2 x 2 (4 x 4, ...) cells of pixels along channels (``pixel_fold``),
+    losslessly, so the convolutions run on the grid of a 64 px frame: the finer view at little
+    more cost."""
+    fh, fw = size
+    r = pixel_fold(size)
+    fold = [nn.PixelUnshuffle(r)] if r > 1 else []
+    net = nn.Sequential(
+        *fold,
+        nn.Conv2d(cin * r * r, 64, 3, 2, 1),
+        nn.GELU(),
+        nn.Conv2d(64, 64, 3, 2, 1),
+        nn.GELU(),
+        nn.Conv2d(64, 64, 3, 2, 1),
+        nn.GELU(),
+        nn.Conv2d(64, 128, 3, 1, 1),
+        nn.GELU(),
+        nn.Conv2d(128, 128, 3, 1, 1),
+        nn.GELU(),
+        nn.Flatten(),
+    )
+    fh, fw = -(-fh // r), -(-fw // r)
+    for _ in range(3):  # three stride-2 convolutions
+        fh, fw = (fh + 1) // 2, (fw + 1) // 2
+    return net, 128 * fh * fw
 
 
 def shifted_copies(images: torch.Tensor, pixels: int) -> torch.Tensor:

@@ -250,29 +250,57 @@ class ObservationEncoder:
             raise ValueError(f"the views {list(self.cfg.views)} differ in size: {sorted(sizes)}")
         return np.stack([np.asarray(images[c]) for c in self.cfg.views])[None]
 
-    def frame_image(self, views: np.ndarray, past_rgb: np.ndarray | None = None) -> torch.Tensor:
+    def wrist_view(self, images) -> np.ndarray | None:
+        """The wrist camera's current frame (1, H, W, 3) from a camera -> frame dict where the
+        pixel estimator reads it (``aux_target_wrist``), else None."""
+        if not self.cfg.aux_target_wrist:
+            return None
+        if not isinstance(images, dict) or "wrist" not in images:
+            got = list(images) if isinstance(images, dict) else type(images).__name__
+            raise ValueError(
+                "the pixel estimator reads the wrist camera (ModelConfig.aux_target_wrist): "
+                f"pass a camera -> frame dict with 'wrist' (got {got})"
+            )
+        return np.asarray(images["wrist"])[None]
+
+    def frame_image(
+        self,
+        views: np.ndarray,
+        past_rgb: np.ndarray | None = None,
+        wrist: np.ndarray | None = None,
+    ) -> torch.Tensor:
         """The observation frame of (B, V, H, W, 3) uint8 current views (a single-view model also
         takes (B, H, W, 3)) as the pixel estimator reads it: (B, 3, H', W') in [0, 1]. With
         ``aux_target_past`` the K past head frames ``past_rgb`` (B, K, H, W, 3) uint8 (the
         history's interval starts, ``MotionObservation.past_rgb``), resized to the frame, follow
-        along channels: (B, 3 (1 + K), H', W')."""
+        along channels: (B, 3 (1 + K), H', W'); with ``aux_target_wrist`` the wrist camera's
+        current frames ``wrist`` (B, H, W, 3) uint8, resized to the frame, come last."""
         cfg = self.cfg
         frame = compose_views(_current_views(views, cfg), cfg, cfg.aux_target_image_size)
-        cur = _to_tensor(frame[:, None])[:, 0]
-        if not self.cfg.aux_target_past:
-            return cur
-        k = self.cfg.history_count
-        if past_rgb is None or np.ndim(past_rgb) != 5 or np.shape(past_rgb)[1] != k:
-            got = None if past_rgb is None else np.shape(past_rgb)
-            raise ValueError(
-                "the pixel estimator reads the K past head frames (ModelConfig.aux_target_past): "
-                f"past_rgb must be (B, K={k}, H, W, 3) uint8 (MotionHistory(keep_rgb=True)), "
-                f"got {got}"
+        parts = [_to_tensor(frame[:, None])[:, 0]]
+        if cfg.aux_target_past:
+            k = cfg.history_count
+            if past_rgb is None or np.ndim(past_rgb) != 5 or np.shape(past_rgb)[1] != k:
+                got = None if past_rgb is None else np.shape(past_rgb)
+                raise ValueError(
+                    "the pixel estimator reads the K past head frames (ModelConfig.aux_target_past)"
+                    f": past_rgb must be (B, K={k}, H, W, 3) uint8 (MotionHistory(keep_rgb=True)), "
+                    f"got {got}"
+                )
+            past = _to_tensor(_resize(np.asarray(past_rgb), cfg.estimator_frame_size))
+            parts.append(past.flatten(1, 2))  # (B, K, 3, H', W') -> (B, 3 K, H', W')
+        if cfg.aux_target_wrist:
+            n = len(parts[0])
+            if wrist is None or np.shape(wrist)[:1] != (n,) or np.ndim(wrist) != 4:
+                got = None if wrist is None else np.shape(wrist)
+                raise ValueError(
+                    "the pixel estimator reads the wrist camera's frame (ModelConfig."
+                    f"aux_target_wrist): wrist must be (B={n}, H, W, 3) uint8, got {got}"
+                )
+            parts.append(
+                _to_tensor(_resize(np.asarray(wrist), cfg.estimator_frame_size)[:, None])[:, 0]
             )
-        past = _to_tensor(
-            _resize(np.asarray(past_rgb), cfg.estimator_frame_size)
-        )  # (B, K, 3, H', W')
-        return torch.cat([cur, past.flatten(1, 2)], dim=1)
+        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
     @torch.no_grad()
     def frame_latent(self, images) -> torch.Tensor:
@@ -345,7 +373,7 @@ class ObservationEncoder:
                 frame = self.frame_latent(images)
             if self.cfg.aux_target_pixels:
                 past = None if motion.past_rgb is None else motion.past_rgb[None]
-                image = self.frame_image(self.views(images), past)
+                image = self.frame_image(self.views(images), past, self.wrist_view(images))
         return self.inputs(
             cond,
             [instruction],

@@ -197,6 +197,12 @@ def check_views(dataset: DemoDataset, cfg: ModelConfig) -> None:
             f"{dataset.root} recorded the cameras {recorded}; the layout {list(cfg.views)} also "
             f"needs {missing} (collect with `--cameras {cams}`)"
         )
+    if cfg.aux_target_wrist and "wrist" not in recorded:
+        raise ValueError(
+            f"{dataset.root} recorded the cameras {recorded}; the pixel estimator also reads "
+            "the wrist camera (aux_target_wrist): python -m dwamlib rerender --data "
+            f"{dataset.root} --out OUT --add-camera wrist"
+        )
     if cfg.views[0] != dataset.flow_camera:
         raise ValueError(
             f"the layout's head view {cfg.views[0]!r} is not {dataset.root}'s flow camera "
@@ -223,7 +229,11 @@ class LatentBatcher:
         self.ds, self.vae, self.cfg = dataset, vae, model_cfg
         self.text = text or TextEncoder(max_tokens=model_cfg.text_tokens)
         self.batch_cfg = batch_cfg or BatchConfig(
-            chunk=model_cfg.chunk, future_frames=4, future_stride=4, cameras=model_cfg.views
+            chunk=model_cfg.chunk,
+            future_frames=4,
+            future_stride=4,
+            cameras=model_cfg.views,
+            wrist=model_cfg.aux_target_wrist,
         )
         check_views(dataset, model_cfg)
         if dataset.descriptor_stats is None:
@@ -428,7 +438,11 @@ class LatentBatcher:
             b["interval_valid"],
             b["acceleration_valid"],
             frame=clip[:, :, :1] if cfg.aux_target_frame else None,
-            image=enc.frame_image(b["images"], b["past_rgb"]) if cfg.aux_target_pixels else None,
+            image=(
+                enc.frame_image(b["images"], b["past_rgb"], b.get("wrist"))
+                if cfg.aux_target_pixels
+                else None
+            ),
         )
         actions = torch.from_numpy(self.action_norm.normalise(b["actions"]))
         return x, fut, actions, torch.from_numpy(b["action_mask"])

@@ -61,13 +61,25 @@ class EstimatorRecords:
 
     def for_estimator(self, cfg) -> EstimatorRecords:
         """The records without the optional inputs that ``cfg``'s estimator does not read (records
-        of an estimator with more branches can then join those of one with fewer); an estimator
+        of an estimator with more branches can then join those of one with fewer; the wrist
+        frame's channels go for an estimator without ``aux_target_wrist``); an estimator
         without the latents' branch (``aux_target_latents=False``) keeps their shape with no
         channels, so records built without the VAE (``from_batcher``) join those of rollouts."""
         keep = {"frame": cfg.aux_target_frame, "image": cfg.aux_target_pixels}
         out = replace(self, **{k: None for k, read in keep.items() if not read})
         if not cfg.aux_target_latents:
             out = replace(out, cond=self.cond[:, :0])
+        if out.image is not None:  # the current frame, the past ones, the wrist's: 3 channels each
+            k = cfg.history_count if cfg.aux_target_past else 0
+            want = 3 * (1 + k + int(cfg.aux_target_wrist))
+            if out.image.shape[1] == want + 3 and not cfg.aux_target_wrist:
+                out = replace(out, image=out.image[:, :-3])  # the wrist's, for one without it
+            if out.image.shape[1] != want:
+                raise ValueError(
+                    f"the records hold frames of {out.image.shape[1]} channels, the estimator "
+                    f"reads {want} (past frames: {cfg.aux_target_past}, wrist: "
+                    f"{cfg.aux_target_wrist}): records of another estimator's inputs"
+                )
         return out
 
     def before_first_close(self, state_norm: Normalizer, open_above: float = 0.95):
@@ -201,7 +213,7 @@ def _pixel_records(batcher, items, batch: int, progress: bool) -> EstimatorRecor
     for i in tqdm(range(0, n, batch), desc="demonstrated states", disable=not progress):
         chunk = items[i : i + batch]
         b = make_batch(batcher.ds, chunk, batcher.batch_cfg)
-        img = enc.frame_image(b["images"], b["past_rgb"])
+        img = enc.frame_image(b["images"], b["past_rgb"], b.get("wrist"))
         if image is None:
             image = torch.empty((n, *img.shape[1:]), dtype=torch.uint8)
         image[i : i + len(chunk)] = frame_bytes(img)
@@ -310,7 +322,10 @@ def collect_ticks(
             if tick >= hold and (tick - hold) % stride == 0:
                 views = {c: frame if c == policy.camera else env.render(c) for c in cfg.views}
                 past = history.observation().past_rgb if cfg.aux_target_past else None
-                img = enc.frame_image(enc.views(views), None if past is None else past[None])
+                wrist = (
+                    enc.wrist_view({"wrist": env.render("wrist")}) if cfg.aux_target_wrist else None
+                )
+                img = enc.frame_image(enc.views(views), None if past is None else past[None], wrist)
                 images.append(frame_bytes(img[0]))
                 states.append(policy.state_norm.normalise(env.state()[None])[0])
                 truth.append(norm.normalise(relative_target(env.privileged_state())[None])[0])
@@ -449,6 +464,7 @@ ESTIMATOR_FIELDS = (
     "aux_target_state",
     "aux_target_latents",
     "aux_target_image_size",
+    "aux_target_wrist",
 )
 ESTIMATOR_PREFIX = "action.target_estimator."
 
@@ -463,8 +479,10 @@ def grow(policy, seed: int = 0, **fields):
     those branches (the estimate then changes: ``fit`` it). ``aux_target_image_size=(H, W)``
     gives the pixel branch a head view of that size: a new branch, zero-started (its
     convolutions do not fit the old frame), and the cameras render at it
-    (``Policy.image_size``). The new branches' weights are drawn from ``seed`` (the global
-    generator untouched): the same call grows the same policy."""
+    (``Policy.image_size``). ``aux_target_wrist`` adds a zero-started branch on the wrist
+    camera's frame beside the pixel branch (the cameras then include the wrist). The new
+    branches' weights are drawn from ``seed`` (the global generator untouched): the same call
+    grows the same policy."""
     from dataclasses import replace
 
     from dwamlib.model import DynamicWAM
@@ -487,9 +505,9 @@ def grow(policy, seed: int = 0, **fields):
     state = policy.model.state_dict()
     skip = []  # weights not to load
     if policy.cfg.aux_target_state and not cfg.aux_target_state:  # heads that read the state
-        skip += ["frame_mlp.", "pixel_mlp."]
-    if cfg.estimator_frame_size != policy.cfg.estimator_frame_size:  # a new pixel branch
-        skip += ["pixel_"]
+        skip += ["frame_mlp.", "pixel_mlp.", "wrist_mlp."]
+    if cfg.estimator_frame_size != policy.cfg.estimator_frame_size:  # new pixel branches
+        skip += ["pixel_", "wrist_"]
     # branches switched off: their weights go
     skip += [
         b
@@ -499,7 +517,7 @@ def grow(policy, seed: int = 0, **fields):
     skip = tuple(f"{ESTIMATOR_PREFIX}{b}" for b in skip)
     state = {k: v for k, v in state.items() if not (skip and k.startswith(skip))}
     missing, unexpected = model.load_state_dict(state, strict=False)
-    new = (f"{ESTIMATOR_PREFIX}frame_", f"{ESTIMATOR_PREFIX}pixel_")
+    new = tuple(f"{ESTIMATOR_PREFIX}{b}_" for b in ("frame", "pixel", "wrist"))
     if unexpected or any(not k.startswith(new) for k in missing):
         raise ValueError(f"the policy does not fit {fields}: {missing} {unexpected}")
     return policy.with_model(model)

@@ -252,3 +252,39 @@ def test_a_rerendered_dataset_serves_the_same_episodes_at_the_new_size(dataset_d
     assert again["rendered"] == 0 and again["episodes"] == len(src.manifest["episodes"])
     with pytest.raises(ValueError, match="flow camera"):
         rerender_dataset(dataset_dir, tmp_path / "x", (48, 48), cameras=("side",))
+
+
+def test_an_added_camera_joins_the_episodes_and_keeps_their_digests(dataset_dir, tmp_path):
+    """``rerender --add-camera wrist``: the wrist camera's frames rendered from the recorded qpos
+    beside the episodes, which are linked, not copied: the same digests (so the cached latents
+    serve), the recorded cameras as they were, the wrist's frames those of ``rerender`` and in the
+    batches of a layout that asks for them."""
+    from dwamlib.__main__ import main
+    from dwamlib.dataset import BatchConfig, make_batch
+    from dwamlib.dataset.rerender import add_cameras, rerender
+
+    out = tmp_path / "wrist"
+    args = ["rerender", "--data", str(dataset_dir), "--out", str(out), "--add-camera", "wrist"]
+    assert main([*args, "--workers", "1"]) in (0, None)
+    src, both = DemoDataset(dataset_dir, "all"), DemoDataset(out, "all")
+    assert both.manifest["cameras"] == [*src.manifest["cameras"], "wrist"]
+    assert both.episode_digests() == src.episode_digests()
+    assert both.fingerprint() == src.fingerprint()
+    (ep0, _), (ep1, _) = src[1], both[1]
+    for cam in src.manifest["cameras"]:
+        np.testing.assert_array_equal(ep1.images[cam], ep0.images[cam])
+    np.testing.assert_array_equal(
+        ep1.images["wrist"], rerender(ep0, "wrist", ep0.images["head"].shape[1:3])
+    )
+    assert not np.array_equal(ep1.images["wrist"][0], ep1.images["head"][0])
+    b = make_batch(both, [(1, 3), (0, 2)], BatchConfig(wrist=True))
+    np.testing.assert_array_equal(b["wrist"][0], ep1.images["wrist"][3])
+    assert "wrist" not in make_batch(both, [(1, 3)])
+    with pytest.raises(ValueError, match="no wrist camera frames.*add-camera wrist"):
+        make_batch(src, [(1, 3)], BatchConfig(wrist=True))
+    # resumed: nothing rendered again; a recorded camera is not added again
+    assert add_cameras(dataset_dir, out, ("wrist",), progress=False)["rendered"] == 0
+    with pytest.raises(ValueError, match="records the cameras"):
+        add_cameras(dataset_dir, tmp_path / "x", ("head",))
+    with pytest.raises(SystemExit, match="--image-size"):
+        main(["rerender", "--data", str(dataset_dir), "--out", str(tmp_path / "y")])

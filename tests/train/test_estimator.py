@@ -217,7 +217,7 @@ def test_the_lever_scripts_estimator_caches_the_training_windows_latents(
         threads=1, data=str(demo_root), windows=1, cache_dir=str(cache), pixels=False,
         past=False, shift=4, visual_shift=None, hold_start=None, records=[], first_seed=None,
         no_state=False, only_pixels=False, every_step=None, every_tick=None, approach_only=False,
-        image_size=None, restart_pixels=False, prefit=False, jitter=0.0,
+        image_size=None, restart_pixels=False, prefit=False, jitter=0.0, wrist=False,
     )  # fmt: skip
     lever.estimator(args)
     again = LatentBatcher.for_policy(
@@ -520,3 +520,47 @@ def test_the_resolution_probe_fits_the_same_branch_at_two_sizes(token_policy, de
     assert report["sizes"]["128"]["parameters"] > report["sizes"]["64"]["parameters"]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert res.returncode == 0 and json.loads(out.read_text())["sizes"] == report["sizes"]
+
+
+def test_a_grown_wrist_branch_starts_silent_and_reads_the_wrist_camera(token_policy, demo_root):
+    """``aux_target_wrist``: the policy's cameras gain the wrist, its rollouts' records carry the
+    wrist frame after the head's channels, the branch starts silent (the estimate is the pixel
+    branch's as before), once fitted it reads the wrist frame; a dataset without the wrist camera
+    and records without its channels are refused by name."""
+    from dwamlib.dataset import DemoDataset
+    from dwamlib.train.data import LatentBatcher
+
+    policy, _ = token_policy
+    pix = grow(policy, aux_target_pixels=True)
+    wrist = grow(pix, aux_target_wrist=True)
+    assert pix.cameras == ("head",) and wrist.cameras == ("head", "wrist")
+    recs, _ = collect(wrist, ["line_cube"], [20002], max_seconds=0.5, progress=False)
+    assert recs.image.shape[1:] == (6, *wrist.cfg.frame_size)
+    env = make_env("line_cube", seed=20002, cameras=wrist.cameras)
+    env.reset(20002)
+    want = wrist.encoder.frame_image(
+        np.asarray(env.render("head"))[None], wrist=np.asarray(env.render("wrist"))[None]
+    )
+    env.close()
+    torch.testing.assert_close(recs.pixels()[:1], want, atol=1 / 255, rtol=0)
+    assert not torch.allclose(want[:, :3], want[:, 3:])  # the wrist sees another picture
+    est_pix, est_wrist = pix.model.action.target_estimator, wrist.model.action.target_estimator
+    img = recs.pixels()
+    torch.testing.assert_close(
+        est_wrist(recs.cond, None, recs.state, img),
+        est_pix(recs.cond, None, recs.state, img[:, :3]),
+    )
+    fit(wrist, EstimatorRecords.cat([recs] * 4), steps=30, held_out=0.25, progress=False)
+    other = torch.cat([img[:, :3], img[:, 3:].flip(-1)], 1)  # the same head frame, another wrist
+    a = est_wrist(recs.cond, None, recs.state, img)
+    assert not torch.allclose(a, est_wrist(recs.cond, None, recs.state, other))
+    with pytest.raises(ValueError, match="wrist camera"):
+        wrist.encoder.frame_image(np.zeros((1, 64, 64, 3), np.uint8))
+    with pytest.raises(ValueError, match="frames of 3 channels, the estimator reads 6"):
+        replace(recs, image=recs.image[:, :3]).for_estimator(wrist.cfg)
+    # for an estimator without the wrist branch the records drop its channels (a control)
+    assert torch.equal(recs.for_estimator(pix.cfg).image, recs.image[:, :3])
+    with pytest.raises(ValueError, match="add-camera wrist"):
+        LatentBatcher.for_policy(DemoDataset(demo_root, "train"), wrist)
+    with pytest.raises(ValueError, match="aux_target_wrist"):
+        replace(policy.cfg, aux_target_wrist=True)
