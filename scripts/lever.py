@@ -483,7 +483,13 @@ def estimator(args) -> None:
                 raise SystemExit("--prefit fits on --data or --records: give one")
             pool = EstimatorRecords.cat(parts + ([demos] if demos is not None else []))
             rep = fit_estimator(
-                policy, pool, steps=args.steps, lr=args.lr, shift=args.shift, jitter=args.jitter
+                policy,
+                pool,
+                steps=args.steps,
+                lr=args.lr,
+                shift=args.shift,
+                jitter=args.jitter,
+                only=args.fit_only,
             )
             policy.save(folder, {"estimator_round": -1, "estimator_from": args.policy})
             report["prefit"] = {k: v for k, v in rep.items() if k != "losses"}
@@ -511,7 +517,13 @@ def estimator(args) -> None:
         parts.append(rollout_records(recs))
         pool = EstimatorRecords.cat(parts + ([demos] if demos is not None else []))
         rep = fit_estimator(
-            policy, pool, steps=args.steps, lr=args.lr, shift=args.shift, jitter=args.jitter
+            policy,
+            pool,
+            steps=args.steps,
+            lr=args.lr,
+            shift=args.shift,
+            jitter=args.jitter,
+            only=args.fit_only,
         )
         policy.save(folder, {"estimator_round": r, "estimator_from": args.policy})
         report[str(r)] = {"rollouts": info, **{k: v for k, v in rep.items() if k != "losses"}}
@@ -923,6 +935,13 @@ def parser() -> argparse.ArgumentParser:
         help="grow a branch on the wrist camera's frame beside the pixel branch "
         "(ModelConfig.aux_target_wrist; --data must hold the wrist camera: python -m dwamlib "
         "rerender --add-camera wrist)",
+    )
+    e.add_argument(
+        "--fit-only",
+        default=None,
+        choices=["latents", "frame", "pixels", "wrist"],
+        help="train that branch of the estimator alone, the others kept (fit(only=...)): e.g. "
+        "a new --wrist branch on what the fitted ones leave over",
     )
     e.add_argument(
         "--jitter",

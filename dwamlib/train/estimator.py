@@ -396,7 +396,7 @@ def _mse(est, recs: EstimatorRecords, idx: torch.Tensor, batch: int = 256) -> fl
 def fit(policy, records: EstimatorRecords, **kw) -> dict:
     """Train the token ``policy``'s estimator alone on ``records`` (``fit_target_estimator``
     and its keywords: ``steps``, ``batch``, ``lr``, ``held_out``, ``seed``, ``shift``,
-    ``jitter``, ``progress``); the policy is changed in place."""
+    ``jitter``, ``only``, ``progress``); the policy is changed in place."""
     est = policy.model.action.target_estimator
     if est is None:
         raise ValueError("the policy has no target-estimate token (aux_target_mode 'token')")
@@ -414,6 +414,7 @@ def fit_target_estimator(
     seed: int = 0,
     shift: int = 4,
     jitter: float = 0.0,
+    only: str | None = None,
     progress: bool = True,
 ) -> dict:
     """Train a ``TargetEstimator`` (a policy's, ``fit``, or one on its own: a probe's) with
@@ -421,17 +422,27 @@ def fit_target_estimator(
     ``held_out`` share aside. Records with images are augmented by random shifts of up to
     ``shift`` pixels (the target and the grip point move together in the frame) and, with
     ``jitter``, by ``colour_jitter`` of that strength (one draw for a sample's frames: a lever
-    against the scenes' lights and colours, issue 15). Returns
+    against the scenes' lights and colours, issue 15). With ``only`` (a key of
+    ``ESTIMATOR_BRANCHES``) that branch alone is trained, the others kept as they are: a new
+    branch then learns what the fitted ones leave over. Returns
     {"train_mse": [before, after], "held_out_mse": [before, after], "losses"}."""
     from tqdm.auto import tqdm
 
     if not len(records):
         raise ValueError("no records to fit the estimator on")
+    params = list(est.parameters())
+    if only is not None:
+        if only not in ESTIMATOR_BRANCHES:
+            raise ValueError(f"only must be one of {sorted(ESTIMATOR_BRANCHES)}, got {only!r}")
+        prefix = ESTIMATOR_BRANCHES[only]
+        params = [p for n, p in est.named_parameters() if n.startswith(prefix)]
+        if not params:
+            raise ValueError(f"the estimator has no {only} branch to train")
     g = torch.Generator().manual_seed(seed)
     val_mask = held_out_episodes(records.episode, held_out, g)
     train, val = torch.nonzero(~val_mask)[:, 0], torch.nonzero(val_mask)[:, 0]
     before = (_mse(est, records, train), _mse(est, records, val))
-    opt = torch.optim.AdamW(est.parameters(), lr=lr, weight_decay=1e-4)
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
     losses = []
     est.train()
@@ -454,6 +465,9 @@ def fit_target_estimator(
         "losses": losses,
     }
 
+
+# the estimator's branches by name, as the prefixes of their parameters (``fit(only=...)``)
+ESTIMATOR_BRANCHES = {"latents": "net.", "frame": "frame_", "pixels": "pixel_", "wrist": "wrist_"}
 
 # the fields that shape a target estimator (its branches and their input); grow switches them,
 # a transplant carries them from the donor

@@ -217,7 +217,7 @@ def test_the_lever_scripts_estimator_caches_the_training_windows_latents(
         threads=1, data=str(demo_root), windows=1, cache_dir=str(cache), pixels=False,
         past=False, shift=4, visual_shift=None, hold_start=None, records=[], first_seed=None,
         no_state=False, only_pixels=False, every_step=None, every_tick=None, approach_only=False,
-        image_size=None, restart_pixels=False, prefit=False, jitter=0.0, wrist=False,
+        image_size=None, restart_pixels=False, prefit=False, jitter=0.0, wrist=False, fit_only=None,
     )  # fmt: skip
     lever.estimator(args)
     again = LatentBatcher.for_policy(
@@ -550,7 +550,16 @@ def test_a_grown_wrist_branch_starts_silent_and_reads_the_wrist_camera(token_pol
         est_wrist(recs.cond, None, recs.state, img),
         est_pix(recs.cond, None, recs.state, img[:, :3]),
     )
-    fit(wrist, EstimatorRecords.cat([recs] * 4), steps=30, held_out=0.25, progress=False)
+    # fit(only="wrist"): the wrist branch alone learns, the fitted branches stay as they are
+    alone, many = grow(pix, aux_target_wrist=True), EstimatorRecords.cat([recs] * 4)
+    before = {k: v.clone() for k, v in alone.model.action.target_estimator.state_dict().items()}
+    fit(alone, many, steps=5, held_out=0.25, only="wrist", progress=False)
+    after = alone.model.action.target_estimator.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and all(k.startswith("wrist_") for k in changed)
+    with pytest.raises(ValueError, match="no wrist branch"):
+        fit(pix, many, steps=1, only="wrist", progress=False)
+    fit(wrist, many, steps=30, held_out=0.25, progress=False)
     other = torch.cat([img[:, :3], img[:, 3:].flip(-1)], 1)  # the same head frame, another wrist
     a = est_wrist(recs.cond, None, recs.state, img)
     assert not torch.allclose(a, est_wrist(recs.cond, None, recs.state, other))
