@@ -436,6 +436,10 @@ def estimator(args) -> None:
     if args.hold_start is not None:  # it drives (and is saved) holding its start pose first
         policy.with_hold_start(args.hold_start)
 
+    fit_kw = dict(  # every fit of the run: the prefit's and each round's
+        steps=args.steps, lr=args.lr, shift=args.shift, jitter=args.jitter, only=args.fit_only
+    )
+
     def rollout_records(recs):  # as the fit reads them
         if args.approach_only:  # before each gripper's first close
             recs = recs.before_first_close(policy.state_norm)
@@ -482,15 +486,7 @@ def estimator(args) -> None:
             if demos is None and not parts:
                 raise SystemExit("--prefit fits on --data or --records: give one")
             pool = EstimatorRecords.cat(parts + ([demos] if demos is not None else []))
-            rep = fit_estimator(
-                policy,
-                pool,
-                steps=args.steps,
-                lr=args.lr,
-                shift=args.shift,
-                jitter=args.jitter,
-                only=args.fit_only,
-            )
+            rep = fit_estimator(policy, pool, **fit_kw)
             policy.save(folder, {"estimator_round": -1, "estimator_from": args.policy})
             report["prefit"] = {k: v for k, v in rep.items() if k != "losses"}
             print("prefit", json.dumps(report["prefit"]), flush=True)
@@ -516,15 +512,7 @@ def estimator(args) -> None:
             atomic_write_json(report_path, report)
         parts.append(rollout_records(recs))
         pool = EstimatorRecords.cat(parts + ([demos] if demos is not None else []))
-        rep = fit_estimator(
-            policy,
-            pool,
-            steps=args.steps,
-            lr=args.lr,
-            shift=args.shift,
-            jitter=args.jitter,
-            only=args.fit_only,
-        )
+        rep = fit_estimator(policy, pool, **fit_kw)
         policy.save(folder, {"estimator_round": r, "estimator_from": args.policy})
         report[str(r)] = {"rollouts": info, **{k: v for k, v in rep.items() if k != "losses"}}
         print(r, json.dumps(report[str(r)]), flush=True)

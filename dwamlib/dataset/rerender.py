@@ -79,6 +79,24 @@ def rerender(
         env.close()
 
 
+def _run_jobs(work, jobs: list, workers: int | None, desc: str, progress: bool) -> None:
+    """``work`` on every job, in ``workers`` processes (default: all cores), with a bar."""
+    from tqdm.auto import tqdm
+
+    from dwamlib.dataset.collect import _pool_context
+
+    n = workers or os.cpu_count() or 1
+    with tqdm(total=len(jobs), desc=desc, disable=not progress) as bar:
+        if n == 1 or len(jobs) <= 1:
+            for j in jobs:
+                work(j)
+                bar.update()
+        else:
+            with _pool_context().Pool(n) as pool:
+                for _ in pool.imap_unordered(work, jobs, chunksize=4):
+                    bar.update()
+
+
 def _rerender_work(job: tuple) -> str:
     src, dst, size, cameras = job
     ep = load_episode(src)
@@ -102,10 +120,6 @@ def rerender_dataset(
     ``src``'s own (linked, computed from its recorded frames at the flow's compute size), as are
     its descriptor statistics. Resumable: episodes already in ``out`` are kept; the manifest is
     written last. Returns {"episodes", "rendered", "out"}."""
-    from tqdm.auto import tqdm
-
-    from dwamlib.dataset.collect import _pool_context
-
     src, out = Path(src).resolve(), Path(out)
     mpath = src / "manifest.json"
     if not mpath.exists():
@@ -131,17 +145,7 @@ def rerender_dataset(
             link.symlink_to((src / "motion" / name).resolve())
         if not (out / "episodes" / name).exists():
             jobs.append((src / "episodes" / name, out / "episodes" / name, size, cameras))
-    n = workers or os.cpu_count() or 1
-    bar = tqdm(total=len(jobs), desc=f"re-render at {size[0]}x{size[1]}", disable=not progress)
-    if n == 1 or len(jobs) <= 1:
-        for j in jobs:
-            _rerender_work(j)
-            bar.update()
-    else:
-        with _pool_context().Pool(n) as pool:
-            for _ in pool.imap_unordered(_rerender_work, jobs, chunksize=4):
-                bar.update()
-    bar.close()
+    _run_jobs(_rerender_work, jobs, workers, f"re-render at {size[0]}x{size[1]}", progress)
     for extra in ("descriptor_stats.json",):
         if (src / extra).exists():
             shutil.copyfile(src / extra, out / extra)
@@ -185,10 +189,6 @@ def add_cameras(
     estimator that reads the wrist camera (``ModelConfig.aux_target_wrist``) trains on the
     demonstrations already encoded. Resumable; the manifest is written last. Returns
     {"episodes", "rendered", "out"}."""
-    from tqdm.auto import tqdm
-
-    from dwamlib.dataset.collect import _pool_context
-
     src, out = Path(src).resolve(), Path(out)
     mpath = src / "manifest.json"
     if not mpath.exists():
@@ -212,17 +212,7 @@ def add_cameras(
                 link.symlink_to((src / sub / name).resolve())
         if not (out / VIEWS_DIR / name).exists():
             jobs.append((src / "episodes" / name, out / VIEWS_DIR / name, size, cameras))
-    n = workers or os.cpu_count() or 1
-    bar = tqdm(total=len(jobs), desc=f"render {','.join(cameras)}", disable=not progress)
-    if n == 1 or len(jobs) <= 1:
-        for j in jobs:
-            _add_cameras_work(j)
-            bar.update()
-    else:
-        with _pool_context().Pool(n) as pool:
-            for _ in pool.imap_unordered(_add_cameras_work, jobs, chunksize=4):
-                bar.update()
-    bar.close()
+    _run_jobs(_add_cameras_work, jobs, workers, f"render {','.join(cameras)}", progress)
     for extra in ("descriptor_stats.json", "collect.json"):
         if (src / extra).exists():
             shutil.copyfile(src / extra, out / extra)
