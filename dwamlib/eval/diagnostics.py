@@ -690,7 +690,7 @@ def target_token_study(
     seeds_ = [EVAL_SEED_OFFSET + i for i in range(seeds)]
 
     def run(
-        name: str, oracle: bool, noise: float, fields: tuple[int, ...] = (), queries=0, rng=None
+        name: str, oracle: bool, noise: float, fields: tuple[int, ...] = (), queries=0, span=None
     ):
         seed = int(1000 * noise) + 1
         probe = EstimateProbe(
@@ -701,7 +701,7 @@ def target_token_study(
             seed=seed,
             truth_fields=fields,
             truth_queries=queries,
-            truth_range=rng,
+            truth_range=span,
         )
         wins, trials = run_with_probe(
             policy, probe, tasks, seeds_, max_seconds, visual_shift, desc=f"token {name}"
@@ -721,7 +721,7 @@ def target_token_study(
         }
     if near is not None:
         out["near"] = {
-            "within": run(f"truth within {near} m", False, 0.0, rng=(0.0, near)),
-            "beyond": run(f"truth beyond {near} m", False, 0.0, rng=(near, float("inf"))),
+            "within": run(f"truth within {near} m", False, 0.0, span=(0.0, near)),
+            "beyond": run(f"truth beyond {near} m", False, 0.0, span=(near, float("inf"))),
         }
     return out
