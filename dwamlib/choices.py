@@ -25,6 +25,10 @@ EXPERIMENT_NAMES = (
 )
 
 
+# train.estimator.ESTIMATOR_BRANCHES (lever.py estimator --fit-only)
+ESTIMATOR_BRANCH_NAMES = ("latents", "frame", "pixels", "wrist")
+
+
 def check_names(what: str, names: Iterable, expected: tuple[str, ...]) -> None:
     """Raise if ``names`` (the owner's, in order) are not ``expected`` (this module's)."""
     names = tuple(names)
@@ -36,6 +40,7 @@ def check_names(what: str, names: Iterable, expected: tuple[str, ...]) -> None:
 
 
 __all__ = [
+    "ESTIMATOR_BRANCH_NAMES",
     "EXPERIMENT_NAMES",
     "RANDOMISED",
     "SCENE_CHOICES",

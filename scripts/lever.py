@@ -819,7 +819,11 @@ COMMANDS = {
 def parser() -> argparse.ArgumentParser:
     """The command line of every lever command (``main`` runs one; the recipe scripts' calls
     are checked against it by the tests)."""
-    from dwamlib.choices import RANDOMISED, SCENE_CHOICES  # the scene's own names
+    from dwamlib.choices import (  # the owners' own names
+        ESTIMATOR_BRANCH_NAMES,
+        RANDOMISED,
+        SCENE_CHOICES,
+    )
     from dwamlib.dataset.relabel import RELABEL_SEED_OFFSET
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
@@ -927,7 +931,7 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument(
         "--fit-only",
         default=None,
-        choices=["latents", "frame", "pixels", "wrist"],
+        choices=ESTIMATOR_BRANCH_NAMES,
         help="train that branch of the estimator alone, the others kept (fit(only=...)): e.g. "
         "a new --wrist branch on what the fitted ones leave over",
     )

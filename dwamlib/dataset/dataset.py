@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dwamlib.dataset.format import Episode, load_episode
+from dwamlib.dataset.format import VIEWS_DIR, Episode, load_episode, load_views
 from dwamlib.motion import DescriptorStats, EpisodeMotion, MotionConfig, past_frames
 
 
@@ -98,13 +98,9 @@ class DemoDataset:
             return self._cache[i]
         name = self.entries[i]["name"]
         ep = load_episode(self.root / "episodes" / f"{name}.npz")
-        added = self.root / "views" / f"{name}.npz"  # cameras added later (rerender.add_cameras)
+        added = self.root / VIEWS_DIR / f"{name}.npz"  # cameras added later (add_cameras)
         if added.exists():
-            with np.load(added, allow_pickle=False) as z:
-                extra = {k[len("image_") :]: z[k] for k in z.files if k.startswith("image_")}
-            if any(len(v) != len(ep) for v in extra.values()):
-                raise ValueError(f"{added}: its frames do not match the episode's {len(ep)} steps")
-            ep = replace(ep, images={**ep.images, **extra})
+            ep = replace(ep, images={**ep.images, **load_views(added, len(ep))})
         em = EpisodeMotion.load(self.root / "motion" / f"{name}.npz", self.motion_cfg)
         if len(em) != len(ep):
             raise ValueError(f"{name}: motion has {len(em)} steps, the episode {len(ep)}")

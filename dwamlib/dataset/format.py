@@ -167,6 +167,29 @@ def load_episode(path: str | os.PathLike) -> Episode:
     return ep
 
 
+# a dataset's added cameras (``rerender.add_cameras``): one file per episode in this folder,
+# the frames under the episode file's own keys (``image_<camera>``)
+VIEWS_DIR = "views"
+
+
+def save_views(path: str | os.PathLike, images: dict[str, np.ndarray]) -> Path:
+    """Write the frames of cameras added to an episode (camera -> (T, H, W, 3) uint8)
+    atomically, under the keys ``save_episode`` gives them."""
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **{f"image_{c}": im for c, im in images.items()})
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def load_views(path: str | os.PathLike, steps: int) -> dict[str, np.ndarray]:
+    """The added cameras' frames of an episode of ``steps`` steps (``save_views``); frames of
+    another length raise ``ValueError`` naming the file."""
+    with np.load(path, allow_pickle=False) as z:
+        views = {k[len("image_") :]: z[k] for k in z.files if k.startswith("image_")}
+    if any(len(v) != steps for v in views.values()):
+        raise ValueError(f"{path}: its frames do not match the episode's {steps} steps")
+    return views
+
+
 def is_complete(path: str | os.PathLike) -> bool:
     """True when ``path`` is a whole, valid episode: every array decompresses (its CRC checks)
     and validates. A damaged file is not complete, so a resumed collection records it again."""

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dwamlib.dataset.format import Episode, load_episode, save_episode
+from dwamlib.dataset.format import VIEWS_DIR, Episode, load_episode, save_episode, save_views
 from dwamlib.utils.io import atomic_write_json
 
 
@@ -159,16 +159,10 @@ def rerender_dataset(
     return {"episodes": len(manifest["episodes"]), "rendered": len(jobs), "out": str(out)}
 
 
-VIEWS_DIR = "views"  # an added camera's frames, one file per episode (``add_cameras``)
-
-
 def _add_cameras_work(job: tuple) -> str:
     src, dst, size, cameras = job
     ep = load_episode(src)
-    arrays = {f"image_{c}": rerender(ep, c, size) for c in cameras}
-    tmp = dst.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, dst)  # atomic: a crash never leaves a half-written file
+    save_views(dst, {c: rerender(ep, c, size) for c in cameras})
     return str(dst)
 
 

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dwamlib.choices import ESTIMATOR_BRANCH_NAMES, check_names
 from dwamlib.fr3 import CONTROL_DT
 from dwamlib.model.inputs import Normalizer
 from dwamlib.utils.augment import colour_jitter, shift_crop
@@ -320,12 +321,10 @@ def collect_ticks(
             push(frame, timestamp)
             tick, env = len(history) - 1, episode_env["env"]
             if tick >= hold and (tick - hold) % stride == 0:
-                views = {c: frame if c == policy.camera else env.render(c) for c in cfg.views}
+                views = {c: frame if c == policy.camera else env.render(c) for c in policy.cameras}
                 past = history.observation().past_rgb if cfg.aux_target_past else None
-                wrist = (
-                    enc.wrist_view({"wrist": env.render("wrist")}) if cfg.aux_target_wrist else None
-                )
-                img = enc.frame_image(enc.views(views), None if past is None else past[None], wrist)
+                past = None if past is None else past[None]
+                img = enc.frame_image(enc.views(views), past, enc.wrist_view(views))
                 images.append(frame_bytes(img[0]))
                 states.append(policy.state_norm.normalise(env.state()[None])[0])
                 truth.append(norm.normalise(relative_target(env.privileged_state())[None])[0])
@@ -468,6 +467,7 @@ def fit_target_estimator(
 
 # the estimator's branches by name, as the prefixes of their parameters (``fit(only=...)``)
 ESTIMATOR_BRANCHES = {"latents": "net.", "frame": "frame_", "pixels": "pixel_", "wrist": "wrist_"}
+check_names("train.estimator.ESTIMATOR_BRANCHES", ESTIMATOR_BRANCHES, ESTIMATOR_BRANCH_NAMES)
 
 # the fields that shape a target estimator (its branches and their input); grow switches them,
 # a transplant carries them from the donor

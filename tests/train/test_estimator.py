@@ -16,6 +16,7 @@ from dwamlib.sim import make_env
 from dwamlib.train.estimator import (
     EstimatorRecords,
     collect,
+    collect_ticks,
     fit,
     grow,
     random_shift,
@@ -536,6 +537,11 @@ def test_a_grown_wrist_branch_starts_silent_and_reads_the_wrist_camera(token_pol
     assert pix.cameras == ("head",) and wrist.cameras == ("head", "wrist")
     recs, _ = collect(wrist, ["line_cube"], [20002], max_seconds=0.5, progress=False)
     assert recs.image.shape[1:] == (6, *wrist.cfg.frame_size)
+    # records at every tick (an estimator of the pixels alone) carry the wrist frame last too
+    alone_w = grow(pixels_alone(policy), aux_target_wrist=True)
+    ticks, _ = collect_ticks(alone_w, ["line_cube"], [20002], max_seconds=0.5, progress=False)
+    assert ticks.image.shape[1] == 3 * (2 + alone_w.cfg.history_count)
+    torch.testing.assert_close(ticks.pixels()[:1, -3:], recs.pixels()[:1, 3:], atol=1 / 255, rtol=0)
     env = make_env("line_cube", seed=20002, cameras=wrist.cameras)
     env.reset(20002)
     want = wrist.encoder.frame_image(
