@@ -15,6 +15,8 @@ evaluate any policies on the study's fixed small protocol.
     python scripts/lever.py token --policy L18=data/levers/L18  # the estimate; the truth instead
     python scripts/lever.py relabel --policy data/levers/L18 --data runs/levers/hold200 \\
         --out runs/levers/hold200_dagger --episodes 20   # the policy drives, the expert labels
+    python scripts/lever.py first-look --policy runs/levers/L30q/round0/policy \\
+        --holds 0.4,0.8                   # the first query's estimate after a longer look
     python scripts/lever.py transplant --policy runs/levers/L24/policy --estimator \\
         runs/levers/L18f128/round0/policy --out runs/levers/L24_f128   # another's estimator
     python scripts/lever.py execution --policy L18=data/levers/L18 --out runs/levers/exec \\
@@ -394,9 +396,11 @@ def estimator(args) -> None:
     from dwamlib.sim import TASKS
     from dwamlib.train.estimator import (
         ESTIMATOR_SEED_OFFSET,
+        FIRST_QUERY_SEED_OFFSET,
         EstimatorRecords,
         collect,
         collect_ticks,
+        first_query_items,
         grow,
         restart_pixel_branch,
     )
@@ -414,6 +418,8 @@ def estimator(args) -> None:
         raise SystemExit("--every-tick rollouts run in the plain scene: drop --visual-shift")
     if args.every_step and not args.data:
         raise SystemExit("--every-step picks the states of --data's demonstrations: add --data")
+    if args.demo_first_queries and not args.data:
+        raise SystemExit("--demo-first-queries reads --data's demonstrations: add --data")
     if args.every_step:  # thousands of episodes read in turn: keep the heap from fragmenting
         from dwamlib.utils.memory import pin_mmap_threshold
 
@@ -447,6 +453,11 @@ def estimator(args) -> None:
 
     for extra in args.records:  # earlier rounds' records join every fit
         parts.append(rollout_records(EstimatorRecords.load(extra)))
+    if args.first_queries:  # new seeds' first queries alone: cheap, and no policy's drift
+        seeds = range(FIRST_QUERY_SEED_OFFSET, FIRST_QUERY_SEED_OFFSET + args.first_queries)
+        firsts = kept_first_queries(policy, seeds, out / "first_queries.safetensors")
+        parts.append(rollout_records(firsts))
+        print(f"{len(firsts)} first queries of new seeds", flush=True)
     demos = None
     if args.data:  # the training windows beside the rollouts (cached latents: fast)
         from dwamlib.dataset import DemoDataset
@@ -477,6 +488,13 @@ def estimator(args) -> None:
         items = b.stream.sampler.every_step(args.every_step) if args.every_step else None
         demos = from_batcher(b, items).for_estimator(policy.cfg)
         print(f"{len(demos)} demonstrated states beside the rollouts", flush=True)
+        if args.demo_first_queries:  # every demonstration's first query
+            try:
+                items = first_query_items(ds, policy.hold_start)
+            except ValueError as err:
+                raise SystemExit(str(err)) from None
+            parts.append(from_batcher(b, items).for_estimator(policy.cfg))
+            print(f"{len(ds)} demonstrations' first queries", flush=True)
         save_new_latents(b, cached)  # the next fit on these windows reads them, not encodes
     if args.prefit:  # the demonstrations and earlier records alone, before any rollout
         folder = out / "prefit" / "policy"
@@ -517,6 +535,58 @@ def estimator(args) -> None:
         report[str(r)] = {"rollouts": info, **{k: v for k, v in rep.items() if k != "losses"}}
         print(r, json.dumps(report[str(r)]), flush=True)
         atomic_write_json(report_path, report)
+
+
+def kept_first_queries(policy, seeds, path: Path):
+    """The first queries of ``seeds`` on every task (train.estimator.first_queries), read from
+    ``path`` when a run before kept them there, else collected and kept."""
+    from dwamlib.sim import TASKS
+    from dwamlib.train.estimator import EstimatorRecords, first_queries
+
+    if path.exists():
+        return EstimatorRecords.load(path)
+    recs = first_queries(policy, list(TASKS), seeds)
+    recs.save(path)
+    return recs
+
+
+def first_look(args) -> None:
+    """How well the estimator can read the target at the first query after a look of each
+    --holds s: fine-tuned on the first queries alone of --seeds new seeds per task, scored on
+    --test-seeds others; the arm holds its start pose until then, so those states are every
+    policy's (train.estimator.first_queries). Records are kept in --records-dir per look."""
+    import torch
+
+    from dwamlib.policy import Policy
+    from dwamlib.train.estimator import FIRST_QUERY_SEED_OFFSET, record_errors
+    from dwamlib.train.estimator import fit as fit_estimator
+    from dwamlib.utils.io import atomic_write_json
+
+    torch.set_num_threads(args.threads)
+    out, cache = Path(args.out), Path(args.records_dir)
+    results = json.loads(out.read_text()) if out.exists() else {}
+    train_seeds = range(FIRST_QUERY_SEED_OFFSET, FIRST_QUERY_SEED_OFFSET + args.seeds)
+    test_seeds = range(args.test_first, args.test_first + args.test_seeds)
+    if set(train_seeds) & set(test_seeds):
+        raise SystemExit(f"--test-first {args.test_first} overlaps the fit's seeds {train_seeds}")
+    for hold in (float(h) for h in args.holds.split(",")):
+        policy = Policy.load(args.policy).with_hold_start(hold)
+        train, test = (  # the look's first queries, kept
+            kept_first_queries(policy, seeds, cache / f"{kind}_h{hold:g}.safetensors")
+            for kind, seeds in (("train", train_seeds), ("test", test_seeds))
+        )
+        before = record_errors(policy, test)
+        rep = fit_estimator(policy, train.for_estimator(policy.cfg), steps=args.steps)
+        results[f"{hold:g}"] = {
+            "policy": args.policy,
+            "fit_records": len(train),
+            "steps": args.steps,
+            "before": before,
+            "after": record_errors(policy, test),
+            **{k: v for k, v in rep.items() if k != "losses"},
+        }
+        print(f"look {hold:g} s", json.dumps(results[f"{hold:g}"]), flush=True)
+        atomic_write_json(out, results)
 
 
 def transplant(args) -> None:
@@ -813,6 +883,7 @@ COMMANDS = {
     "derive": derive,
     "relabel": relabel,
     "transplant": transplant,
+    "first-look": first_look,
 }
 
 
@@ -875,6 +946,16 @@ def parser() -> argparse.ArgumentParser:
         help="the expert drives from this tick on (e.g. 24: the policy's second query after a "
         "0.4 s hold); the episode's windows start there",
     )
+    fl = sub.add_parser("first-look", help=first_look.__doc__)
+    fl.add_argument("--policy", required=True, help="a token policy folder")
+    fl.add_argument("--holds", default="0.4,0.8", help="looks (s) before the first query")
+    fl.add_argument("--seeds", type=int, default=200, help="new seeds per task for the fit")
+    fl.add_argument("--test-seeds", type=int, default=20, help="seeds per task to score on")
+    fl.add_argument("--test-first", type=int, default=30500, help="the first scoring seed")
+    fl.add_argument("--steps", type=int, default=1500)
+    fl.add_argument("--threads", type=int, default=2)
+    fl.add_argument("--records-dir", default="runs/levers/first_look")
+    fl.add_argument("--out", default="results/first_look.json")
     tp = sub.add_parser("transplant", help=transplant.__doc__)
     tp.add_argument("--policy", required=True, help="the policy folder whose action expert acts")
     tp.add_argument("--estimator", required=True, help="the policy folder whose estimator reads")
@@ -978,6 +1059,21 @@ def parser() -> argparse.ArgumentParser:
         help="records of earlier rounds (records*.safetensors) to fit on too; repeatable",
     )
     e.add_argument("--first-seed", type=int, help="the first round's first seed (default 20000)")
+    e.add_argument(
+        "--first-queries",
+        type=int,
+        default=0,
+        metavar="N",
+        help="N new seeds per task (from 30000) whose first query alone joins every fit "
+        "(train.estimator.first_queries: the arm holds until then, so it is cheap and every "
+        "policy's); kept in OUT/first_queries.safetensors",
+    )
+    e.add_argument(
+        "--demo-first-queries",
+        action="store_true",
+        help="with --data, every training demonstration's first query joins every fit too "
+        "(train.estimator.first_query_items)",
+    )
     e.add_argument(
         "--no-state",
         action="store_true",

@@ -14,6 +14,10 @@ estimator alone on them, the rest of the policy untouched::
     recs = collect(policy, TASKS, seeds=range(20000, 20020))
     report = fit(policy, recs, steps=1500)
     policy.save("runs/levers/L8e1/policy")
+
+``first_queries`` keeps each rollout's first query alone and ``first_query_items`` finds the same
+state in held demonstrations: the arm holds its start pose until then, so those records are the
+same for every policy and cost a fraction of a rollout.
 """
 
 from __future__ import annotations
@@ -32,6 +36,8 @@ from dwamlib.utils.augment import colour_jitter, shift_crop
 
 # seeds of estimator rollouts: apart from the demonstrations' (0..) and the evaluation's (10000..)
 ESTIMATOR_SEED_OFFSET = 20000
+# seeds of first-query records (``first_queries``): apart from the rollouts' (20000..)
+FIRST_QUERY_SEED_OFFSET = 30000
 
 
 @dataclass
@@ -274,6 +280,56 @@ def collect(
     return recs, {"successes": wins, "trials": trials, **probe.errors()}
 
 
+def first_queries(
+    policy,
+    tasks: Sequence[str],
+    seeds: Sequence[int],
+    *,
+    norm: Normalizer | None = None,
+    progress: bool = True,
+) -> EstimatorRecords:
+    """The records of each rollout's first query alone (``collect``'s, one per task and seed),
+    each rollout ended right after it. The arm holds its start pose until then
+    (``Policy.hold_start``), so that state is every policy's and every demonstration's that
+    held as long (``first_query_items`` reads the same from a dataset): records no policy's
+    drift can make stale, at about 3 a second on 2 cores against a whole rollout's 10 s. The
+    first query's velocity is what most of the estimate's lost grasps come from (the token
+    study's ``velocity_first``; the lever log's L30q)."""
+    recs, _ = collect(
+        policy,
+        tasks,
+        seeds,
+        norm=norm,
+        max_seconds=policy.hold_start + CONTROL_DT,
+        progress=progress,
+    )
+    if len(recs) != len(tasks) * len(seeds):  # one query each, or the clock is not the protocol's
+        raise RuntimeError(f"{len(recs)} first queries from {len(tasks) * len(seeds)} rollouts")
+    return recs
+
+
+def first_query_items(dataset, hold_start: float | None = None) -> list[tuple[int, int]]:
+    """(episode, step) of each of ``dataset``'s episodes' first query: the step its start hold
+    ends (the manifest's ``hold_start``, 0 without one), for ``from_batcher``. A demonstration
+    holds as a policy does, so these are the states ``first_queries`` records on new seeds for a
+    policy that holds as long; with ``hold_start`` (a policy's), a dataset that holds otherwise
+    is refused."""
+    hz = float(dataset.manifest.get("control_hz", 1.0 / CONTROL_DT))
+    if not np.isclose(hz * CONTROL_DT, 1.0):
+        raise ValueError(f"{dataset.root} runs at {hz} Hz, the policies at {1 / CONTROL_DT:g} Hz")
+    held = float(dataset.manifest.get("hold_start") or 0.0)
+    if hold_start is not None and not np.isclose(held, hold_start):
+        raise ValueError(
+            f"{dataset.root}'s demonstrations hold their start pose {held:g} s, the policy "
+            f"{hold_start:g} s: their first queries are not the policy's"
+        )
+    step = int(round(held * hz))
+    short = [e for e, n in enumerate(dataset.lengths()) if n <= step]
+    if short:
+        raise ValueError(f"{len(short)} episodes of {dataset.root} end before their first query")
+    return [(e, step) for e in range(len(dataset))]
+
+
 def collect_ticks(
     policy,
     tasks: Sequence[str],
@@ -381,15 +437,47 @@ def held_out_episodes(episode: torch.Tensor, share: float, generator: torch.Gene
     return torch.isin(episode, order[: int(round(share * len(episodes)))])
 
 
-def _mse(est, recs: EstimatorRecords, idx: torch.Tensor, batch: int = 256) -> float:
-    """The estimate's mean squared error over the records ``idx`` (indexed a batch at a time:
-    the records are not copied)."""
+def _residuals(est, recs: EstimatorRecords, idx: torch.Tensor, batch: int = 256) -> torch.Tensor:
+    """The estimate minus the truth, (len(idx), 6) standardised, over the records ``idx``
+    (indexed a batch at a time: the records are not copied)."""
     with torch.no_grad():
         err = [
-            (est(r.cond, r.frame, r.state, r.pixels()) - r.truth).pow(2).mean(-1)
+            est(r.cond, r.frame, r.state, r.pixels()) - r.truth
             for r in (recs[idx[i : i + batch]] for i in range(0, len(idx), batch))
         ]
-    return float(torch.cat(err).mean()) if err else float("nan")
+    return torch.cat(err) if err else recs.truth[:0]
+
+
+def _mse(est, recs: EstimatorRecords, idx: torch.Tensor, batch: int = 256) -> float:
+    """The estimate's mean squared error over the records ``idx``."""
+    err = _residuals(est, recs, idx, batch)
+    return float(err.pow(2).mean(-1).mean()) if len(err) else float("nan")
+
+
+def record_errors(policy, recs: EstimatorRecords, batch: int = 256) -> dict:
+    """The token ``policy``'s estimate against the truth of ``recs`` (read as its estimator
+    reads them, ``for_estimator``), in physical units: the mean distance of the position (cm)
+    and of the velocity (cm/s), and each velocity axis's root mean square (cm/s), the
+    standardisation undone with the policy's ``meta["aux_norm"]``."""
+    from dwamlib.eval.diagnostics import target_norm_of
+
+    est = policy.model.action.target_estimator
+    if est is None:
+        raise ValueError("the policy has no target-estimate token (aux_target_mode 'token')")
+    if not len(recs):
+        raise ValueError("no records to score the estimate on")
+    recs, std = recs.for_estimator(policy.cfg), torch.as_tensor(target_norm_of(policy).std)
+    was = est.training
+    est.eval()
+    err = _residuals(est, recs, torch.arange(len(recs)), batch)
+    est.train(was)
+    err = err.double() * std.double() * 100.0  # cm and cm/s
+    return {
+        "records": len(recs),
+        "position_cm": float(err[:, :3].norm(dim=1).mean()),
+        "velocity_cm_s": float(err[:, 3:].norm(dim=1).mean()),
+        "velocity_rms_cm_s": err[:, 3:].pow(2).mean(0).sqrt().tolist(),
+    }
 
 
 def fit(policy, records: EstimatorRecords, **kw) -> dict:

@@ -52,6 +52,22 @@ def pixels_alone(policy) -> Policy:
     )
 
 
+def estimator_args(policy, out, data, cache, **changes):
+    """``lever.py estimator``'s arguments: the given policy folder, output, data and latent
+    cache, one fit step and no rounds, every lever off unless ``changes`` sets it."""
+    import argparse
+
+    args = dict(
+        policy=str(policy), out=str(out), rounds=0, seeds=1, steps=1, lr=1e-3, threads=1,
+        data=None if data is None else str(data), windows=1, cache_dir=str(cache), pixels=False,
+        past=False, shift=4, visual_shift=None, hold_start=None, records=[], first_seed=None,
+        no_state=False, only_pixels=False, every_step=None, every_tick=None, approach_only=False,
+        image_size=None, restart_pixels=False, prefit=False, jitter=0.0, wrist=False, fit_only=None,
+        first_queries=0, demo_first_queries=False,
+    )  # fmt: skip
+    return argparse.Namespace(**{**args, **changes})
+
+
 def test_records_carry_the_truth_of_each_query(token_policy, records):
     policy, norm = token_policy
     recs, info = records
@@ -203,8 +219,6 @@ def test_the_lever_scripts_estimator_caches_the_training_windows_latents(
 ):
     """``lever.py estimator --data --cache-dir``: the training windows' latents, encoded for the
     records beside the rollouts, are written to the cache, so the next fit on them reads them."""
-    import argparse
-
     from dwamlib.dataset import DemoDataset
     from dwamlib.train.data import LatentBatcher
     from tests.scripts import lever_script
@@ -213,14 +227,7 @@ def test_the_lever_scripts_estimator_caches_the_training_windows_latents(
     policy, _ = token_policy
     src = policy.save(tmp_path / "policy")
     cache = tmp_path / "cache"
-    args = argparse.Namespace(
-        policy=str(src), out=str(tmp_path / "out"), rounds=0, seeds=1, steps=1, lr=1e-3,
-        threads=1, data=str(demo_root), windows=1, cache_dir=str(cache), pixels=False,
-        past=False, shift=4, visual_shift=None, hold_start=None, records=[], first_seed=None,
-        no_state=False, only_pixels=False, every_step=None, every_tick=None, approach_only=False,
-        image_size=None, restart_pixels=False, prefit=False, jitter=0.0, wrist=False, fit_only=None,
-    )  # fmt: skip
-    lever.estimator(args)
+    lever.estimator(estimator_args(src, tmp_path / "out", demo_root, cache))
     again = LatentBatcher.for_policy(
         DemoDataset(demo_root, "train"), Policy.load(src), windows_per_episode=1,
         resample_windows=False, cache_dir=cache,
@@ -293,6 +300,132 @@ def test_records_at_every_tick_hold_the_queries_records_and_the_ticks_between(to
     assert not torch.equal(ticks.image[query[0] + 1], ticks.image[query[0]])  # a tick between
     with pytest.raises(ValueError, match="pixels alone"):
         collect_ticks(policy, ["line_cube"], [20005], progress=False)
+
+
+def test_first_queries_are_the_rollouts_first_records_and_the_demonstrations_hold_end(
+    token_policy, tmp_path
+):
+    """``first_queries``: one record per rollout, its first query's as ``collect`` keeps it from
+    a whole rollout; and a demonstration that held as long shows the same state at the step its
+    hold ends (``first_query_items``), frames, state and truth alike."""
+    from dwamlib.dataset import CollectConfig, DemoDataset
+    from dwamlib.dataset import collect as collect_demos
+    from dwamlib.train.data import LatentBatcher
+    from dwamlib.train.estimator import first_queries, first_query_items, from_batcher
+
+    policy, _ = token_policy
+    alone = pixels_alone(policy).with_hold_start(0.2)
+    firsts = first_queries(alone, ["line_cube"], [3, 4], progress=False)
+    whole, _ = collect(alone, ["line_cube"], [3, 4], max_seconds=1.0, progress=False)
+    first = [int(np.flatnonzero(whole.episode.numpy() == e)[0]) for e in (0, 1)]
+    assert len(firsts) == 2 and firsts.episode.tolist() == [0, 1]
+    np.testing.assert_allclose(firsts.time.numpy(), 0.2, atol=1e-6)
+    torch.testing.assert_close(firsts.image, whole.image[first])
+    torch.testing.assert_close(firsts.truth, whole.truth[first])
+    root = tmp_path / "held"
+    cfg = CollectConfig(image_size=(64, 64), hold_start=0.2)
+    collect_demos(["line_cube"], 5, root, cfg=cfg, workers=1, progress=False)
+    ds = DemoDataset(root, "all")
+    items = first_query_items(ds, alone.hold_start)
+    assert items == [(e, 4) for e in range(len(ds))]  # 0.2 s at 20 Hz
+    with pytest.raises(ValueError, match="hold their start pose 0.2 s, the policy 0.4 s"):
+        first_query_items(ds, 0.4)
+    b = LatentBatcher.for_policy(ds, alone, windows_per_episode=1, resample_windows=False)
+    demos = from_batcher(b, items, progress=False)
+    seeds = [ds[e][0].seed for e in range(len(ds))]
+    mine = first_queries(alone, ["line_cube"], seeds, progress=False).for_estimator(alone.cfg)
+    torch.testing.assert_close(demos.image, mine.image)
+    torch.testing.assert_close(demos.state, mine.state)
+    torch.testing.assert_close(demos.truth, mine.truth)
+
+
+def test_the_lever_scripts_estimator_fits_on_first_queries_of_new_seeds_and_of_the_demos(
+    token_policy, demo_root, tmp_path
+):
+    """``lever.py estimator --first-queries N --demo-first-queries``: N new seeds per task from
+    30000 whose first query alone is kept (and read again on a resumed run), and every training
+    demonstration's, join the fit."""
+    from dwamlib.sim import TASKS
+    from tests.scripts import lever_script
+
+    lever = lever_script()
+    policy, _ = token_policy
+    src = pixels_alone(policy).save(tmp_path / "policy")  # no hold, as demo_root's demos
+    out = tmp_path / "out"
+    args = estimator_args(
+        src, out, demo_root, tmp_path / "cache", prefit=True, first_queries=1,
+        demo_first_queries=True,
+    )  # fmt: skip
+    lever.estimator(args)
+    firsts = EstimatorRecords.load(out / "first_queries.safetensors")
+    assert len(firsts) == len(TASKS)
+    np.testing.assert_allclose(firsts.time.numpy(), 0.0, atol=1e-6)
+    assert (out / "prefit" / "policy").exists()
+    stamp = (out / "first_queries.safetensors").stat().st_mtime_ns
+    lever.estimator(args)  # resumed: the first queries are read, not collected again
+    assert (out / "first_queries.safetensors").stat().st_mtime_ns == stamp
+    with pytest.raises(SystemExit, match="add --data"):
+        lever.estimator(estimator_args(src, out, None, tmp_path / "cache", demo_first_queries=True))
+    held = pixels_alone(policy).with_hold_start(0.2).save(tmp_path / "held")
+    with pytest.raises(SystemExit, match="hold their start pose 0 s, the policy 0.2 s"):
+        lever.estimator(
+            estimator_args(held, out, demo_root, tmp_path / "cache", demo_first_queries=True)
+        )
+
+
+def test_record_errors_are_the_estimates_distance_in_physical_units(token_policy, records):
+    """``record_errors``: truth set off the estimate by a known standardised step reads back
+    as that step times the normaliser's std, in cm and cm/s."""
+    from dwamlib.train.estimator import record_errors
+
+    policy, _ = token_policy  # std 0.1, 0.1, 0.05 m and 0.05 m/s on each velocity axis
+    recs, _ = records
+    est = policy.model.action.target_estimator.eval()
+    with torch.no_grad():
+        e = est(recs.cond, recs.frame, recs.state, recs.pixels())
+    step = torch.tensor([0.3, 0.4, 0.0, 0.0, 0.0, 1.0])
+    got = record_errors(policy, replace(recs, truth=e - step))
+    assert got["records"] == len(recs)
+    assert got["position_cm"] == pytest.approx(5.0, rel=1e-5)  # 100 * |(0.03, 0.04, 0)|
+    assert got["velocity_cm_s"] == pytest.approx(5.0, rel=1e-5)
+    np.testing.assert_allclose(got["velocity_rms_cm_s"], [0.0, 0.0, 5.0], atol=1e-5)
+    with pytest.raises(ValueError, match="no records"):
+        record_errors(policy, recs[torch.zeros(0, dtype=torch.long)])
+
+
+def test_the_lever_scripts_first_look_scores_the_first_query_after_each_look(
+    token_policy, tmp_path
+):
+    """``lever.py first-look``: per look, the estimator fitted on new seeds' first queries and
+    scored on others, before and after; the records kept per look; overlapping seeds refused."""
+    import json
+
+    from dwamlib.sim import TASKS
+    from tests.scripts import lever_script
+
+    lever = lever_script()
+    policy, _ = token_policy
+    src = pixels_alone(policy).save(tmp_path / "policy")
+    args = lever.parser().parse_args(
+        ["first-look", "--policy", str(src), "--holds", "0,0.2", "--seeds", "1",
+         "--test-seeds", "1", "--test-first", "31000", "--steps", "1", "--threads", "1",
+         "--records-dir", str(tmp_path / "recs"), "--out", str(tmp_path / "look.json")]
+    )  # fmt: skip
+    lever.first_look(args)
+    got = json.loads((tmp_path / "look.json").read_text())
+    assert sorted(got) == ["0", "0.2"]
+    for look in got.values():
+        assert look["fit_records"] == len(TASKS) and look["after"]["records"] == len(TASKS)
+        assert np.isfinite(look["after"]["velocity_cm_s"]) and look["steps"] == 1
+    firsts = EstimatorRecords.load(tmp_path / "recs" / "train_h0.2.safetensors")
+    np.testing.assert_allclose(firsts.time.numpy(), 0.2, atol=1e-6)
+    assert sorted(p.name for p in (tmp_path / "recs").iterdir()) == [
+        "test_h0.2.safetensors", "test_h0.safetensors", "train_h0.2.safetensors",
+        "train_h0.safetensors",
+    ]  # fmt: skip
+    args.test_first = 30000
+    with pytest.raises(SystemExit, match="overlaps"):
+        lever.first_look(args)
 
 
 def test_the_approach_records_stop_at_each_episodes_first_close():
