@@ -17,7 +17,13 @@ import math
 import sys
 
 from dwamlib import quick_mode
-from dwamlib.choices import EXPERIMENT_NAMES, RANDOMISED, SCENE_CHOICES, SHIFT_NAMES
+from dwamlib.choices import (
+    EXPERIMENT_NAMES,
+    RANDOMISED,
+    RECIPE_NAMES,
+    SCENE_CHOICES,
+    SHIFT_NAMES,
+)
 from dwamlib.rtc.contract import EXECUTIONS
 
 
@@ -136,8 +142,29 @@ def _parser() -> argparse.ArgumentParser:
         help="stop after this long (default: run until Ctrl-C)",
     )
 
-    tr = sub.add_parser("train", help="train a stage (vae, teacher, 1, 2, 3) or the pipeline")
-    tr.add_argument("--data", required=True, help="a dataset folder from `collect`")
+    tr = sub.add_parser(
+        "train",
+        help="a recipe (--recipe competent), a stage (vae, teacher, 1, 2, 3) or the pipeline",
+    )
+    tr.add_argument(
+        "--recipe",
+        choices=RECIPE_NAMES,
+        default=None,
+        help="build the policies from an empty checkout: demonstrations, every stage, the "
+        "estimator, the inference settings (dwamlib.train.recipe; --quick: toy size)",
+    )
+    tr.add_argument(
+        "--variants",
+        default=None,
+        help="with --recipe: comma-separated variants (default: the recipe's, full first)",
+    )
+    tr.add_argument(
+        "--base",
+        choices=["shipped", "train"],
+        default=None,
+        help="with --recipe: the VAE and teacher shipped in data/ (default) or trained here",
+    )
+    tr.add_argument("--data", default=None, help="a dataset folder from `collect`")
     tr.add_argument("--out", required=True, help="run folder (resumed if it exists)")
     tr.add_argument("--pipeline", action="store_true", help="every stage and variant in order")
     tr.add_argument(

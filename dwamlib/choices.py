@@ -27,6 +27,8 @@ EXPERIMENT_NAMES = (
 
 # train.estimator.ESTIMATOR_BRANCHES (lever.py estimator --fit-only)
 ESTIMATOR_BRANCH_NAMES = ("latents", "frame", "pixels", "wrist")
+# the training recipes (dwamlib.train.recipe.RECIPES)
+RECIPE_NAMES = ("competent",)
 
 
 def check_names(what: str, names: Iterable, expected: tuple[str, ...]) -> None:
@@ -42,6 +44,7 @@ def check_names(what: str, names: Iterable, expected: tuple[str, ...]) -> None:
 __all__ = [
     "ESTIMATOR_BRANCH_NAMES",
     "EXPERIMENT_NAMES",
+    "RECIPE_NAMES",
     "RANDOMISED",
     "SCENE_CHOICES",
     "SHIFT_NAMES",

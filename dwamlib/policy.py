@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -93,6 +93,28 @@ class StartHold:
         else:
             self.meta.pop("hold_start", None)
         return self
+
+
+@dataclass(frozen=True)
+class InferenceConfig:
+    """How a policy acts at run time, saved with its weights (``Policy.inference``): a shipped
+    policy acts as it was measured, with no flag and no second folder. The sampler fields are
+    the model's (``ModelConfig``), the start hold the policy's (``StartHold``)."""
+
+    # s the arm holds its start pose, watching the target, before the first query (the
+    # demonstrations' own hold: a policy trained on them meets its first query there)
+    hold_start: float = 0.0
+    sampling_steps: int = 10  # Euler steps per chunk (the paper's 10)
+    cached_video_steps: int = 2  # full video forwards at steps {0, 1}, then cached (paper)
+    # the chunk's Euler path starts from N(0, scale^2) instead of N(0, 1): colder sampling
+    action_noise_scale: float = 1.0
+    action_samples: int = 1  # chunks drawn per query and averaged
+    shift: float = 5.0  # the sigma schedule's shift (the paper's 5)
+    estimate_shifts: int = 0  # px: the target estimate averaged over shifted copies (0: none)
+
+    @classmethod
+    def sampler_fields(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls) if f.name != "hold_start")
 
 
 class Policy(StartHold):
@@ -196,14 +218,25 @@ class Policy(StartHold):
 
     # shift: the sigma schedule's (the paper's 5); at inference it spaces the Euler steps, but
     # a policy trained on from here also draws its training sigmas with it
-    SAMPLER_FIELDS = (
-        "sampling_steps",
-        "cached_video_steps",
-        "action_noise_scale",
-        "action_samples",
-        "shift",
-        "estimate_shifts",
-    )
+    SAMPLER_FIELDS = InferenceConfig.sampler_fields()
+
+    @property
+    def inference(self) -> InferenceConfig:
+        """The run-time settings this policy acts with (saved with its weights)."""
+        return InferenceConfig(
+            hold_start=self.hold_start,
+            **{f: getattr(self.cfg, f) for f in InferenceConfig.sampler_fields()},
+        )
+
+    def with_inference(self, inference: InferenceConfig) -> Policy:
+        """This policy acting with ``inference`` (its start hold and sampler); changes it in
+        place and returns it; a saved policy keeps the settings."""
+        if not isinstance(inference, InferenceConfig):
+            raise TypeError(f"inference must be an InferenceConfig, got {type(inference).__name__}")
+        self.with_hold_start(inference.hold_start)
+        return self.with_sampler(
+            **{f: getattr(inference, f) for f in InferenceConfig.sampler_fields()}
+        )
 
     def with_sampler(self, **fields) -> Policy:
         """This policy sampling its chunks otherwise (``SAMPLER_FIELDS`` of its ``ModelConfig``,

@@ -525,7 +525,8 @@ class EstimateProbe:
         self.rng = np.random.default_rng(seed)
         self._env, self.episode_queries = None, 0
         self.rows: list[tuple[float, np.ndarray, np.ndarray]] = []  # (time, truth, estimate)
-        # (cond (C, Fc, h, w), frame or None, state (S,), image (3, H', W') uint8 or None)
+        # (cond (C, Fc, h, w), frame or None, state (S,), image (3, H', W') uint8 or None,
+        # kinematics (K (12 + 2),) or None)
         self.inputs: list[tuple] = []
         self.module = torch.nn.Module()
         self.module.forward = self.forward
@@ -545,7 +546,7 @@ class EstimateProbe:
     def remove(self) -> None:
         self.action.target_estimator = self.estimator
 
-    def forward(self, cond_latents, frame=None, state=None, image=None):
+    def forward(self, cond_latents, frame=None, state=None, image=None, kinematics=None):
         import torch
 
         from dwamlib.fr3 import relative_target
@@ -557,7 +558,7 @@ class EstimateProbe:
                 truth + self.noise * self.rng.standard_normal(truth.shape), dtype=torch.float32
             ).to(cond_latents)
         else:
-            est = self.estimator(cond_latents, frame, state, image)
+            est = self.estimator(cond_latents, frame, state, image, kinematics)
             n = self.truth_queries
             if self.truth_fields and (not n or self.episode_queries < n):
                 est = est.detach().clone()
@@ -578,6 +579,7 @@ class EstimateProbe:
                     None if frame is None else frame[0].detach().cpu(),
                     state[0].detach().cpu(),
                     None if image is None else frame_bytes(image[0]).cpu(),
+                    None if kinematics is None else kinematics[0].detach().cpu(),
                 )
             )
         return est

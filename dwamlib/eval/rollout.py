@@ -26,6 +26,9 @@ from dwamlib.sim.tasks import TASKS
 from dwamlib.utils.stats import wilson_interval
 
 EVAL_SEED_OFFSET = 10_000  # collection uses seeds 0 .. episodes-1 per task
+# seeds on which settings are chosen (the recipe's selection step), apart from the test seeds
+# above: a table reported on EVAL_SEED_OFFSET.. was never used to choose what it reports
+VALIDATION_SEED_OFFSET = 11_000
 _POLICIES: dict = {}  # per worker process: each policy is loaded once
 
 
@@ -145,14 +148,16 @@ def evaluate(
     workers: int | None = None,
     progress: bool = True,
     desc: str = "evaluate",
+    seed_offset: int = EVAL_SEED_OFFSET,
 ) -> list[dict]:
     """Every (policy, task, trial) episode under ``cfg``; rows as dicts (see ``summarise``).
 
     ``policies`` maps a name (e.g. a variant) to a policy folder. Seeds are
-    ``EVAL_SEED_OFFSET + i`` for trial i, the same for every policy. With ``out`` (a .jsonl file)
-    finished trials are kept and skipped on a rerun of the same protocol (``EvalConfig``) with the
-    same policy (``checkpoint_id``: its weights and metadata); another policy under the same name
-    is evaluated anew.
+    ``seed_offset + i`` for trial i (the test seeds ``EVAL_SEED_OFFSET`` by default;
+    ``VALIDATION_SEED_OFFSET`` for choosing settings), the same for every policy. With ``out``
+    (a .jsonl file) finished trials are kept and skipped on a rerun of the same protocol
+    (``EvalConfig``) with the same policy (``checkpoint_id``: its weights and metadata); another
+    policy under the same name is evaluated anew; only the rows of the seeds asked for return.
     """
     cfg = cfg or EvalConfig()
     for t in tasks:
@@ -177,13 +182,14 @@ def evaluate(
 
     have = {(r["name"], r["task"], r["seed"]) for r in done if reusable(r)}
     jobs = [
-        (name, str(folder), t, EVAL_SEED_OFFSET + i, asdict(cfg))
+        (name, str(folder), t, seed_offset + i, asdict(cfg))
         for name, folder in policies.items()
         for t in tasks
         for i in range(trials)
-        if (name, t, EVAL_SEED_OFFSET + i) not in have
+        if (name, t, seed_offset + i) not in have
     ]
-    rows = [r for r in done if reusable(r) and r["task"] in tasks]
+    seeds = range(seed_offset, seed_offset + trials)  # the rows asked for, and no others
+    rows = [r for r in done if reusable(r) and r["task"] in tasks and r["seed"] in seeds]
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
     sink = open(path, "a") if path is not None else None  # noqa: SIM115

@@ -126,6 +126,14 @@ class ModelConfig:
     # target's displacement between them is its velocity, which neither the current frame nor
     # the frozen VAE's latents of the flow renderings give the estimator (a lever of issue 15)
     aux_target_past: bool = False
+    # with the pixel branch: it reads the variant's own motion channels and nothing else
+    # (paper "History-Flow Conditioning"): the K history-flow renderings stacked with the
+    # current frame where the variant has flow (the rgb_history control's past frames where
+    # that is its history), and the K standardised kinematic descriptors with their validity
+    # flags beside the state where it has kinematic tokens; static reads the current frame
+    # alone. The renderings give where things move, the descriptors how fast; no raw past
+    # frame reaches a flow variant (``aux_target_past`` is the extension that reads them)
+    aux_target_motion: bool = False
     # with the pixel branch: the head view's (H, W) in the frame it reads (the other views tiled
     # below at half that, as ``frame_size``'s); None: the VAE's frame itself. A size finer than
     # the VAE's asks the cameras for finer frames (``render_size``), which the VAE's path
@@ -265,6 +273,17 @@ class ModelConfig:
             "the past head frames feed the estimator's pixel branch: needs aux_target_pixels",
         )
         need(
+            not self.aux_target_motion or self.aux_target_pixels,
+            "aux_target_motion",
+            "the motion channels feed the estimator's pixel branch: needs aux_target_pixels",
+        )
+        need(
+            not (self.aux_target_motion and self.aux_target_past),
+            "aux_target_motion",
+            "reads the variant's own motion channels; aux_target_past adds raw past frames: "
+            "choose one",
+        )
+        need(
             self.aux_target_size in (0, len(AUX_TARGET_FIELDS)),
             "aux_target_size",
             f"must be 0 (no auxiliary head) or {len(AUX_TARGET_FIELDS)} ({AUX_TARGET_FIELDS})",
@@ -360,6 +379,34 @@ class ModelConfig:
         (``aux_target_size`` with ``aux_target_mode`` "token": a token policy with a target
         estimator), rather than regressing it as a training-only head or not at all."""
         return bool(self.aux_target_size) and self.aux_target_mode == "token"
+
+    @property
+    def estimator_history(self) -> str:
+        """Which history frames the pixel branch stacks with the current frame: "rgb" (the raw
+        past head frames: ``aux_target_past``, or the rgb_history control's own channel),
+        "flow" (the history-flow renderings, ``aux_target_motion`` on a flow variant) or
+        "none"."""
+        if not self.aux_target_pixels:
+            return "none"
+        if self.aux_target_past:
+            return "rgb"
+        if self.aux_target_motion and self.history_kind in ("flow", "rgb"):
+            return self.history_kind
+        return "none"
+
+    @property
+    def estimator_history_frames(self) -> int:
+        """How many history frames the pixel branch reads beside the current frame (K or 0)."""
+        return 0 if self.estimator_history == "none" else self.history_count
+
+    @property
+    def estimator_kinematics(self) -> int:
+        """The width of the kinematic input of the estimator's pixel branch: K x (12 + 2) (the
+        standardised descriptors, zeroed where invalid, and the two validity flags per interval)
+        with ``aux_target_motion`` on a variant with kinematic tokens, else 0."""
+        if self.aux_target_pixels and self.aux_target_motion and self.uses_kinematic_tokens:
+            return self.history_count * (self.descriptor_size + 2)
+        return 0
 
     @property
     def estimator_reads_latents(self) -> bool:

@@ -28,6 +28,7 @@ from dwamlib.model.config import ModelConfig, pixel_fold
 from dwamlib.model.flow_matching import add_noise, sample_sigmas, velocity_target
 from dwamlib.model.inputs import WAMInputs
 from dwamlib.model.rope import rope_angles
+from dwamlib.motion.descriptors import ACCELERATION_DIMS
 
 
 @dataclass
@@ -102,6 +103,22 @@ def _silent_head(cin: int, hidden: int, out: int) -> nn.Sequential:
     return head
 
 
+def kinematic_input(
+    features: torch.Tensor, interval_valid: torch.Tensor, acceleration_valid: torch.Tensor
+) -> torch.Tensor:
+    """The descriptors as the estimator reads them: (B, K, 12) standardised features, zeroed
+    where their interval is invalid (and the acceleration dims where it has no predecessor),
+    with the two validity flags per interval -> (B, K (12 + 2)). The same masking as the
+    kinematic tokens' (``KinematicTokens``), flattened for an MLP."""
+    iv, av = interval_valid.to(torch.bool), (acceleration_valid & interval_valid).to(torch.bool)
+    f = torch.where(iv[..., None], features, torch.zeros_like(features))
+    acc = torch.zeros(f.shape[-1], dtype=torch.bool, device=f.device)
+    acc[ACCELERATION_DIMS] = True
+    f = torch.where(acc & ~av[..., None], torch.zeros_like(f), f)
+    flags = torch.stack([iv, av], dim=-1).to(f)
+    return torch.cat([f, flags], dim=-1).flatten(1)
+
+
 class TargetEstimator(nn.Module):
     """Where the target is, relative to the grip point, and how it moves (``AUX_TARGET_FIELDS``,
     standardised), estimated from the condition latents (B, C, Fc, h, w) by a small conv net:
@@ -145,10 +162,16 @@ class TargetEstimator(nn.Module):
         # the robot state, zero-started as the second
         self.pixel_net = self.wrist_net = None
         if cfg.aux_target_pixels:
-            # the current frame (and with ``aux_target_past`` the K past head frames) + 2 coords
-            cin = 3 * (1 + (cfg.history_count if cfg.aux_target_past else 0)) + 2
+            # the current frame (and the K history frames: the past head frames with
+            # ``aux_target_past``, the variant's own with ``aux_target_motion``) + 2 coords
+            cin = 3 * (1 + cfg.estimator_history_frames) + 2
             self.pixel_net, flat = _pixel_trunk(cin, cfg.estimator_frame_size)
-            self.pixel_mlp = _silent_head(flat + self.state_in, 4 * width, cfg.aux_target_size)
+            # with ``aux_target_motion`` on a kinematic variant the head also reads the
+            # descriptors (``kinematic_input``): the renderings say where, they say how fast
+            self.kinematics_in = cfg.estimator_kinematics
+            self.pixel_mlp = _silent_head(
+                flat + self.state_in + self.kinematics_in, 4 * width, cfg.aux_target_size
+            )
             if cfg.aux_target_wrist:  # a fourth on the wrist camera's frame, zero-started too
                 self.wrist_net, flat = _pixel_trunk(3 + 2, cfg.estimator_frame_size)
                 self.wrist_mlp = _silent_head(flat + self.state_in, 4 * width, cfg.aux_target_size)
@@ -162,12 +185,15 @@ class TargetEstimator(nn.Module):
         frame: torch.Tensor | None = None,
         state: torch.Tensor | None = None,
         image: torch.Tensor | None = None,
+        kinematics: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The estimate (B, aux_target_size) from the condition latents (B, C, Fc, h, w); with
         ``aux_target_frame`` also the frame's own latent (B, C, 1, h, w) and the state (B, S);
-        with ``aux_target_pixels`` also the observation frame (B, 3, H', W'; with
-        ``aux_target_past`` (B, 3 (1 + K), H', W'), with ``aux_target_wrist`` three channels more,
-        the wrist frame's; ``ObservationEncoder.frame_image``) and the state."""
+        with ``aux_target_pixels`` also the observation frame (B, 3, H', W'; with K history
+        frames (``estimator_history_frames``) (B, 3 (1 + K), H', W'), with ``aux_target_wrist``
+        three channels more, the wrist frame's; ``ObservationEncoder.frame_image``) and the
+        state; with ``estimator_kinematics`` also the descriptors (B, K (12 + 2),
+        ``kinematic_input``)."""
         b, c, f, h, w = cond_latents.shape
         if self.net is not None:
             out = self.net(cond_latents.reshape(b, c * f, h, w))
@@ -189,15 +215,26 @@ class TargetEstimator(nn.Module):
             grid = torch.stack(torch.meshgrid(ys, xs, indexing="ij"))[None]
             grid = grid.expand(len(copies), -1, -1, -1)
             s, states = len(copies) // n, state.repeat(len(copies) // n, 1)
+            kin = None
+            if self.kinematics_in:
+                if kinematics is None or kinematics.shape[-1] != self.kinematics_in:
+                    got = None if kinematics is None else tuple(kinematics.shape)
+                    raise ValueError(
+                        f"this target estimator reads the kinematic descriptors (B, "
+                        f"{self.kinematics_in}) (kinematic_input), got {got}"
+                    )
+                kin = kinematics.to(states).repeat(s, 1)
             branches = [(self.pixel_net, self.pixel_mlp, copies)]
             if self.wrist_net is not None:  # the wrist frame: the input's last three channels
                 branches = [
                     (self.pixel_net, self.pixel_mlp, copies[:, :-3]),
                     (self.wrist_net, self.wrist_mlp, copies[:, -3:]),
                 ]
-            for net, mlp, x in branches:
-                feat = net(torch.cat([x - 0.5, grid], dim=1))  # centred colours
-                out = out + mlp(self._with_state(feat, states)).reshape(s, n, -1).mean(0)
+            for i, (net, mlp, x) in enumerate(branches):
+                feat = self._with_state(net(torch.cat([x - 0.5, grid], dim=1)), states)
+                if kin is not None and i == 0:  # the head's branch reads the descriptors
+                    feat = torch.cat([feat, kin], dim=-1)
+                out = out + mlp(feat).reshape(s, n, -1).mean(0)
         return out
 
 
@@ -412,7 +449,10 @@ class ActionExpert(nn.Module):
         if own_velocity is not None and token_target is None:
             raise ValueError("own_velocity mixes the estimate into token_target: give it too")
         if self.target_estimator is not None:
-            target = self.target_estimator(x.cond_latents, x.frame, x.state, x.image)  # (B, 6)
+            kin = None
+            if cfg.estimator_kinematics:
+                kin = kinematic_input(x.features, x.interval_valid, x.acceleration_valid)
+            target = self.target_estimator(x.cond_latents, x.frame, x.state, x.image, kin)
             read = target if token_target is None else token_target.to(target)
             if own_velocity is not None:  # AUX_TARGET_FIELDS: dx dy dz, then vx vy vz
                 vel = torch.arange(read.shape[-1], device=read.device) >= 3

@@ -268,27 +268,36 @@ class ObservationEncoder:
         views: np.ndarray,
         past_rgb: np.ndarray | None = None,
         wrist: np.ndarray | None = None,
+        flow_rgb: np.ndarray | None = None,
     ) -> torch.Tensor:
         """The observation frame of (B, V, H, W, 3) uint8 current views (a single-view model also
-        takes (B, H, W, 3)) as the pixel estimator reads it: (B, 3, H', W') in [0, 1]. With
-        ``aux_target_past`` the K past head frames ``past_rgb`` (B, K, H, W, 3) uint8 (the
-        history's interval starts, ``MotionObservation.past_rgb``), resized to the frame, follow
-        along channels: (B, 3 (1 + K), H', W'); with ``aux_target_wrist`` the wrist camera's
-        current frames ``wrist`` (B, H, W, 3) uint8, resized to the frame, come last."""
+        takes (B, H, W, 3)) as the pixel estimator reads it: (B, 3, H', W') in [0, 1]. K history
+        frames follow along channels where the estimator reads them
+        (``ModelConfig.estimator_history``): the K past head frames ``past_rgb`` (B, K, H, W, 3)
+        uint8 (the history's interval starts, ``MotionObservation.past_rgb``) or the K history-
+        flow renderings ``flow_rgb`` (B, K, h, w, 3) uint8, resized to the frame:
+        (B, 3 (1 + K), H', W'); with ``aux_target_wrist`` the wrist camera's current frames
+        ``wrist`` (B, H, W, 3) uint8, resized to the frame, come last."""
         cfg = self.cfg
         frame = compose_views(_current_views(views, cfg), cfg, cfg.aux_target_image_size)
         parts = [_to_tensor(frame[:, None])[:, 0]]
-        if cfg.aux_target_past:
+        kind = cfg.estimator_history
+        if kind != "none":
             k = cfg.history_count
-            if past_rgb is None or np.ndim(past_rgb) != 5 or np.shape(past_rgb)[1] != k:
-                got = None if past_rgb is None else np.shape(past_rgb)
+            src, name = (past_rgb, "past_rgb") if kind == "rgb" else (flow_rgb, "flow_rgb")
+            if src is None or np.ndim(src) != 5 or np.shape(src)[1] != k:
+                got = None if src is None else np.shape(src)
+                what = (
+                    "the K past head frames (MotionHistory(keep_rgb=True))"
+                    if kind == "rgb"
+                    else "the K history-flow renderings (MotionObservation.flow_rgb)"
+                )
                 raise ValueError(
-                    "the pixel estimator reads the K past head frames (ModelConfig.aux_target_past)"
-                    f": past_rgb must be (B, K={k}, H, W, 3) uint8 (MotionHistory(keep_rgb=True)), "
+                    f"the pixel estimator reads {what}: {name} must be (B, K={k}, H, W, 3) uint8, "
                     f"got {got}"
                 )
-            past = _to_tensor(_resize(np.asarray(past_rgb), cfg.estimator_frame_size))
-            parts.append(past.flatten(1, 2))  # (B, K, 3, H', W') -> (B, 3 K, H', W')
+            hist = _to_tensor(_resize(np.asarray(src), cfg.estimator_frame_size))
+            parts.append(hist.flatten(1, 2))  # (B, K, 3, H', W') -> (B, 3 K, H', W')
         if cfg.aux_target_wrist:
             n = len(parts[0])
             if wrist is None or np.shape(wrist)[:1] != (n,) or np.ndim(wrist) != 4:
@@ -373,7 +382,9 @@ class ObservationEncoder:
                 frame = self.frame_latent(images)
             if self.cfg.aux_target_pixels:
                 past = None if motion.past_rgb is None else motion.past_rgb[None]
-                image = self.frame_image(self.views(images), past, self.wrist_view(images))
+                image = self.frame_image(
+                    self.views(images), past, self.wrist_view(images), motion.flow_rgb[None]
+                )
         return self.inputs(
             cond,
             [instruction],

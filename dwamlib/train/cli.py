@@ -20,6 +20,27 @@ def _with(tcfg, args):
     return replace(tcfg, **changes) if changes else tcfg
 
 
+def recipe_command(args) -> None:
+    """``train --recipe NAME --out DIR [--variants ...] [--base ...] [--quick]``."""
+    from dwamlib.train.recipe import get_recipe, run_recipe
+
+    if args.data is not None or args.stage is not None or args.pipeline or args.sweep:
+        raise SystemExit(
+            "train --recipe builds its own demonstrations and runs every stage: drop --data, "
+            "--stage, --pipeline and --sweep"
+        )
+    recipe = get_recipe(args.recipe, quick=args.quick)
+    if args.base is not None:
+        recipe = replace(recipe, base=args.base)
+    variants = None if args.variants is None else tuple(args.variants.split(","))
+    try:
+        policies = run_recipe(recipe, args.out, variants)
+    except ValueError as e:
+        raise SystemExit(f"train --recipe: {e}") from None
+    for v, p in policies.items():
+        print(f"{v:>15}: {p}")
+
+
 def train_command(args) -> None:
     from dwamlib.dataset import DemoDataset
     from dwamlib.train import stages
@@ -27,6 +48,10 @@ def train_command(args) -> None:
     from dwamlib.train.pipeline import PipelineConfig, run_pipeline, trainable_preset
     from dwamlib.train.trainer import init_distributed
 
+    if args.recipe is not None:
+        return recipe_command(args)
+    if args.data is None:
+        raise SystemExit("train: give --data (a dataset folder from `collect`) or --recipe")
     init_distributed()
     pcfg = replace(
         PipelineConfig.quick() if args.quick else PipelineConfig(),

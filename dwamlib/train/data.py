@@ -439,7 +439,7 @@ class LatentBatcher:
             b["acceleration_valid"],
             frame=clip[:, :, :1] if cfg.aux_target_frame else None,
             image=(
-                enc.frame_image(b["images"], b["past_rgb"], b.get("wrist"))
+                enc.frame_image(b["images"], b["past_rgb"], b.get("wrist"), b["flow_rgb"])
                 if cfg.aux_target_pixels
                 else None
             ),

@@ -31,6 +31,7 @@ import torch
 
 from dwamlib.choices import ESTIMATOR_BRANCH_NAMES, check_names
 from dwamlib.fr3 import CONTROL_DT
+from dwamlib.model.dynamicwam import kinematic_input
 from dwamlib.model.inputs import Normalizer
 from dwamlib.utils.augment import colour_jitter, shift_crop
 
@@ -45,7 +46,9 @@ class EstimatorRecords:
     """Estimator inputs of visited states with their truth: cond (N, C, Fc, h, w), frame
     (N, C, 1, h, w) or None, state (N, S) normalised, truth (N, 6) standardised, time (N,) s,
     episode (N,) an index per rollout (for held-out splits by episode), image (N, 3, H', W')
-    uint8 or None (the observation frame, for an estimator that reads pixels)."""
+    uint8 or None (the observation frame, for an estimator that reads pixels), kinematics
+    (N, K (12 + 2)) or None (the descriptors as ``kinematic_input`` gives them, for an
+    estimator that reads them: ``ModelConfig.estimator_kinematics``)."""
 
     cond: torch.Tensor
     frame: torch.Tensor | None
@@ -54,9 +57,10 @@ class EstimatorRecords:
     time: torch.Tensor
     episode: torch.Tensor
     image: torch.Tensor | None = None
+    kinematics: torch.Tensor | None = None
 
-    FIELDS = ("cond", "frame", "state", "truth", "time", "episode", "image")
-    OPTIONAL = ("frame", "image")
+    FIELDS = ("cond", "frame", "state", "truth", "time", "episode", "image", "kinematics")
+    OPTIONAL = ("frame", "image", "kinematics")
 
     def __len__(self) -> int:
         return self.cond.shape[0]
@@ -72,19 +76,28 @@ class EstimatorRecords:
         frame's channels go for an estimator without ``aux_target_wrist``); an estimator
         without the latents' branch (``aux_target_latents=False``) keeps their shape with no
         channels, so records built without the VAE (``from_batcher``) join those of rollouts."""
-        keep = {"frame": cfg.aux_target_frame, "image": cfg.aux_target_pixels}
+        keep = {
+            "frame": cfg.aux_target_frame,
+            "image": cfg.aux_target_pixels,
+            "kinematics": bool(cfg.estimator_kinematics),
+        }
+        if keep["kinematics"] and self.kinematics is None:
+            raise ValueError(
+                "the estimator reads the kinematic descriptors (ModelConfig.estimator_kinematics); "
+                "the records carry none: records of another estimator's inputs"
+            )
         out = replace(self, **{k: None for k, read in keep.items() if not read})
         if not cfg.aux_target_latents:
             out = replace(out, cond=self.cond[:, :0])
         if out.image is not None:  # the current frame, the past ones, the wrist's: 3 channels each
-            k = cfg.history_count if cfg.aux_target_past else 0
+            k = cfg.estimator_history_frames
             want = 3 * (1 + k + int(cfg.aux_target_wrist))
             if out.image.shape[1] == want + 3 and not cfg.aux_target_wrist:
                 out = replace(out, image=out.image[:, :-3])  # the wrist's, for one without it
             if out.image.shape[1] != want:
                 raise ValueError(
                     f"the records hold frames of {out.image.shape[1]} channels, the estimator "
-                    f"reads {want} (past frames: {cfg.aux_target_past}, wrist: "
+                    f"reads {want} (history frames: {cfg.estimator_history}, wrist: "
                     f"{cfg.aux_target_wrist}): records of another estimator's inputs"
                 )
         return out
@@ -202,9 +215,28 @@ def from_batcher(batcher, items=None, *, batch: int = 64, progress: bool = True)
                 torch.tensor([t * CONTROL_DT for _, t in chunk], dtype=torch.float32),
                 torch.tensor([e for e, _ in chunk], dtype=torch.long),
                 None if x.image is None else frame_bytes(x.image),
+                _kinematics(cfg, x),
             )
         )
     return EstimatorRecords.join(parts)
+
+
+def raw_kinematics(enc, features, interval_valid, acceleration_valid) -> torch.Tensor:
+    """``kinematic_input`` of raw descriptors (B, K, 12) with their masks (B, K), standardised
+    by the encoder's descriptor statistics as a query's are."""
+    feats = enc.descriptor_stats.standardise(features, interval_valid, acceleration_valid)
+    return kinematic_input(
+        torch.as_tensor(feats, dtype=torch.float32),
+        torch.as_tensor(np.asarray(interval_valid)),
+        torch.as_tensor(np.asarray(acceleration_valid)),
+    )
+
+
+def _kinematics(cfg, x) -> torch.Tensor | None:
+    """The kinematic input of ``WAMInputs`` x where ``cfg``'s estimator reads it, else None."""
+    if not cfg.estimator_kinematics:
+        return None
+    return kinematic_input(x.features, x.interval_valid, x.acceleration_valid).cpu()
 
 
 def _pixel_records(batcher, items, batch: int, progress: bool) -> EstimatorRecords:
@@ -216,15 +248,18 @@ def _pixel_records(batcher, items, batch: int, progress: bool) -> EstimatorRecor
     from dwamlib.dataset import make_batch
 
     cfg, enc = batcher.cfg, batcher.encoder()
-    n, image, state = len(items), None, []
+    n, image, state, kin = len(items), None, [], []
     for i in tqdm(range(0, n, batch), desc="demonstrated states", disable=not progress):
         chunk = items[i : i + batch]
         b = make_batch(batcher.ds, chunk, batcher.batch_cfg)
-        img = enc.frame_image(b["images"], b["past_rgb"], b.get("wrist"))
+        img = enc.frame_image(b["images"], b["past_rgb"], b.get("wrist"), b["flow_rgb"])
         if image is None:
             image = torch.empty((n, *img.shape[1:]), dtype=torch.uint8)
         image[i : i + len(chunk)] = frame_bytes(img)
         state.append(torch.from_numpy(batcher.state_norm.normalise(b["state"])).float())
+        if cfg.estimator_kinematics:
+            iv, av = b["interval_valid"], b["acceleration_valid"]
+            kin.append(raw_kinematics(enc, b["features"], iv, av))
     return EstimatorRecords(
         no_latents(cfg, n),
         None,
@@ -233,6 +268,7 @@ def _pixel_records(batcher, items, batch: int, progress: bool) -> EstimatorRecor
         torch.tensor([t * CONTROL_DT for _, t in items], dtype=torch.float32),
         torch.tensor([e for e, _ in items], dtype=torch.long),
         image,
+        torch.cat(kin) if kin else None,
     )
 
 
@@ -268,6 +304,7 @@ def collect(
         episode += [i] * (len(probe.rows) - before)
     frames = [i[1] for i in probe.inputs]
     images = [i[3] for i in probe.inputs]
+    kins = [i[4] for i in probe.inputs]
     recs = EstimatorRecords(
         torch.stack([i[0] for i in probe.inputs]),
         None if frames[0] is None else torch.stack(frames),
@@ -276,6 +313,7 @@ def collect(
         torch.tensor([r[0] for r in probe.rows], dtype=torch.float32),
         torch.tensor(episode, dtype=torch.long),
         None if images[0] is None else torch.stack(images),
+        None if kins[0] is None else torch.stack(kins),
     )
     return recs, {"successes": wins, "trials": trials, **probe.errors()}
 
@@ -364,7 +402,7 @@ def collect_ticks(
         raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
     norm = norm or target_norm_of(policy)
     hold, enc = hold_ticks(policy, CONTROL_DT, None), policy.encoder
-    images, states, truth, times, episode = [], [], [], [], []
+    images, states, truth, times, episode, kins = [], [], [], [], [], []
     wins = trials = 0
 
     new_history, episode_env = policy.new_history, {}
@@ -378,10 +416,15 @@ def collect_ticks(
             tick, env = len(history) - 1, episode_env["env"]
             if tick >= hold and (tick - hold) % stride == 0:
                 views = {c: frame if c == policy.camera else env.render(c) for c in policy.cameras}
-                past = history.observation().past_rgb if cfg.aux_target_past else None
-                past = None if past is None else past[None]
-                img = enc.frame_image(enc.views(views), past, enc.wrist_view(views))
+                obs = history.observation()
+                past = None if obs.past_rgb is None else obs.past_rgb[None]
+                img = enc.frame_image(
+                    enc.views(views), past, enc.wrist_view(views), obs.flow_rgb[None]
+                )
                 images.append(frame_bytes(img[0]))
+                if cfg.estimator_kinematics:
+                    iv, av = obs.interval_valid[None], obs.acceleration_valid[None]
+                    kins.append(raw_kinematics(enc, obs.features[None], iv, av)[0])
                 states.append(policy.state_norm.normalise(env.state()[None])[0])
                 truth.append(norm.normalise(relative_target(env.privileged_state())[None])[0])
                 times.append(tick * CONTROL_DT)
@@ -418,6 +461,7 @@ def collect_ticks(
         torch.tensor(times, dtype=torch.float32),
         torch.tensor(episode, dtype=torch.long),
         torch.stack(images),
+        torch.stack(kins) if kins else None,
     )
     return recs, {"successes": wins, "trials": trials}
 
@@ -442,7 +486,7 @@ def _residuals(est, recs: EstimatorRecords, idx: torch.Tensor, batch: int = 256)
     (indexed a batch at a time: the records are not copied)."""
     with torch.no_grad():
         err = [
-            est(r.cond, r.frame, r.state, r.pixels()) - r.truth
+            est(r.cond, r.frame, r.state, r.pixels(), r.kinematics) - r.truth
             for r in (recs[idx[i : i + batch]] for i in range(0, len(idx), batch))
         ]
     return torch.cat(err) if err else recs.truth[:0]
@@ -539,7 +583,7 @@ def fit_target_estimator(
         image = r.pixels(shift, g)
         if image is not None and jitter:
             image = colour_jitter(image, jitter, g)
-        loss = (est(r.cond, r.frame, r.state, image) - r.truth).pow(2).mean()
+        loss = (est(r.cond, r.frame, r.state, image, r.kinematics) - r.truth).pow(2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -119,8 +119,15 @@ def train_vae(
     return vae.freeze()
 
 
+def _final_checkpoint(run: str | Path) -> Path:
+    """A run folder's ``final`` checkpoint, or ``run`` itself where it is a checkpoint (the
+    shipped ``data/vae``, ``data/teacher``)."""
+    run = Path(run)
+    return run if (run / "meta.json").exists() else run / "final"
+
+
 def load_vae(run: str | Path) -> CausalVideoVAE:
-    tensors, meta = load_checkpoint(Path(run) / "final")
+    tensors, meta = load_checkpoint(_final_checkpoint(run))
     v = dict(meta["vae"])
     v["image_size"] = tuple(v["image_size"])
     vae = CausalVideoVAE(VAEConfig(**v))
@@ -186,7 +193,7 @@ def train_teacher(
 
 
 def load_video_expert(run: str | Path, prefix: str) -> VideoExpert:
-    tensors, meta = load_checkpoint(Path(run) / "final")
+    tensors, meta = load_checkpoint(_final_checkpoint(run))
     cfg = ModelConfig.from_dict(meta["model"])
     expert = VideoExpert(cfg)
     load_state_strict(expert, tensors, prefix, str(run))

@@ -1,0 +1,567 @@
+"""``python -m dwamlib train --recipe competent``: the competent DynamicWAM from an empty checkout.
+
+A recipe is typed data (``Recipe``) in a registry (``RECIPES``), like the model presets: what the
+lever study (``docs/levers.md``) showed helps, and nothing it showed does not. ``run_recipe``
+carries it out step by step, each step in a folder of its own under ``out`` and skipped once its
+``done.json`` exists (a step cut short resumes: collection skips recorded episodes, training
+resumes from its last checkpoint, an estimator round from its saved rollouts)::
+
+    out/demos                  demonstrations that hold their start pose (collect --hold-start)
+    out/vae, out/teacher       Stage 0a / 0b (``base="train"``), or the shipped ones' record
+    out/distill                Stage 1: the compact video expert distilled from the teacher
+    out/<variant>/stage2       Stage 2: action expert, kinematic tokens, target token; video frozen
+    out/<variant>/stage3       Stage 3: joint, the long schedule, a moving average of the weights
+    out/<variant>/estimator    the target estimator: fitted on the demonstrations, then on rounds
+                               of the policy's own rollouts (DAgger for the estimator alone)
+    out/<variant>/select       the inference settings chosen on validation seeds
+    out/<variant>/policy       the product: weights + the chosen ``InferenceConfig``
+    out/log.jsonl              one line per finished step with its wall time
+
+Motion reaches a variant only through its own channels (paper "History-Flow Conditioning" and
+"Kinematic Tokens"): the flow renderings through the frozen VAE, the descriptors through the
+kinematic tokens, and the target estimator reads the same and nothing else
+(``ModelConfig.aux_target_motion``): no raw past frame reaches any variant but the rgb_history
+control, whose channel they are. The target estimator and its token are a deviation from the
+paper (the lever study's; ``docs/levers.md``): the action expert reads where the estimator puts
+the target, trained with the true target in its token (teacher forcing).
+
+``Recipe.quick()`` is the same code path at toy size (the tests run it end to end).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+from dwamlib.choices import RECIPE_NAMES, check_names
+from dwamlib.model.config import AUX_TARGET_FIELDS, DEFAULT_PRESET, VARIANTS
+from dwamlib.policy import InferenceConfig
+from dwamlib.train.trainer import TrainConfig
+from dwamlib.utils.io import atomic_write_json
+
+REPO = Path(__file__).resolve().parents[2]
+SHIPPED_VAE, SHIPPED_TEACHER = REPO / "data" / "vae", REPO / "data" / "teacher"
+
+
+def _train(steps: int, lr: float, batch: int = 16, ema: float = 0.0, **kw) -> TrainConfig:
+    return TrainConfig(
+        steps=steps,
+        batch_size=batch,
+        lr=lr,
+        warmup=max(1, steps // 20),
+        ckpt_every=max(1, steps // 8),
+        log_every=max(1, min(50, steps // 4)),
+        ema_decay=ema,
+        **kw,
+    )
+
+
+@dataclass(frozen=True)
+class DemoRecipe:
+    """The demonstrations: the scripted expert on every task, holding its start pose first as
+    the policy will (a policy that watches before its first query needs demonstrations that
+    do: the lever log's hold200, 8.8 -> 25.8 % and then the base of every competent row)."""
+
+    episodes: int = 200  # per task
+    hold_start: float = 0.4  # s
+    seed_offset: int = 50_000  # apart from the evaluation's (10000..) and validation's (11000..)
+    tasks: tuple[str, ...] = ()  # () : all twelve
+
+    def __post_init__(self):
+        if not (isinstance(self.episodes, int) and self.episodes >= 1):
+            raise ValueError(f"DemoRecipe.episodes must be an integer >= 1, got {self.episodes!r}")
+        if not (self.hold_start >= 0):
+            raise ValueError(f"DemoRecipe.hold_start must be >= 0 s, got {self.hold_start!r}")
+
+
+@dataclass(frozen=True)
+class EstimatorRecipe:
+    """The target estimator's fit: first on the demonstrations' training windows, then
+    ``rounds`` times on the policy's own rollouts (``seeds`` new seeds per task, their
+    simulator truth at every query) with everything before. One round helped, more did not
+    (the lever log: L21e +10, L21e2 / L21e3 level or lower)."""
+
+    prefit_steps: int = 3000
+    rounds: int = 1
+    seeds: int = 40  # per task and round
+    fit_steps: int = 3000
+    batch: int = 64
+    lr: float = 1e-3
+    shift: int = 4  # px of random shift while fitting
+    max_seconds: float = 8.0  # rollout length
+
+    def __post_init__(self):
+        for name in ("prefit_steps", "seeds", "fit_steps", "batch"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"EstimatorRecipe.{name} must be an integer >= 1, got {v!r}")
+        if not (isinstance(self.rounds, int) and self.rounds >= 0):
+            raise ValueError(f"EstimatorRecipe.rounds must be an integer >= 0, got {self.rounds!r}")
+
+
+@dataclass(frozen=True)
+class SelectionRecipe:
+    """The inference settings, chosen on validation seeds (``VALIDATION_SEED_OFFSET``), never on
+    the test seeds the tables are reported on: each candidate initial-noise scale is evaluated
+    on ``trials`` seeds per task and the one with the most successes kept (ties: the first)."""
+
+    noise_scales: tuple[float, ...] = (1.0, 0.5)
+    trials: int = 5  # per task
+    max_seconds: float = 8.0
+
+    def __post_init__(self):
+        if not self.noise_scales or any(not (0 <= s <= 1) for s in self.noise_scales):
+            raise ValueError(
+                f"SelectionRecipe.noise_scales must be scales in [0, 1], got {self.noise_scales!r}"
+            )
+        if not (isinstance(self.trials, int) and self.trials >= 1):
+            raise ValueError(f"SelectionRecipe.trials must be an integer >= 1, got {self.trials!r}")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """Everything that builds a policy of each variant, with the lever study's values."""
+
+    name: str
+    about: str
+    demos: DemoRecipe = DemoRecipe()
+    # "shipped": the VAE and teacher in data/ (Stages 0a / 0b skipped); "train": trained here
+    base: str = "shipped"
+    vae: TrainConfig = field(default_factory=lambda: _train(600, 2e-3))
+    teacher: TrainConfig = field(default_factory=lambda: _train(600, 1e-3))
+    distill: TrainConfig = field(default_factory=lambda: _train(600, 1e-3))
+    pca_windows: int = 512
+    pca_components: int = 32
+    stage2: TrainConfig = field(default_factory=lambda: _train(3000, 1e-3))
+    # the long joint stage: more Stage-3 steps were the lever log's largest gain after the
+    # estimator (L20c, L29, L30: up to 17,500 steps beyond L18's, then level); 9,000 here keeps
+    # each variant near 1.7 h on 2 cores, four variants within the 8 h budget; a moving average
+    # of the weights is sampled (L24: level, kept: it costs nothing); video LR a fifth
+    stage3: TrainConfig = field(default_factory=lambda: _train(9000, 3e-4, ema=0.999))
+    lambda_anneal_steps: int = 450  # lambda_v 0.01 -> 0.001 (paper: 2,000 of 40,000 steps)
+    video_lr_ratio: float = 0.2
+    # the token reads the true target + N(0, teacher_noise^2) (standardised) while the action
+    # expert trains (L21: 0.02 level with 0.1; the estimator is fitted on its own afterwards)
+    teacher_noise: float = 0.02
+    windows_per_episode: int = 4  # fixed windows: the latent cache is complete after one epoch
+    estimator: EstimatorRecipe = EstimatorRecipe()
+    selection: SelectionRecipe = SelectionRecipe()
+    variants: tuple[str, ...] = ("full", "flow_only", "kinematic_only", "static")
+    preset: str = DEFAULT_PRESET
+    workers: int | None = None  # collection and evaluation processes (None: all cores)
+
+    def __post_init__(self):
+        if self.base not in ("shipped", "train"):
+            raise ValueError(f"Recipe.base must be 'shipped' or 'train', got {self.base!r}")
+        bad = [v for v in self.variants if v not in VARIANTS + ("rgb_history",)]
+        if bad or not self.variants:
+            raise ValueError(f"Recipe.variants: unknown or none {bad}; variants: {VARIANTS}")
+        if not (self.teacher_noise >= 0):
+            raise ValueError(f"Recipe.teacher_noise must be a std >= 0, got {self.teacher_noise!r}")
+
+    @classmethod
+    def competent(cls, **overrides) -> Recipe:
+        return cls(
+            name="competent",
+            about="the lever study's competent recipe with motion through the paper's channels",
+            **overrides,
+        )
+
+    def quick(self) -> Recipe:
+        """The same recipe at toy size: the same steps and code path, a few iterations each."""
+
+        def t(steps, cfg: TrainConfig):
+            return replace(cfg, steps=steps, batch_size=4, warmup=1, ckpt_every=steps, log_every=1)
+
+        return replace(
+            self,
+            name=f"{self.name}-quick",
+            demos=replace(self.demos, episodes=2, tasks=("line_cube", "tt_cube")),
+            vae=t(4, self.vae),
+            teacher=t(2, self.teacher),
+            distill=t(2, self.distill),
+            pca_windows=8,
+            pca_components=4,
+            stage2=t(3, self.stage2),
+            stage3=t(3, self.stage3),
+            lambda_anneal_steps=1,
+            windows_per_episode=2,
+            estimator=replace(
+                self.estimator, prefit_steps=2, seeds=1, fit_steps=2, batch=8, max_seconds=1.0
+            ),  # fmt: skip
+            selection=replace(self.selection, trials=1, max_seconds=1.0),
+            workers=1,
+        )
+
+    def tasks(self) -> list[str]:
+        from dwamlib.sim import TASKS
+
+        return list(self.demos.tasks or TASKS)
+
+    def to_dict(self) -> dict:
+        """The recipe as JSON data (without the progress switches, which change nothing)."""
+        d = json.loads(json.dumps(asdict(self)))
+        for v in d.values():
+            if isinstance(v, dict):
+                v.pop("progress", None)
+        return d
+
+
+RECIPES = {"competent": Recipe.competent}
+check_names("train.recipe.RECIPES", RECIPES, RECIPE_NAMES)
+
+
+def get_recipe(name: str, quick: bool = False) -> Recipe:
+    """The registered recipe ``name`` (at toy size with ``quick``), refused by name."""
+    if name not in RECIPES:
+        raise ValueError(f"unknown recipe {name!r}; recipes: {sorted(RECIPES)}")
+    recipe = RECIPES[name]()
+    return recipe.quick() if quick else recipe
+
+
+# ---------------------------------------------------------------------------------------------
+# the steps
+# ---------------------------------------------------------------------------------------------
+
+
+class Steps:
+    """Runs named steps once: a step whose ``<folder>/done.json`` exists is skipped; a finished
+    one writes it (with its wall time and what it returned) and a line to ``out/log.jsonl``."""
+
+    def __init__(self, out: Path, progress: bool = True):
+        self.out, self.progress = out, progress
+
+    def done(self, name: str) -> dict | None:
+        path = self.out / name / "done.json"
+        return json.loads(path.read_text()) if path.exists() else None
+
+    def run(self, name: str, fn):
+        if (have := self.done(name)) is not None:
+            self.say(f"{name}: done ({have['seconds'] / 60:.1f} min), skipped")
+            return have["result"]
+        (self.out / name).mkdir(parents=True, exist_ok=True)
+        self.say(f"{name}: ...")
+        t0 = time.time()
+        result = fn(self.out / name)
+        entry = {"step": name, "seconds": round(time.time() - t0, 1), "result": result}
+        entry["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
+        atomic_write_json(self.out / name / "done.json", entry)
+        with (self.out / "log.jsonl").open("a") as f:
+            f.write(json.dumps(entry) + "\n")
+        self.say(f"{name}: done in {entry['seconds'] / 60:.1f} min")
+        return result
+
+    def say(self, line: str) -> None:
+        if self.progress:
+            print(f"[recipe {time.strftime('%H:%M:%S')}] {line}", flush=True)
+
+
+def model_config(recipe: Recipe, variant: str, history_count: int):
+    """A variant's model: the preset with the target token, its estimator on the pixels of the
+    current frame and the variant's own motion channels (no latents' branch, no robot state:
+    on demonstrations the arm chases the target, a shortcut that fails once the policy drives)."""
+    from dwamlib.train.pipeline import trainable_preset
+
+    return trainable_preset(recipe.preset).config(
+        history_count=history_count,
+        variant=variant,
+        aux_target_size=len(AUX_TARGET_FIELDS),
+        aux_target_mode="token",
+        aux_target_pixels=True,
+        aux_target_motion=True,
+        aux_target_latents=False,
+        aux_target_state=False,
+    )
+
+
+def run_recipe(
+    recipe: Recipe,
+    out: str | Path,
+    variants: tuple[str, ...] | None = None,
+    progress: bool = True,
+) -> dict[str, str]:
+    """Carry ``recipe`` out into ``out`` (resumable; see the module docstring) for ``variants``
+    (default: the recipe's); returns {variant: its policy folder}."""
+    from dwamlib.dataset import CollectConfig, DemoDataset, collect
+    from dwamlib.motion import MotionConfig
+
+    variants = tuple(variants or recipe.variants)
+    bad = [v for v in variants if v not in VARIANTS + ("rgb_history",)]
+    if bad:
+        raise ValueError(f"unknown variants {bad}; variants: {VARIANTS}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    saved = out / "recipe.json"
+    if saved.exists():
+        old = json.loads(saved.read_text())
+        if old != recipe.to_dict():
+            raise ValueError(
+                f"{out} was built with another recipe ({old.get('name')!r}, see {saved}): "
+                "give a new --out, or the same recipe to resume"
+            )
+    else:
+        atomic_write_json(saved, recipe.to_dict())
+    for cfg in (recipe.vae, recipe.teacher, recipe.distill, recipe.stage2, recipe.stage3):
+        cfg.progress = progress
+    steps = Steps(out, progress)
+    tasks = recipe.tasks()
+
+    def demos(folder):
+        d = recipe.demos
+        summary = collect(
+            tasks,
+            d.episodes,
+            folder,
+            cfg=CollectConfig(hold_start=d.hold_start),
+            workers=recipe.workers,
+            seed_offset=d.seed_offset,
+            motion_cfg=MotionConfig(),
+            progress=progress,
+        )
+        return {k: v for k, v in summary.items() if isinstance(v, (int, float, str))}
+
+    steps.run("demos", demos)
+    train = DemoDataset(out / "demos", "train")
+    base = _base(recipe, steps, train, out)
+    vae, video = base["vae"], base["video"]
+    policies = {}
+    for v in variants:
+        policies[v] = str(_variant(recipe, steps, train, vae, video, v, tasks))
+    atomic_write_json(out / "policies.json", policies)
+    return policies
+
+
+def _base(recipe: Recipe, steps: Steps, train, out: Path) -> dict:
+    """The frozen VAE, the teacher (trained or shipped) and the distilled video expert."""
+    from dwamlib.train import stages
+    from dwamlib.train.data import LatentBatcher
+    from dwamlib.train.pipeline import trainable_preset
+
+    preset = trainable_preset(recipe.preset)
+    k = train.motion_cfg.history_count
+    if recipe.base == "train":
+        steps.run(
+            "vae", lambda f: _final(stages.train_vae(train, f, recipe.vae, preset.config()), f)
+        )
+        vae = stages.load_vae(out / "vae")
+    else:
+        steps.run("vae", lambda f: {"shipped": str(SHIPPED_VAE)})
+        vae = stages.load_vae(SHIPPED_VAE)
+    batcher = LatentBatcher(train, vae, preset.config(history_count=k), seed=recipe.stage2.seed)
+    if recipe.base == "train":
+        steps.run(
+            "teacher",
+            lambda f: _final(
+                stages.train_teacher(batcher, f, recipe.teacher, preset.teacher_config()), f
+            ),
+        )
+        teacher = stages.load_video_expert(out / "teacher", "teacher.")
+    else:
+        steps.run("teacher", lambda f: {"shipped": str(SHIPPED_TEACHER)})
+        teacher = stages.load_video_expert(SHIPPED_TEACHER, "teacher.")
+
+    def distill(folder):
+        stages.distill(
+            batcher,
+            teacher,
+            folder,
+            recipe.distill,
+            components=recipe.pca_components,
+            pca_windows=recipe.pca_windows,
+        )
+        return {"video_expert": str(folder / "final")}
+
+    steps.run("distill", distill)
+    return {"vae": vae, "video": stages.load_video_expert(out / "distill", "video.")}
+
+
+def _final(_, folder: Path) -> dict:
+    return {"checkpoint": str(folder / "final")}
+
+
+def _variant(recipe: Recipe, steps: Steps, train, vae, video, variant: str, tasks) -> Path:
+    """Stages 2 and 3, the estimator and the selection of one variant; its policy folder."""
+    from dwamlib.policy import Policy
+    from dwamlib.train import stages
+    from dwamlib.train.data import LatentBatcher
+
+    out = steps.out
+    cfg = model_config(recipe, variant, train.motion_cfg.history_count)
+    batcher = LatentBatcher(
+        train,
+        vae,
+        cfg,
+        seed=recipe.stage2.seed,
+        windows_per_episode=recipe.windows_per_episode,
+        resample_windows=False,
+        cache_dir=out / "latent_cache",
+    )
+    common = dict(variant=variant, lambda_aux=0.0, teacher_noise=recipe.teacher_noise)
+
+    def stage(n, tcfg, init):
+        def run(folder):
+            cached = len(batcher.latents)
+            model = init()
+            stages.train_policy(
+                batcher,
+                folder,
+                tcfg,
+                stage=n,
+                model=model,
+                lambda_anneal_steps=recipe.lambda_anneal_steps,
+                video_lr_ratio=recipe.video_lr_ratio,
+                **common,
+            )
+            if batcher.cache_path is not None and len(batcher.latents) > cached:
+                batcher.save_cache()
+            policy = Policy.load(folder / "policy").with_hold_start(recipe.demos.hold_start)
+            policy.save(folder / "policy")
+            logged = [h for h in policy.meta.get("history", []) if "loss" in h]
+            last = logged[-1]["loss"] if logged else None
+            return {"policy": str(folder / "policy"), "steps": tcfg.steps, "final_loss": last}
+
+        return run
+
+    steps.run(
+        f"{variant}/stage2",
+        stage(2, recipe.stage2, lambda: stages.build_policy_model(cfg, video.state_dict(), None)),
+    )
+    steps.run(
+        f"{variant}/stage3",
+        stage(3, recipe.stage3, lambda: Policy.load(out / variant / "stage2" / "policy").model),
+    )
+    steps.run(f"{variant}/estimator", lambda f: _estimator(recipe, f, train, variant, tasks))
+    steps.run(f"{variant}/select", lambda f: _select(recipe, f, variant, tasks))
+    return out / variant / "policy"
+
+
+def _estimator(recipe: Recipe, folder: Path, train, variant: str, tasks) -> dict:
+    """Fit the estimator on the demonstrations' windows, then on rounds of own rollouts."""
+    import torch
+
+    from dwamlib.policy import Policy
+    from dwamlib.train.data import LatentBatcher
+    from dwamlib.train.estimator import (
+        ESTIMATOR_SEED_OFFSET,
+        EstimatorRecords,
+        collect,
+        fit,
+        from_batcher,
+    )
+
+    e = recipe.estimator
+    src = folder.parent / "stage3" / "policy"
+    prefit = folder / "prefit" / "policy"
+    batcher = LatentBatcher.for_policy(
+        train,
+        Policy.load(src),
+        seed=recipe.stage2.seed,
+        windows_per_episode=recipe.windows_per_episode,
+        resample_windows=False,
+    )
+    demo = from_batcher(batcher, progress=False)
+    report = {"demo_records": len(demo)}
+    if not (prefit / "meta.json").exists():
+        policy = Policy.load(src)
+        r = fit(policy, demo, steps=e.prefit_steps, batch=e.batch, lr=e.lr, shift=e.shift)
+        policy.save(prefit, {"estimator_fit": _fit_report(r)})
+    report["prefit"] = Policy.load(prefit).meta["estimator_fit"]
+    current, rounds = prefit, []
+    for i in range(e.rounds):
+        rdir = folder / f"round{i}"
+        if not (rdir / "policy" / "meta.json").exists():
+            recs_path = rdir / "records.safetensors"
+            policy = Policy.load(current)
+            if recs_path.exists():
+                stats = json.loads((rdir / "rollouts.json").read_text())
+            else:
+                first = ESTIMATOR_SEED_OFFSET + i * e.seeds
+                recs, stats = collect(
+                    policy, tasks, range(first, first + e.seeds), max_seconds=e.max_seconds
+                )
+                recs.save(recs_path)
+                stats = {"successes": stats["successes"], "trials": stats["trials"], "seeds": first}
+                atomic_write_json(rdir / "rollouts.json", stats)
+            own = [EstimatorRecords.load(folder / f"round{j}" / "records.safetensors")
+                   for j in range(i + 1)]  # fmt: skip
+            records = EstimatorRecords.cat([r.for_estimator(policy.cfg) for r in (demo, *own)])
+            torch.manual_seed(i)
+            r = fit(policy, records, steps=e.fit_steps, batch=e.batch, lr=e.lr, shift=e.shift)
+            policy.save(
+                rdir / "policy", {"estimator_fit": _fit_report(r), "estimator_rollouts": stats}
+            )
+        meta = Policy.load(rdir / "policy").meta
+        rounds.append({"rollouts": meta["estimator_rollouts"], "fit": meta["estimator_fit"]})
+        current = rdir / "policy"
+    report["rounds"] = rounds
+    report["policy"] = str(current)
+    return report
+
+
+def _fit_report(r: dict) -> dict:
+    """The fit's MSE before and after, on its training and held-out records (None: no records
+    were held out, as in a toy run with one episode per task)."""
+
+    def finite(xs):
+        return [x if math.isfinite(x) else None for x in xs]
+
+    return {"train_mse": finite(r["train_mse"]), "held_out_mse": finite(r["held_out_mse"])}
+
+
+def _select(recipe: Recipe, folder: Path, variant: str, tasks) -> dict:
+    """Each candidate noise scale on the validation seeds; the best one saved as the policy."""
+    from dwamlib.eval.rollout import VALIDATION_SEED_OFFSET, EvalConfig, evaluate
+    from dwamlib.policy import Policy
+
+    s = recipe.selection
+    done = json.loads((folder.parent / "estimator" / "done.json").read_text())
+    src = Path(done["result"]["policy"])
+    candidates = {}
+    for scale in s.noise_scales:
+        name = f"noise{scale:g}"
+        inference = replace(
+            Policy.load(src).inference, hold_start=recipe.demos.hold_start, action_noise_scale=scale
+        )
+        path = folder / "candidates" / name
+        if not (path / "meta.json").exists():
+            Policy.load(src).with_inference(inference).save(path)
+        candidates[name] = (path, inference)
+    rows = evaluate(
+        {n: p for n, (p, _) in candidates.items()},
+        tasks,
+        s.trials,
+        EvalConfig(max_seconds=s.max_seconds),
+        out=folder / "trials.jsonl",
+        workers=recipe.workers,
+        seed_offset=VALIDATION_SEED_OFFSET,
+        desc=f"select {variant}",
+    )
+    wins = {n: sum(bool(r["success"]) for r in rows if r["name"] == n) for n in candidates}
+    best = max(candidates, key=lambda n: (wins[n], -list(candidates).index(n)))
+    policy = Policy.load(candidates[best][0])
+    policy.save(
+        folder.parent / "policy",
+        {"recipe": recipe.name, "selected_on": {"seeds": VALIDATION_SEED_OFFSET, "wins": wins}},
+    )
+    return {
+        "wins": wins,
+        "trials": s.trials * len(tasks),
+        "seeds": [VALIDATION_SEED_OFFSET, VALIDATION_SEED_OFFSET + s.trials - 1],
+        "chosen": asdict(candidates[best][1]),
+    }
+
+
+__all__ = [
+    "RECIPES",
+    "DemoRecipe",
+    "EstimatorRecipe",
+    "InferenceConfig",
+    "Recipe",
+    "SelectionRecipe",
+    "get_recipe",
+    "model_config",
+    "run_recipe",
+]
