@@ -183,8 +183,8 @@ class Policy(StartHold):
         cls, variant: str = "full", *, untrained_fallback: bool = True, seed: int = 0
     ) -> Policy:
         """The trained policy of ``variant``, found where the project puts one: the folder in
-        ``$DWAM_POLICY``, then the shipped ``data/policies/<variant>``, then a pipeline run
-        (``runs/tiny/<variant>_s3/policy``, ``runs/reproduce/runs/<variant>_s3/policy``), each
+        ``$DWAM_POLICY``, then the shipped ``data/policies/<variant>``, then a recipe's build
+        (``runs/competent/<variant>/policy``, ``runs/reproduce/runs/<variant>/policy``), each
         under the current folder, its parent (notebooks run in ``notebooks/``) and the repository.
         With none found, an untrained policy (``source`` None, ``meta["untrained"]``) or, with
         ``untrained_fallback=False``, FileNotFoundError naming the places looked at."""
@@ -196,8 +196,9 @@ class Policy(StartHold):
                 return policy
         if not untrained_fallback:
             raise FileNotFoundError(
-                f"no trained {variant!r} policy in any of {[str(t) for t in tried]}; train one "
-                "with `python -m dwamlib reproduce` or set DWAM_POLICY"
+                f"no trained {variant!r} policy in any of {[str(t) for t in tried]}; build one "
+                "with `python -m dwamlib train --recipe competent --out runs/competent` or set "
+                "DWAM_POLICY"
             )
         return cls.untrained(ModelConfig.tiny(variant=variant), seed=seed)
 
@@ -458,8 +459,8 @@ def pretrained_candidates(variant: str = "full") -> list[Path]:
     roots = list(dict.fromkeys([Path.cwd(), Path.cwd().parent, repo]))
     rel = [
         Path("data") / "policies" / variant,
-        Path("runs") / "tiny" / f"{variant}_s3" / "policy",
-        Path("runs") / "reproduce" / "runs" / f"{variant}_s3" / "policy",
+        Path("runs") / "competent" / variant / "policy",  # train --recipe competent
+        Path("runs") / "reproduce" / "runs" / variant / "policy",  # reproduce
     ]
     env = os.environ.get("DWAM_POLICY")
     out = [Path(env)] if env else []

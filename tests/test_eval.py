@@ -189,3 +189,31 @@ def test_the_experts_approach_closes_in_on_the_target():
     assert (
         -1.0 < t["close_height_cm"] < 0.0 and out["median_close_height_cm"] == t["close_height_cm"]
     )
+
+
+def test_the_sign_test_gives_the_exact_binomial_tail():
+    from math import comb
+
+    from dwamlib.utils.stats import sign_test
+
+    # 28 trials one policy won alone against 9 of the other: 2 P(X <= 9), X ~ Bin(37, 1/2)
+    assert sign_test(28, 9) == pytest.approx(2 * sum(comb(37, i) for i in range(10)) / 2**37)
+    assert sign_test(28, 9) == pytest.approx(0.002563, abs=1e-6)
+    assert sign_test(9, 28) == sign_test(28, 9)  # two-sided
+    assert sign_test(5, 5) == 1.0 and sign_test(0, 0) == 1.0  # capped; no discordant pair
+    assert sign_test(6, 0) == pytest.approx(2 / 64)
+    with pytest.raises(ValueError, match="discordant"):
+        sign_test(-1, 3)
+
+
+def test_paired_outcomes_count_only_the_pairs_both_ran():
+    from dwamlib.utils.stats import paired_outcomes
+
+    def rows(wins):
+        return [{"task": "t", "seed": s, "success": w} for s, w in enumerate(wins)]
+
+    a = rows([1, 1, 1, 0, 0, 1])
+    b = rows([1, 0, 0, 1, 0])  # seed 5 not run by b
+    out = paired_outcomes(a, b)
+    assert (out["pairs"], out["a_only"], out["b_only"]) == (5, 2, 1)
+    assert out["p"] == 1.0  # 2 P(X <= 1), X ~ Bin(3, 1/2) = 1

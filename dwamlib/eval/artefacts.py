@@ -7,7 +7,10 @@ reference policies of ``<runs>/references/<name>/policy`` to ``data/references/<
 they exist), writes the descriptor statistics to ``data/descriptor_stats.json`` and a
 ``data/manifest.json`` with each file's SHA-256 and size, the producing command and the date;
 ``add_artefacts`` adds checkpoints to an existing ``data/`` and refreshes its manifest. The
-budget is 60 MB in all.
+budget is 80 MB in all: the competent recipe's four policies carry a target estimator of 2.4M
+parameters each (12 MB a policy in float16, with its own copy of the 0.8M-parameter VAE), and the
+teacher (16 MB) stays so that the recipe can distil from it on an empty checkout; the tiny
+recipe's policies it replaced took 7.4 MB each within 60 MB.
 """
 
 from __future__ import annotations
@@ -21,12 +24,16 @@ from dwamlib.model.checkpoint import convert_checkpoint, load_checkpoint
 from dwamlib.train.pipeline import policy_dirs
 from dwamlib.utils.io import atomic_write_json
 
-BUDGET_BYTES = 60 * 1024 * 1024
+BUDGET_BYTES = 80 * 1024 * 1024
 
 
 def ship(runs: str | Path, data: str | Path = "data", command: str = "") -> dict:
     runs, data = Path(runs), Path(data)
     sources = {"vae": runs / "vae" / "final", "teacher": runs / "teacher" / "final"}
+    for name in ("vae", "teacher"):  # a recipe on the shipped VAE and teacher ships them again
+        done = runs / name / "done.json"
+        if not sources[name].exists() and done.exists():
+            sources[name] = Path(json.loads(done.read_text())["result"]["shipped"])
     sources |= {f"policies/{v}": p for v, p in policy_dirs(runs).items()}
     for name, src in sources.items():
         if not (src / "weights.safetensors").exists():
@@ -37,7 +44,8 @@ def ship(runs: str | Path, data: str | Path = "data", command: str = "") -> dict
             if (folder / "weights.safetensors").exists():
                 sources[f"references/{folder.parent.name}"] = folder
     for name, src in sources.items():
-        convert_checkpoint(src, data / name)
+        if Path(src).resolve() != (data / name).resolve():  # the shipped VAE stays as it is
+            convert_checkpoint(src, data / name)
     _, meta = load_checkpoint(data / "policies" / "full")
     atomic_write_json(data / "descriptor_stats.json", meta["descriptor_stats"])
     return write_manifest(data, command or "python -m dwamlib reproduce", str(runs))
@@ -66,7 +74,10 @@ def write_manifest(data: Path, command: str, source_runs: str) -> dict:
             }
     total = sum(v["bytes"] for v in files.values())
     if total > BUDGET_BYTES:
-        raise ValueError(f"the artefacts take {total / 2**20:.1f} MB, over the 60 MB budget")
+        raise ValueError(
+            f"the artefacts take {total / 2**20:.1f} MB, over the "
+            f"{BUDGET_BYTES / 2**20:.0f} MB budget"
+        )
     manifest = {
         "produced_by": command,
         "source_runs": source_runs,

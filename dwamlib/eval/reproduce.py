@@ -1,17 +1,16 @@
 """``python -m dwamlib reproduce`` and ``python -m dwamlib experiment NAME``.
 
-``reproduce`` chains collection, training (every stage and variant, then the motion sweep) and
-every experiment of the registry (``dwamlib.eval.experiments.EXPERIMENTS``) under its
-``Protocol`` from ``ReproduceConfig``, and writes ``results/summary.json``, a markdown table and
-a figure per experiment, and the shipped checkpoints. Every step resumes: rerun the command after
-an interruption.
+``reproduce`` chains the competent recipe (``dwamlib.train.recipe``: demonstrations, every stage
+and variant, then the motion sweep), the references and every experiment of the registry
+(``dwamlib.eval.experiments.EXPERIMENTS``) under its ``Protocol`` from ``ReproduceConfig``, and
+writes ``results/summary.json``, a markdown table and a figure per experiment, and the shipped
+checkpoints. Every step resumes: rerun the command after an interruption.
 """
 
 from __future__ import annotations
 
-import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from dwamlib.eval.experiments import EXPERIMENTS, get_experiment, query_latency
@@ -24,7 +23,6 @@ from dwamlib.utils.io import atomic_write_json, atomic_write_text
 
 @dataclass
 class ReproduceConfig:
-    episodes: int = 40  # per task
     ablation_trials: int = 10  # per task and variant
     execution_trials: int = 5
     latency_trials: int = 3
@@ -40,7 +38,6 @@ class ReproduceConfig:
     @classmethod
     def quick(cls) -> ReproduceConfig:
         return cls(
-            episodes=2,
             ablation_trials=1,
             execution_trials=1,
             latency_trials=1,
@@ -103,49 +100,48 @@ def reproduce(
     quick: bool = False,
     workers: int | None = None,
 ) -> dict:
-    """Collect, train every stage and variant, run every experiment, write ``results`` and ship
-    the checkpoints (``data/``; with ``quick`` under ``work/data`` so that a quick run never
-    replaces them)."""
-    from dwamlib.dataset import CollectConfig, collect
+    """Build the competent recipe's policies (``dwamlib.train.recipe``: every variant and the
+    RGB control, then the motion sweep), the references on its demonstrations, run every
+    experiment, write ``results`` and ship the checkpoints (``data/``; with ``quick`` under
+    ``work/data`` so that a quick run never replaces them)."""
     from dwamlib.eval.artefacts import ship
-    from dwamlib.train.pipeline import PipelineConfig, run_motion_sweep, run_pipeline
+    from dwamlib.train.recipe import get_recipe, reconstruction, run_recipe, run_sweep
 
     cfg = ReproduceConfig.quick() if quick else ReproduceConfig()
+    recipe = get_recipe("competent", quick=quick)
+    if workers is not None:
+        recipe = replace(recipe, workers=workers)
     work, results = Path(work), Path(results)
     results.mkdir(parents=True, exist_ok=True)
+    runs = work / "runs"
     t0 = time.time()
     timings = {}
-    print(f"== 1/4 collect ({cfg.episodes} episodes x {len(cfg.tasks)} tasks) -> {work}/demos")
-    collect(list(cfg.tasks), cfg.episodes, work / "demos", cfg=CollectConfig(), workers=workers)
-    timings["collect_s"] = time.time() - t0
-    print("== 2/4 train every stage and variant")
+    print(f"== 1/4 the {recipe.name} recipe -> {runs} (demonstrations, every stage and variant)")
+    run_recipe(recipe, runs, recipe.variants + ("rgb_history",))
+    timings["recipe_s"] = time.time() - t0
+    print("== 2/4 the full variant per motion setting (K, Delta, rendering scale)")
     t1 = time.time()
-    pcfg = PipelineConfig.quick() if quick else PipelineConfig()
-    run_pipeline(work / "demos", work / "runs", pcfg)
-    timings["train_s"] = time.time() - t1
-    print("== 2/4 train the full variant per motion setting (K, Delta, rendering scale)")
-    t1 = time.time()
-    run_motion_sweep(work / "demos", work / "runs", pcfg, workers=workers)
+    run_sweep(recipe, runs)
     timings["train_sweep_s"] = time.time() - t1
     print("== 2/4 train the reference policies")
     t1 = time.time()
-    train_references(work / "demos", work / "runs", quick=quick)
+    train_references(runs / "demos", runs, quick=quick)
     timings["train_references_s"] = time.time() - t1
     print("== 3/4 experiments")
     t2 = time.time()
     summary, tables = {}, {}
     for name, exp in EXPERIMENTS.items():
         protocol = cfg.protocol(name, work / "eval", workers)
-        result = exp.run(protocol, **exp.inputs(work / "runs"))
+        result = exp.run(protocol, **exp.inputs(runs))
         summary.update(exp.summary(result))
         tables[name] = write_result(name, result, results)
-    full = _ablation.inputs(work / "runs")["policies"]["full"]
+    full = _ablation.inputs(runs)["policies"]["full"]
     summary["query_latency"] = query_latency.measure(full, cfg.query_latency_queries)
     timings["experiments_s"] = time.time() - t2
-    rec_path = work / "runs" / "distill" / "reconstruction.json"
-    summary["reconstruction"] = json.loads(rec_path.read_text()) if rec_path.exists() else None
+    summary["reconstruction"] = reconstruction(recipe, runs)
     summary["meta"] = {
         "quick": quick,
+        "recipe": recipe.name,
         "config": asdict(cfg),
         "execution_latency_s": PAPER_LATENCY,
         "paper_ablation_sr": _ablation.PAPER,
@@ -155,7 +151,7 @@ def reproduce(
     cmd = "python -m dwamlib reproduce" + (" --quick" if quick else "")
     ship_to = work / "data" if quick else Path("data")
     summary["meta"]["artefacts"] = str(ship_to)
-    summary["meta"]["artefacts_bytes"] = ship(work / "runs", ship_to, cmd)["total_bytes"]
+    summary["meta"]["artefacts_bytes"] = ship(runs, ship_to, cmd)["total_bytes"]
     timings["total_s"] = time.time() - t0
     summary["meta"]["timings_s"] = timings
     atomic_write_json(results / "summary.json", summary)

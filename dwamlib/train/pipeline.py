@@ -45,8 +45,13 @@ VARIANT_ORDER = ("flow_only", "static", "kinematic_only", "full", "rgb_history")
 
 
 def policy_dir(runs: str | Path, variant: str) -> Path:
-    """Where a run folder keeps a variant's trained policy: runs/<variant>_s3/policy."""
-    return Path(runs) / f"{variant}_s3" / "policy"
+    """Where a run folder keeps a variant's trained policy: runs/<variant>/policy in a recipe's
+    folder (``train --recipe``, it holds ``recipe.json``), runs/<variant>_s3/policy in this
+    pipeline's."""
+    runs = Path(runs)
+    if (runs / "recipe.json").exists():
+        return runs / variant / "policy"
+    return runs / f"{variant}_s3" / "policy"
 
 
 def policy_dirs(runs: str | Path, names=VARIANTS) -> dict[str, Path]:

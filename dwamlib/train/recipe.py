@@ -43,6 +43,7 @@ from dwamlib.train.trainer import TrainConfig
 from dwamlib.utils.io import atomic_write_json
 
 REPO = Path(__file__).resolve().parents[2]
+LEVEL1 = ("line_car", "line_tennis", "line_cube", "line_rat")  # the quick size's tasks
 SHIPPED_VAE, SHIPPED_TEACHER = REPO / "data" / "vae", REPO / "data" / "teacher"
 
 
@@ -122,6 +123,24 @@ class SelectionRecipe:
 
 
 @dataclass(frozen=True)
+class SweepRecipe:
+    """The motion sweep (paper: history length K, stride Delta, rendering scale): the full
+    variant once per setting, from its Stage-3 weights, ``steps`` more Stage-3 steps on the same
+    demonstrations with the history recomputed under the setting (another K converts the
+    weights, ``stages.convert_history``), its estimator fitted on them alone, the full variant's
+    chosen inference settings (the lever log's sweep: every setting level with the base)."""
+
+    steps: int = 2500
+    prefit_steps: int = 3000
+
+    def __post_init__(self):
+        for name in ("steps", "prefit_steps"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"SweepRecipe.{name} must be an integer >= 1, got {v!r}")
+
+
+@dataclass(frozen=True)
 class Recipe:
     """Everything that builds a policy of each variant, with the lever study's values."""
 
@@ -149,6 +168,7 @@ class Recipe:
     windows_per_episode: int = 4  # fixed windows: the latent cache is complete after one epoch
     estimator: EstimatorRecipe = EstimatorRecipe()
     selection: SelectionRecipe = SelectionRecipe()
+    sweep: SweepRecipe = SweepRecipe()
     variants: tuple[str, ...] = ("full", "flow_only", "kinematic_only", "static")
     preset: str = DEFAULT_PRESET
     workers: int | None = None  # collection and evaluation processes (None: all cores)
@@ -179,7 +199,7 @@ class Recipe:
         return replace(
             self,
             name=f"{self.name}-quick",
-            demos=replace(self.demos, episodes=2, tasks=("line_cube", "tt_cube")),
+            demos=replace(self.demos, episodes=2, tasks=LEVEL1),
             vae=t(4, self.vae),
             teacher=t(2, self.teacher),
             distill=t(2, self.distill),
@@ -193,6 +213,7 @@ class Recipe:
                 self.estimator, prefit_steps=2, seeds=1, fit_steps=2, batch=8, max_seconds=1.0
             ),  # fmt: skip
             selection=replace(self.selection, trials=1, max_seconds=1.0),
+            sweep=replace(self.sweep, steps=2, prefit_steps=2),
             workers=1,
         )
 
@@ -277,6 +298,23 @@ def model_config(recipe: Recipe, variant: str, history_count: int):
     )
 
 
+def check_recipe_folder(recipe: Recipe, out: Path) -> None:
+    """Record ``recipe`` in ``out/recipe.json``, or refuse a folder built with another: every
+    field both know must agree (fields added to ``Recipe`` since are recorded, not refused)."""
+    saved = out / "recipe.json"
+    new = recipe.to_dict()
+    if saved.exists():
+        old = json.loads(saved.read_text())
+        differ = sorted(k for k in old.keys() & new.keys() if old[k] != new[k])
+        if differ:
+            raise ValueError(
+                f"{out} was built with another recipe ({old.get('name')!r}; {differ} differ, see "
+                f"{saved}): give a new --out, or the same recipe to resume"
+            )
+        new = {**old, **new}
+    atomic_write_json(saved, new)
+
+
 def run_recipe(
     recipe: Recipe,
     out: str | Path,
@@ -294,16 +332,7 @@ def run_recipe(
         raise ValueError(f"unknown variants {bad}; variants: {VARIANTS}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    saved = out / "recipe.json"
-    if saved.exists():
-        old = json.loads(saved.read_text())
-        if old != recipe.to_dict():
-            raise ValueError(
-                f"{out} was built with another recipe ({old.get('name')!r}, see {saved}): "
-                "give a new --out, or the same recipe to resume"
-            )
-    else:
-        atomic_write_json(saved, recipe.to_dict())
+    check_recipe_folder(recipe, out)
     for cfg in (recipe.vae, recipe.teacher, recipe.distill, recipe.stage2, recipe.stage3):
         cfg.progress = progress
     steps = Steps(out, progress)
@@ -321,7 +350,7 @@ def run_recipe(
             motion_cfg=MotionConfig(),
             progress=progress,
         )
-        return {k: v for k, v in summary.items() if isinstance(v, (int, float, str))}
+        return _scalars(summary)
 
     steps.run("demos", demos)
     train = DemoDataset(out / "demos", "train")
@@ -399,31 +428,9 @@ def _variant(recipe: Recipe, steps: Steps, train, vae, video, variant: str, task
         resample_windows=False,
         cache_dir=out / "latent_cache",
     )
-    common = dict(variant=variant, lambda_aux=0.0, teacher_noise=recipe.teacher_noise)
 
     def stage(n, tcfg, init):
-        def run(folder):
-            cached = len(batcher.latents)
-            model = init()
-            stages.train_policy(
-                batcher,
-                folder,
-                tcfg,
-                stage=n,
-                model=model,
-                lambda_anneal_steps=recipe.lambda_anneal_steps,
-                video_lr_ratio=recipe.video_lr_ratio,
-                **common,
-            )
-            if batcher.cache_path is not None and len(batcher.latents) > cached:
-                batcher.save_cache()
-            policy = Policy.load(folder / "policy").with_hold_start(recipe.demos.hold_start)
-            policy.save(folder / "policy")
-            logged = [h for h in policy.meta.get("history", []) if "loss" in h]
-            last = logged[-1]["loss"] if logged else None
-            return {"policy": str(folder / "policy"), "steps": tcfg.steps, "final_loss": last}
-
-        return run
+        return lambda folder: _train_stage(recipe, batcher, folder, n, tcfg, init(), variant)
 
     steps.run(
         f"{variant}/stage2",
@@ -433,13 +440,44 @@ def _variant(recipe: Recipe, steps: Steps, train, vae, video, variant: str, task
         f"{variant}/stage3",
         stage(3, recipe.stage3, lambda: Policy.load(out / variant / "stage2" / "policy").model),
     )
-    steps.run(f"{variant}/estimator", lambda f: _estimator(recipe, f, train, variant, tasks))
+    steps.run(f"{variant}/estimator", lambda f: _estimator(recipe, f, train, tasks))
     steps.run(f"{variant}/select", lambda f: _select(recipe, f, variant, tasks))
     return out / variant / "policy"
 
 
-def _estimator(recipe: Recipe, folder: Path, train, variant: str, tasks) -> dict:
-    """Fit the estimator on the demonstrations' windows, then on rounds of own rollouts."""
+def _train_stage(recipe: Recipe, batcher, folder: Path, n: int, tcfg, model, variant: str):
+    """Stage ``n`` of ``model`` into ``folder`` (its policy holding the demonstrations' start
+    pose first); the batcher's new latents go to its cache."""
+    from dwamlib.policy import Policy
+    from dwamlib.train import stages
+
+    cached = len(batcher.latents)
+    stages.train_policy(
+        batcher,
+        folder,
+        tcfg,
+        variant=variant,
+        stage=n,
+        model=model,
+        lambda_anneal_steps=recipe.lambda_anneal_steps,
+        video_lr_ratio=recipe.video_lr_ratio,
+        lambda_aux=0.0,  # the estimator is fitted on its own afterwards
+        teacher_noise=recipe.teacher_noise,
+    )
+    if batcher.cache_path is not None and len(batcher.latents) > cached:
+        batcher.save_cache()
+    policy = Policy.load(folder / "policy").with_hold_start(recipe.demos.hold_start)
+    policy.save(folder / "policy")
+    logged = [h for h in policy.meta.get("history", []) if "loss" in h]
+    last = logged[-1]["loss"] if logged else None
+    return {"policy": str(folder / "policy"), "steps": tcfg.steps, "final_loss": last}
+
+
+def _estimator(
+    recipe: Recipe, folder: Path, train, tasks, *, prefit_steps=None, rounds=None
+) -> dict:
+    """Fit the estimator on the demonstrations' windows, then on rounds of own rollouts (the
+    recipe's numbers unless ``prefit_steps`` or ``rounds`` say otherwise)."""
     import torch
 
     from dwamlib.policy import Policy
@@ -453,6 +491,11 @@ def _estimator(recipe: Recipe, folder: Path, train, variant: str, tasks) -> dict
     )
 
     e = recipe.estimator
+    e = replace(
+        e,
+        prefit_steps=prefit_steps or e.prefit_steps,
+        rounds=e.rounds if rounds is None else rounds,
+    )
     src = folder.parent / "stage3" / "policy"
     prefit = folder / "prefit" / "policy"
     batcher = LatentBatcher.for_policy(
@@ -554,6 +597,120 @@ def _select(recipe: Recipe, folder: Path, variant: str, tasks) -> dict:
     }
 
 
+def reconstruction(recipe: Recipe, out: str | Path, windows: int = 32) -> dict:
+    """Stage 1's reconstruction metrics (latent RMSE, pixel RMSE, PSNR, 10 sampling steps) of a
+    recipe folder's distilled video expert on held-out windows of its demonstrations,
+    computed once into ``out/distill/reconstruction.json``."""
+    from dwamlib.dataset import DemoDataset
+    from dwamlib.train import stages
+    from dwamlib.train.data import LatentBatcher
+    from dwamlib.train.pipeline import trainable_preset
+
+    out = Path(out)
+    path = out / "distill" / "reconstruction.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    train, val = DemoDataset(out / "demos", "train"), DemoDataset(out / "demos", "validation")
+    ds = val if len(val) else train
+    vae = stages.load_vae(out / "vae" if (out / "vae" / "final").exists() else SHIPPED_VAE)
+    cfg = trainable_preset(recipe.preset).config(history_count=ds.motion_cfg.history_count)
+    batcher = LatentBatcher(ds, vae, cfg)
+    items = batcher.stream.global_items(0, min(windows, batcher.stream.per_epoch))
+    video = stages.load_video_expert(out / "distill", "video.")
+    metrics = stages.reconstruction_metrics(video, batcher, items)
+    metrics["split"] = "validation" if len(val) else "train (no validation episodes)"
+    atomic_write_json(path, metrics)
+    return metrics
+
+
+def _derive(recipe: Recipe, out: Path, root: Path, mcfg) -> dict:
+    """The demonstrations linked into ``root/demos`` with their history under ``mcfg``."""
+    from dwamlib.dataset import derive_motion
+
+    summary = derive_motion(out / "demos", root / "demos", mcfg, workers=recipe.workers)
+    return {"demos": str(root / "demos"), **_scalars(summary)}
+
+
+def _scalars(d: dict) -> dict:
+    return {k: v for k, v in d.items() if isinstance(v, (int, float, str))}
+
+
+def run_sweep(
+    recipe: Recipe, out: str | Path, settings: dict | None = None, progress: bool = True
+) -> dict[str, str]:
+    """The motion sweep of a recipe folder whose full variant is built (``SweepRecipe``): per
+    setting of ``pipeline.sweep_settings`` (default: all of them around the demonstrations'),
+    ``out/sweep/<setting>/demos`` (the episodes linked, the history recomputed), ``stage3``,
+    ``estimator`` and ``policy``; the base setting is the full variant itself. Writes
+    ``out/sweep/settings.json`` (``pipeline.load_sweep``); returns {setting: policy folder}."""
+    from dwamlib.dataset import DemoDataset
+    from dwamlib.policy import Policy
+    from dwamlib.train import stages
+    from dwamlib.train.data import LatentBatcher
+    from dwamlib.train.pipeline import default_fixed_scale, sweep_settings
+
+    out = Path(out)
+    full = out / "full"
+    if not (full / "policy" / "meta.json").exists():
+        raise FileNotFoundError(f"{full / 'policy'} not found: build the full variant first")
+    check_recipe_folder(recipe, out)
+    recipe.sweep.__post_init__()
+    steps = Steps(out, progress)
+    base = DemoDataset(out / "demos", "train")
+    if settings is None:
+        settings = sweep_settings(base.motion_cfg, default_fixed_scale(base.descriptor_stats))
+    inference = Policy.load(full / "policy").inference  # chosen on validation seeds
+    tasks, index = recipe.tasks(), {}
+    for name, mcfg in settings.items():
+        root = out / "sweep" / name
+        if mcfg == base.motion_cfg:
+            index[name] = {
+                "motion": mcfg.to_dict(),
+                "data": out / "demos",
+                "policy": full / "policy",
+            }
+            continue
+        steps.run(f"sweep/{name}/derive", lambda f, m=mcfg, r=root: _derive(recipe, out, r, m))
+        ds = DemoDataset(root / "demos", "train")
+
+        def stage3(folder, ds=ds, mcfg=mcfg):
+            init = Policy.load(full / "stage3" / "policy")
+            model = init.model
+            if mcfg.history_count != init.cfg.history_count:
+                model = stages.convert_history(model, mcfg.history_count)
+            policy = init.with_model(model, mcfg)
+            batcher = LatentBatcher.for_policy(
+                ds,
+                policy,
+                seed=recipe.stage2.seed,
+                windows_per_episode=recipe.windows_per_episode,
+                resample_windows=False,
+                cache_dir=out / "latent_cache",
+            )
+            batcher.descriptor_stats = ds.descriptor_stats  # the setting's own statistics
+            tcfg = replace(
+                recipe.stage3, steps=recipe.sweep.steps, warmup=1 + recipe.sweep.steps // 20
+            )
+            return _train_stage(recipe, batcher, folder, 3, tcfg, model, "full")
+
+        steps.run(f"sweep/{name}/stage3", stage3)
+        steps.run(
+            f"sweep/{name}/estimator",
+            lambda f, ds=ds: _estimator(
+                recipe, f, ds, tasks, prefit_steps=recipe.sweep.prefit_steps, rounds=0
+            ),
+        )
+        policy_dir = root / "policy"
+        if not (policy_dir / "meta.json").exists():
+            src = json.loads((root / "estimator" / "done.json").read_text())["result"]["policy"]
+            Policy.load(src).with_inference(inference).save(policy_dir, {"recipe": recipe.name})
+        index[name] = {"motion": mcfg.to_dict(), "data": root / "demos", "policy": policy_dir}
+    index = {n: {k: str(Path(v).resolve()) if k != "motion" else v for k, v in e.items()}
+             for n, e in index.items()}  # fmt: skip
+    atomic_write_json(out / "sweep" / "settings.json", index)
+    return {n: e["policy"] for n, e in index.items()}
+
+
 __all__ = [
     "RECIPES",
     "DemoRecipe",
@@ -561,7 +718,10 @@ __all__ = [
     "InferenceConfig",
     "Recipe",
     "SelectionRecipe",
+    "SweepRecipe",
     "get_recipe",
     "model_config",
     "run_recipe",
+    "reconstruction",
+    "run_sweep",
 ]

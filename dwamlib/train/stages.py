@@ -594,14 +594,31 @@ def convert_history(model: DynamicWAM, history_count: int) -> DynamicWAM:
     if pos in state:
         p = state[pos]  # (K, d), oldest first
         state[pos] = torch.cat([p[:1].expand(max(0, k1 - k0), -1), p[max(0, k0 - k1) :]])
-    if _PAST_CONV in state and src.aux_target_past:
+    if _PAST_CONV in state and src.estimator_history_frames:  # past frames or renderings
         state[_PAST_CONV] = _resize_past_channels(state[_PAST_CONV], k0, k1)
+    if src.estimator_kinematics:  # the descriptors the pixel head reads, interval by interval
+        w = state[_KIN_IN]
+        state[_KIN_IN] = _resize_kinematic_columns(w, src.estimator_kinematics // k0, k0, k1)
     new.load_state_dict(state, strict=True)
     return new
 
 
 # The pixel estimator's first convolution: the one tensor whose input channels count past frames.
 _PAST_CONV = "action.target_estimator.pixel_net.0.weight"
+# The pixel head's first layer: its last inputs are the K intervals' descriptors (``aux_target
+# _motion`` on a kinematic variant), ``kinematic_input``'s (K, 12 + 2) flattened oldest first.
+_KIN_IN = "action.target_estimator.pixel_mlp.0.weight"
+
+
+def _resize_kinematic_columns(w: torch.Tensor, per: int, k0: int, k1: int) -> torch.Tensor:
+    """The pixel head's first layer ``w`` (out, rest + k0 per) on k1 intervals: the k1 newest
+    keep their columns, older ones added start at zero (read as nothing, as before)."""
+    rest, kin = w[:, : w.shape[1] - per * k0], w[:, w.shape[1] - per * k0 :]
+    if k1 > k0:
+        kin = torch.cat([kin.new_zeros(w.shape[0], per * (k1 - k0)), kin], 1)
+    else:
+        kin = kin[:, per * (k0 - k1) :]
+    return torch.cat([rest, kin], dim=1)
 
 
 def _resize_past_channels(w: torch.Tensor, k0: int, k1: int) -> torch.Tensor:

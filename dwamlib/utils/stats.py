@@ -1,4 +1,5 @@
-"""Small statistics used in reports: the Wilson score interval of a success rate."""
+"""Small statistics used in reports: the Wilson score interval of a success rate and the exact
+sign test of two policies run on the same seeds."""
 
 from __future__ import annotations
 
@@ -20,3 +21,33 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[f
     lo = 0.0 if successes == 0 else max(0.0, centre - half)
     hi = 1.0 if successes == trials else min(1.0, centre + half)
     return lo, hi
+
+
+def sign_test(a_only: int, b_only: int) -> float:
+    """Two-sided exact sign test (McNemar's exact test) of paired trials: ``a_only`` trials
+    that policy A won and B lost on the same task and seed, ``b_only`` the reverse (the
+    concordant pairs carry no information). Under "neither is better" the discordant pairs
+    split as Binomial(n, 1/2); the p-value is twice the smaller tail, at most 1."""
+    if a_only < 0 or b_only < 0:
+        raise ValueError(f"discordant counts must be >= 0, got {a_only}, {b_only}")
+    n, k = a_only + b_only, min(a_only, b_only)
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
+    return min(1.0, 2 * tail)
+
+
+def paired_outcomes(rows_a: list[dict], rows_b: list[dict]) -> dict:
+    """The sign test of two policies' trial rows (each with ``task``, ``seed``, ``success``)
+    over the (task, seed) pairs both ran: {"pairs", "a_only", "b_only", "p"}."""
+    a = {(r["task"], r["seed"]): bool(r["success"]) for r in rows_a}
+    b = {(r["task"], r["seed"]): bool(r["success"]) for r in rows_b}
+    common = a.keys() & b.keys()
+    a_only = sum(a[k] and not b[k] for k in common)
+    b_only = sum(b[k] and not a[k] for k in common)
+    return {
+        "pairs": len(common),
+        "a_only": a_only,
+        "b_only": b_only,
+        "p": sign_test(a_only, b_only),
+    }

@@ -14,8 +14,9 @@ import numpy as np
 
 from dwamlib.eval.protocol import Protocol
 from dwamlib.eval.rollout import EvalConfig, evaluate, summarise
-from dwamlib.eval.tables import success_table
+from dwamlib.eval.tables import Column, success_table
 from dwamlib.model.config import VARIANTS
+from dwamlib.utils.stats import paired_outcomes
 
 PAPER = {  # SR %: (DOMINO, real world)
     "static": (22.7, 25.0),
@@ -59,7 +60,20 @@ def run_sync(
         workers=protocol.workers,
         desc=desc or "ablation",
     )
-    return summarise(rows)
+    return with_paired(summarise(rows), rows)
+
+
+def with_paired(blocks: dict, rows: list[dict], reference: str = "full") -> dict:
+    """``blocks`` with, for every policy but ``reference`` (where it ran), the exact sign test
+    against it on the same tasks and seeds (``vs_full``: {pairs, a_only: the reference won
+    alone, b_only: this one won alone, p})."""
+    if reference not in blocks:
+        return blocks
+    ref = [r for r in rows if r["name"] == reference]
+    for name, block in blocks.items():
+        if name != reference:
+            block[f"vs_{reference}"] = paired_outcomes(ref, [r for r in rows if r["name"] == name])
+    return blocks
 
 
 def inputs(runs: Path) -> dict:
@@ -83,13 +97,24 @@ def run(protocol: Protocol, policies: dict[str, Path]) -> dict:
     return run_sync(policies, protocol)
 
 
+def _vs_full(name: str, block: dict) -> str:
+    v = block.get("vs_full")
+    if v is None:
+        return ""
+    return f"{v['a_only']} vs {v['b_only']}, p = {v['p']:.2g}"
+
+
+VS_FULL = Column("full alone vs this alone (sign test)", _vs_full)
+
+
 def table(result: dict) -> str:
-    return success_table(result, "variant", paper_column(result))
+    return success_table(result, "variant", paper_column(result), [VS_FULL])
 
 
 def summary(result: dict) -> dict:
     return {
         "ablation": {v: strip(b) for v, b in result.items()},
+        "ablation_paired": {v: b["vs_full"] for v, b in result.items() if "vs_full" in b},
         "ablation_levels": {
             v: {lv: strip(x) for lv, x in b["levels"].items()} for v, b in result.items()
         },
