@@ -86,7 +86,9 @@ class StartHold:
         changes it in place and returns it; a saved policy keeps the setting."""
         import math
 
-        if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds >= 0):
+        if isinstance(seconds, bool) or not (
+            isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds >= 0
+        ):
             raise ValueError(f"hold_start must be a finite time >= 0 s, got {seconds!r}")
         if seconds:
             self.meta["hold_start"] = float(seconds)
@@ -188,6 +190,13 @@ class Policy(StartHold):
         under the current folder, its parent (notebooks run in ``notebooks/``) and the repository.
         With none found, an untrained policy (``source`` None, ``meta["untrained"]``) or, with
         ``untrained_fallback=False``, FileNotFoundError naming the places looked at."""
+        from dwamlib.model.config import CONTROL_VARIANTS, VARIANTS
+
+        if variant not in VARIANTS + CONTROL_VARIANTS:  # a name, never a path
+            raise ValueError(
+                f"load_pretrained: unknown variant {variant!r}; variants: "
+                f"{list(VARIANTS + CONTROL_VARIANTS)} (a folder: Policy.load(folder))"
+            )
         tried = pretrained_candidates(variant)
         for folder in tried:
             if (folder / "weights.safetensors").exists():

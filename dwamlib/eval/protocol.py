@@ -37,12 +37,26 @@ class Protocol:
         unknown = [t for t in self.tasks if t not in TASKS]
         if unknown or not self.tasks:
             raise ValueError(f"Protocol: unknown or no tasks {unknown}; tasks: {list(TASKS)}")
-        if self.trials < 1:
-            raise ValueError(f"Protocol: trials must be >= 1, got {self.trials}")
+        if not (isinstance(self.trials, int) and not isinstance(self.trials, bool)) or (
+            self.trials < 1
+        ):
+            raise ValueError(f"Protocol: trials must be an integer >= 1, got {self.trials!r}")
+        if self.workers is not None and not (
+            isinstance(self.workers, int) and not isinstance(self.workers, bool)
+            and self.workers >= 1
+        ):  # fmt: skip
+            raise ValueError(
+                f"Protocol: workers must be an integer >= 1 (None: every core), got "
+                f"{self.workers!r}"
+            )
+        if not self.latencies:
+            raise ValueError("Protocol: latencies must name at least one latency (s)")
         for what, v in [("latency", self.latency), *(("latencies", x) for x in self.latencies)]:
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"Protocol: {what} must be finite seconds >= 0, got {v!r}")
-        if self.max_seconds is not None and not self.max_seconds > 0:
+        if self.max_seconds is not None and not (
+            math.isfinite(self.max_seconds) and self.max_seconds > 0
+        ):
             raise ValueError(f"Protocol: max_seconds must be > 0, got {self.max_seconds!r}")
 
     def with_(self, **changes) -> Protocol:

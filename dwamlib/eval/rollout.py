@@ -54,6 +54,21 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.execution must be one of {list(EXECUTIONS)}")
         if self.latency is not None and not (np.isfinite(self.latency) and self.latency >= 0):
             raise ValueError(f"EvalConfig.latency must be >= 0 s, got {self.latency!r}")
+        if self.max_seconds is not None and not (
+            np.isfinite(self.max_seconds) and self.max_seconds > 0
+        ):
+            raise ValueError(
+                f"EvalConfig.max_seconds must be a time > 0 s (None: the task's 30 s), "
+                f"got {self.max_seconds!r}"
+            )
+        if self.num_steps is not None and not (
+            isinstance(self.num_steps, int) and not isinstance(self.num_steps, bool)
+            and self.num_steps >= 1
+        ):  # fmt: skip
+            raise ValueError(
+                f"EvalConfig.num_steps must be an integer >= 1 (None: the model's), "
+                f"got {self.num_steps!r}"
+            )
         if not (np.isfinite(self.action_noise) and self.action_noise >= 0):
             raise ValueError(f"EvalConfig.action_noise must be >= 0 rad, got {self.action_noise!r}")
         if self.guided_cost is not None and not (
@@ -86,10 +101,19 @@ def load_any_policy(folder: str | Path):
     return Policy.load(folder)
 
 
-def _load(folder: str):
-    if folder not in _POLICIES:
-        _POLICIES[folder] = load_any_policy(folder)
-    return _POLICIES[folder]
+def _load(folder: str, num_steps: int | None = None):
+    """The policy in ``folder`` (loaded once per worker process), with ``num_steps`` denoising
+    steps where given (``EvalConfig.num_steps``; a DynamicWAM policy's sampler setting)."""
+    key = (folder, num_steps)
+    if key not in _POLICIES:
+        policy = load_any_policy(folder)
+        if num_steps is not None:
+            if not hasattr(policy, "with_sampler"):
+                raise ValueError(f"{folder} is a reference policy: it has no denoising steps")
+            cached = min(policy.cfg.cached_video_steps, num_steps)
+            policy.with_sampler(sampling_steps=num_steps, cached_video_steps=cached)
+        _POLICIES[key] = policy
+    return _POLICIES[key]
 
 
 def run_trial(job: tuple) -> dict:
@@ -100,7 +124,7 @@ def run_trial(job: tuple) -> dict:
     name, folder, task, seed, cfgd = job
     cfg = EvalConfig(**cfgd)
     torch.set_num_threads(1)
-    policy = _load(folder)
+    policy = _load(folder, cfg.num_steps)
     env = make_env(
         task,
         seed=seed,

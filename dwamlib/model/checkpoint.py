@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 from pathlib import Path
 
 import torch
@@ -28,17 +29,43 @@ class CheckpointError(ValueError):
     """A checkpoint is missing, damaged or does not match what loads it."""
 
 
+# where a save keeps the checkpoint it replaces until both new files are written: a save cut
+# between the weights and the metadata leaves the old pair there, and ``load_checkpoint`` loads it
+PREVIOUS = ".previous"
+
+
 def save_checkpoint(
     folder: str | os.PathLike, tensors: dict[str, torch.Tensor], meta: dict
 ) -> Path:
-    """Write weights and metadata atomically (weights first, metadata naming their hash last)."""
+    """Write weights and metadata, the pair atomically: each file is written atomically
+    (weights first, metadata naming their hash last), and a checkpoint already in ``folder`` is
+    kept (hard links in ``folder/.previous``) until both are, so a save killed between them
+    leaves the old checkpoint loadable, never neither."""
     folder = Path(folder)
     data = st_save({k: v.detach().contiguous().cpu() for k, v in tensors.items()})
-    atomic_write_bytes(folder / WEIGHTS, data)
     meta = {k: v for k, v in meta.items() if k not in ("weights_sha256", "meta_sha256")}
     meta["weights_sha256"] = hashlib.sha256(data).hexdigest()
+    prev = folder / PREVIOUS
+    if _verifies(folder):  # the checkpoint this save replaces: kept until the new pair is whole
+        shutil.rmtree(prev, ignore_errors=True)
+        prev.mkdir(parents=True)
+        for name in (WEIGHTS, META):
+            try:
+                os.link(folder / name, prev / name)
+            except OSError:  # a file system without hard links
+                shutil.copy2(folder / name, prev / name)
+    atomic_write_bytes(folder / WEIGHTS, data)
     atomic_write_json(folder / META, sign_meta(meta))
+    shutil.rmtree(prev, ignore_errors=True)
     return folder
+
+
+def _verifies(folder: Path) -> bool:
+    try:
+        _load_verified(folder)
+    except (CheckpointError, FileNotFoundError, OSError):
+        return False
+    return True
 
 
 def _canonical(meta: dict) -> bytes:
@@ -72,7 +99,18 @@ def convert_checkpoint(
 
 
 def load_checkpoint(folder: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict]:
+    """The verified (tensors, metadata) of a checkpoint folder. Where a save into it was cut
+    short (``save_checkpoint``) the checkpoint it was replacing is loaded."""
     folder = Path(folder)
+    try:
+        return _load_verified(folder)
+    except (CheckpointError, FileNotFoundError):
+        if (folder / PREVIOUS / META).exists() and _verifies(folder / PREVIOUS):
+            return _load_verified(folder / PREVIOUS)
+        raise
+
+
+def _load_verified(folder: Path) -> tuple[dict[str, torch.Tensor], dict]:
     wpath, mpath = folder / WEIGHTS, folder / META
     for p in (wpath, mpath):
         if not p.exists():

@@ -32,10 +32,29 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     return path
 
 
-def _umask() -> int:
-    mask = os.umask(0)
+def _read_umask() -> int:
+    """The process's umask: os.umask can only be read by setting it, so this sets and restores
+    it, which races files other threads create meanwhile; called once, at import."""
+    mask = os.umask(0o022)
     os.umask(mask)
     return mask
+
+
+_UMASK_AT_IMPORT = _read_umask()
+
+
+def _umask() -> int:
+    """The process's umask, read without changing it (Linux: ``/proc/self/status``); elsewhere
+    the value at import. Setting it to read it (``os.umask``) would race other threads: a file
+    they create meanwhile gets the temporary mask (world-writable with 0)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    return _UMASK_AT_IMPORT
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:

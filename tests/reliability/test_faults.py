@@ -454,3 +454,126 @@ def test_trials_of_another_policy_under_the_same_name_are_not_reused(tmp_path):
     other = evaluate({"full": b}, ["line_cube"], 1, cfg, out=rows_file, workers=1, progress=False)
     assert other[0]["policy_id"] != first[0]["policy_id"]
     assert len(rows_file.read_text().splitlines()) == 2  # evaluated anew, not reused
+
+
+# --------------------------------------------------------------------------------------------
+# round 3: pair-atomic saves, settings checked where they are made, names never paths, modes
+
+
+def test_a_save_killed_between_weights_and_meta_leaves_the_old_checkpoint_loadable(
+    tmp_path, monkeypatch
+):
+    from dwamlib.model import checkpoint
+    from dwamlib.policy import Policy
+
+    folder = tmp_path / "policy"
+    old = Policy.untrained(seed=0)
+    old.save(folder)
+    new = Policy.untrained(seed=1)
+
+    def killed(path, obj, **kw):  # the process dies after the weights, before meta.json
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoint, "atomic_write_json", killed)
+    with pytest.raises(KeyboardInterrupt):
+        new.save(folder)
+    monkeypatch.undo()
+    back = Policy.load(folder)  # the weights are the new one's, the pair the old one's
+    w = "action.head.weight"
+    assert torch.equal(back.model.state_dict()[w], old.model.state_dict()[w])
+    new.save(folder)  # a later save completes and takes the place of both
+    assert torch.equal(Policy.load(folder).model.state_dict()[w], new.model.state_dict()[w])
+    assert not (folder / checkpoint.PREVIOUS).exists()
+
+
+def test_files_keep_the_umask_while_other_threads_write(tmp_path):
+    import os
+    import stat
+    import threading
+
+    from dwamlib.utils.io import atomic_write_bytes
+
+    stop, seen = threading.Event(), []
+
+    def create():  # files made the ordinary way beside the atomic writer
+        i = 0
+        while not stop.is_set():
+            p = tmp_path / f"plain{i % 50}"
+            p.unlink(missing_ok=True)
+            with open(p, "w"):
+                pass
+            seen.append(stat.S_IMODE(os.stat(p).st_mode))
+            i += 1
+
+    t = threading.Thread(target=create)
+    t.start()
+    try:
+        for i in range(2000):
+            atomic_write_bytes(tmp_path / f"atomic{i % 20}", b"x")
+    finally:
+        stop.set()
+        t.join()
+    assert seen and all(m & 0o002 == 0 for m in seen)  # never world-writable
+    assert stat.S_IMODE(os.stat(tmp_path / "atomic0").st_mode) & 0o002 == 0
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda c: c(num_steps=0), "num_steps"),
+        (lambda c: c(num_steps=2.5), "num_steps"),
+        (lambda c: c(max_seconds=-1.0), "max_seconds"),
+        (lambda c: c(max_seconds=float("nan")), "max_seconds"),
+    ],
+)
+def test_eval_settings_are_checked_where_they_are_made(make, match):
+    from dwamlib.eval import EvalConfig
+
+    with pytest.raises(ValueError, match=match):
+        make(EvalConfig)
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        (dict(trials=2.5), "trials"),
+        (dict(workers=0), "workers"),
+        (dict(latencies=()), "latencies"),
+        (dict(max_seconds=float("nan")), "max_seconds"),
+    ],
+)
+def test_protocol_settings_are_checked_where_they_are_made(tmp_path, changes, match):
+    from dwamlib.eval import Protocol
+
+    with pytest.raises(ValueError, match=match):
+        Protocol(tmp_path, **changes)
+
+
+def test_eval_num_steps_reaches_the_sampler(tmp_path):
+    from dwamlib.eval.rollout import _load
+    from dwamlib.policy import Policy
+
+    folder = str(Policy.untrained(seed=0).save(tmp_path / "p"))
+    assert _load(folder).cfg.sampling_steps == 10  # the model's own
+    one = _load(folder, 1)  # what a trial under EvalConfig(num_steps=1) samples with
+    assert (one.cfg.sampling_steps, one.cfg.cached_video_steps) == (1, 1)
+
+
+def test_a_pretrained_name_is_never_a_path_and_a_hold_is_never_a_bool():
+    from dwamlib.policy import Policy
+
+    with pytest.raises(ValueError, match="unknown variant '../../../x'"):
+        Policy.load_pretrained("../../../x")
+    with pytest.raises(ValueError, match="hold_start"):
+        Policy.untrained().with_hold_start(True)
+
+
+def test_trials_of_a_file_that_holds_more_return_only_those_asked_for(tmp_path):
+    from dwamlib.eval import EvalConfig, evaluate
+    from dwamlib.policy import Policy
+
+    folder = Policy.untrained(seed=0).save(tmp_path / "p")
+    cfg, out = EvalConfig(max_seconds=0.3), tmp_path / "trials.jsonl"
+    two = evaluate({"p": folder}, ["line_cube"], 2, cfg, out=out, workers=1, progress=False)
+    one = evaluate({"p": folder}, ["line_cube"], 1, cfg, out=out, workers=1, progress=False)
+    assert len(two) == 2 and len(one) == 1 and one[0]["seed"] == two[0]["seed"]
