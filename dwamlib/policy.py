@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dwamlib.fr3 import DEFAULT_IMAGE_SIZE
+from dwamlib.fr3 import DEFAULT_IMAGE_SIZE, Q_MAX, Q_MIN
 from dwamlib.model.checkpoint import load_checkpoint, load_state_strict, save_checkpoint
 from dwamlib.model.config import ModelConfig
 from dwamlib.model.dynamicwam import DynamicWAM
@@ -49,7 +49,7 @@ class Imagined:
     frames: np.ndarray  # (F, H, W, 3) in [0, 1], decoded by the frozen VAE
 
 
-def _check_observation(image, state, camera: str) -> None:
+def _check_observation(image, state, camera: str, size: tuple[int, int] | None = None) -> None:
     """Refuse what would silently give a wrong chunk: a non-uint8 or misshapen frame (a float
     image in [0, 1] would read as almost black) and a non-finite or misshapen state."""
     im = np.asarray(image)
@@ -60,11 +60,51 @@ def _check_observation(image, state, camera: str) -> None:
             f"in [{lo:g}, {hi:g}] (for a float image in [0, 1]: (image * 255).round()."
             "astype(np.uint8))"
         )
-    st = np.asarray(state, dtype=np.float64)
+    if size is not None and im.shape[0] * size[1] != im.shape[1] * size[0]:
+        raise ValueError(
+            f"the {camera!r} image is {im.shape[0]}x{im.shape[1]}, the policy's cameras "
+            f"{size[0]}x{size[1]}: another aspect would be stretched; crop it to "
+            f"{size[0]}:{size[1]} first"
+        )
+    try:
+        st = np.asarray(state, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"the state must be 8 numbers (7 joint positions in rad + gripper opening), got "
+            f"{type(state).__name__} {str(state)[:60]}"
+        ) from None
     if st.shape != (8,) or not np.isfinite(st).all():
         raise ValueError(
             f"the state must be 8 finite values (7 joint positions in rad + gripper opening), "
             f"got shape {st.shape} with {int((~np.isfinite(st)).sum())} non-finite"
+        )
+    far = np.nonzero((st[:7] < Q_MIN - STATE_MARGIN) | (st[:7] > Q_MAX + STATE_MARGIN))[0]
+    if len(far):
+        j = int(far[0])
+        raise ValueError(
+            f"the state's joint {j + 1} is {st[j]:g} rad, more than {STATE_MARGIN:g} rad outside "
+            f"the FR3's range [{Q_MIN[j]:g}, {Q_MAX[j]:g}] (degrees instead of radians?)"
+        )
+
+
+# rad: how far a reported joint may lie outside the FR3's range before a query refuses it (a
+# reading in degrees, or another robot's joints, lies far beyond it)
+STATE_MARGIN = 1.0
+
+
+def _check_motion(motion: MotionObservation, cfg: MotionConfig) -> None:
+    """Refuse a motion history built under another K or stride than the policy's."""
+    iv = np.asarray(motion.intervals)
+    if iv.shape != (cfg.history_count, 2):
+        raise ValueError(
+            f"the motion history has intervals {iv.shape}, the policy K = {cfg.history_count}: "
+            "build it with policy.new_history()"
+        )
+    lengths = set((iv[:, 1] - iv[:, 0]).tolist())
+    if lengths != {cfg.policy_stride}:
+        raise ValueError(
+            f"the motion history's intervals span {sorted(lengths)} frames, the policy's stride "
+            f"Delta = {cfg.policy_stride}: build it with policy.new_history()"
         )
 
 
@@ -305,9 +345,15 @@ class Policy(StartHold):
 
     def _encode(self, images, state, motion: MotionObservation, instruction: str, t0: float):
         """The checked observation through the encoder: (WAMInputs, the part timestamps)."""
+        if not isinstance(images, dict):
+            raise TypeError(
+                f"images must be a camera -> (H, W, 3) uint8 frame dict with {list(self.cameras)}, "
+                f"got {type(images).__name__}"
+            )
         self.encoder.check_cameras(images)
         for c in self.cameras:
-            _check_observation(images[c], state, c)
+            _check_observation(images[c], state, c, self.image_size)
+        _check_motion(motion, self.motion_cfg)
         t1 = time.perf_counter()
         cond = self.encoder.query_condition(images, motion)
         t2 = time.perf_counter()

@@ -53,6 +53,41 @@ class CollectConfig:
     # all the same has no window). 0: no miss
     miss_first: float = 0.0
 
+    def __post_init__(self):
+        """Every setting checked before a run records it (a typo must not poison ``--out``)."""
+        size = tuple(self.image_size)
+        if len(size) != 2 or any(not (isinstance(v, int) and v >= 8) for v in size):
+            raise ValueError(f"CollectConfig.image_size must be (H, W) >= 8 px, got {size!r}")
+        object.__setattr__(self, "image_size", size)
+        cams = tuple(self.cameras)
+        bad = [c for c in cams if c not in RECORDABLE_CAMERAS]
+        if bad or not cams or len(set(cams)) != len(cams):
+            raise ValueError(
+                f"CollectConfig.cameras: unknown, repeated or no cameras {list(cams)}; cameras: "
+                f"{list(RECORDABLE_CAMERAS)}"
+            )
+        object.__setattr__(self, "cameras", cams)
+        if self.flow_camera not in cams:
+            raise ValueError(
+                f"CollectConfig.flow_camera {self.flow_camera!r} must be one of the recorded "
+                f"cameras {list(cams)} (the history flow is computed from its frames)"
+            )
+        t = self.trajectory
+        if t is not None and t != "task" and t not in ("domino-1", "domino-2", "domino-3"):
+            raise ValueError(
+                f"CollectConfig.trajectory must be None, 'task' or 'domino-1|2|3', got {t!r}"
+            )
+        for name in ("start_jitter", "hold_start", "miss_first"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (
+                isinstance(v, (int, float)) and np.isfinite(v) and v >= 0
+            ):
+                raise ValueError(f"CollectConfig.{name} must be a finite number >= 0, got {v!r}")
+
+
+# the cameras a dataset can record (dwamlib.sim.scene.CAMERAS and the hand's wrist camera)
+RECORDABLE_CAMERAS = ("head", "side", "wrist")
+
 
 def miss_offset(seed: int, distance: float) -> np.ndarray | None:
     """The first attempt's aim offset of a recovery demonstration: ``distance`` m horizontally,
@@ -251,7 +286,7 @@ def collect(
                 skipped += 1
             else:
                 jobs.append((t, s, str(out), cfg_dict))
-    n_workers = workers or max(1, min(len(jobs), os.cpu_count() or 1))
+    n_workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) or 1, os.cpu_count() or 1))
     results = []
     if jobs:
         bar = tqdm(total=len(jobs), desc="collect", unit="episode", disable=not progress)

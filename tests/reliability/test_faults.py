@@ -577,3 +577,55 @@ def test_trials_of_a_file_that_holds_more_return_only_those_asked_for(tmp_path):
     two = evaluate({"p": folder}, ["line_cube"], 2, cfg, out=out, workers=1, progress=False)
     one = evaluate({"p": folder}, ["line_cube"], 1, cfg, out=out, workers=1, progress=False)
     assert len(two) == 2 and len(one) == 1 and one[0]["seed"] == two[0]["seed"]
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        (dict(cameras=("head", "sidee")), "cameras"),
+        (dict(cameras=("side",)), "flow_camera"),
+        (dict(trajectory="domino-4"), "trajectory"),
+        (dict(hold_start=float("nan")), "hold_start"),
+    ],
+)
+def test_collect_settings_are_checked_before_anything_is_written(tmp_path, changes, match):
+    out = tmp_path / "demos"
+    with pytest.raises(ValueError, match=match):
+        collect(["line_cube"], 1, out, cfg=CollectConfig(**changes), workers=1, progress=False)
+    assert not out.exists()  # the corrected rerun is not refused
+
+
+def test_a_query_checks_the_history_the_frame_and_the_state_against_the_policy():
+    from dataclasses import replace
+
+    from dwamlib.fr3 import HOME_Q
+    from dwamlib.motion import MotionConfig, MotionHistory
+    from dwamlib.policy import Policy
+
+    policy = Policy.untrained()
+    frame = np.zeros((64, 64, 3), np.uint8)
+    state = np.concatenate([HOME_Q, [1.0]])
+
+    def history(cfg):
+        h = MotionHistory(cfg)
+        for i in range(12):
+            h.push(frame, 0.05 * i)
+        return h.observation()
+
+    ok = history(policy.motion_cfg)
+    assert policy.query({"head": frame}, state, ok, "pick").shape == (16, 8)
+    with pytest.raises(ValueError, match="stride"):
+        policy.query({"head": frame}, state, history(MotionConfig(policy_stride=2)), "pick")
+    with pytest.raises(ValueError, match="K = 4"):
+        short = replace(ok, intervals=ok.intervals[:2])
+        policy.query({"head": frame}, state, short, "pick")
+    with pytest.raises(ValueError, match="stretched"):
+        policy.query({"head": np.zeros((64, 96, 3), np.uint8)}, state, ok, "pick")
+    far = state.copy()
+    far[0] = 100.0
+    with pytest.raises(ValueError, match="joint 1 is 100 rad"):
+        policy.query({"head": frame}, far, ok, "pick")
+    with pytest.raises(ValueError, match="8 numbers"):
+        policy.query({"head": frame}, ["a"] * 8, ok, "pick")
+    with pytest.raises(TypeError, match="camera -> "):
+        policy.query(frame, state, ok, "pick")
