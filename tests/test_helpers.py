@@ -18,8 +18,8 @@ def test_load_pretrained_prefers_dwam_policy_and_falls_back_to_untrained(tmp_pat
     assert p.source == str(folder) and str(folder) in p.describe()
     monkeypatch.setenv("DWAM_POLICY", str(tmp_path / "missing"))
     monkeypatch.chdir(tmp_path)
-    with pytest.raises(FileNotFoundError, match="no trained 'nosuch' policy"):
-        Policy.load_pretrained("nosuch", untrained_fallback=False)
+    with pytest.raises(FileNotFoundError, match="no trained 'rgb_history' policy"):
+        Policy.load_pretrained("rgb_history", untrained_fallback=False)  # none is shipped
     import dwamlib.policy as policy_module
 
     monkeypatch.setattr(policy_module, "pretrained_candidates", lambda v: [tmp_path / "none"])

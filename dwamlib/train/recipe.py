@@ -540,8 +540,16 @@ def _estimator(
         rounds.append({"rollouts": meta["estimator_rollouts"], "fit": meta["estimator_fit"]})
         current = rdir / "policy"
     report["rounds"] = rounds
-    report["policy"] = str(current)
+    report["policy"] = str(current.relative_to(folder))  # the fitted policy, in this folder
     return report
+
+
+def _fitted(estimator: Path) -> Path:
+    """The policy an estimator step ended with (its report names it relative to its folder, so
+    a recipe folder can move)."""
+    named = Path(json.loads((estimator / "done.json").read_text())["result"]["policy"])
+    inside = estimator / named
+    return inside if (inside / "meta.json").exists() else named  # (older reports: as run)
 
 
 def _fit_report(r: dict) -> dict:
@@ -560,8 +568,7 @@ def _select(recipe: Recipe, folder: Path, variant: str, tasks) -> dict:
     from dwamlib.policy import Policy
 
     s = recipe.selection
-    done = json.loads((folder.parent / "estimator" / "done.json").read_text())
-    src = Path(done["result"]["policy"])
+    src = _fitted(folder.parent / "estimator")
     candidates = {}
     for scale in s.noise_scales:
         name = f"noise{scale:g}"
@@ -702,8 +709,9 @@ def run_sweep(
         )
         policy_dir = root / "policy"
         if not (policy_dir / "meta.json").exists():
-            src = json.loads((root / "estimator" / "done.json").read_text())["result"]["policy"]
-            Policy.load(src).with_inference(inference).save(policy_dir, {"recipe": recipe.name})
+            Policy.load(_fitted(root / "estimator")).with_inference(inference).save(
+                policy_dir, {"recipe": recipe.name}
+            )
         index[name] = {"motion": mcfg.to_dict(), "data": root / "demos", "policy": policy_dir}
     index = {n: {k: str(Path(v).resolve()) if k != "motion" else v for k, v in e.items()}
              for n, e in index.items()}  # fmt: skip
