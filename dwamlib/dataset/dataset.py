@@ -76,6 +76,16 @@ class DemoDataset:
         self.motion_cfg = MotionConfig.from_dict(self.manifest["motion"])
         self.flow_camera = self.manifest["flow_camera"]
         entries = self.manifest["episodes"]
+        need = ("name", "task", "split", "success", "steps")
+        if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
+            raise ValueError(f"{mpath}: 'episodes' must be a list of entries (objects)")
+        for i, e in enumerate(entries):
+            lack = [k for k in need if k not in e]
+            if lack:
+                raise ValueError(
+                    f"{mpath}: episode entry {i} ({e.get('name', '?')}) lacks {lack}: recollect "
+                    "the dataset"
+                )
         self.entries = [
             e
             for e in entries

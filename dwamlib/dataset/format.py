@@ -71,6 +71,11 @@ class Episode:
         return self.meta["instruction"]
 
     def validate(self) -> None:
+        if not isinstance(self.meta, dict):
+            raise ValueError(
+                f"episode meta must be a dict (task, seed, instruction, ...), got "
+                f"{type(self.meta).__name__}"
+            )
         t = len(self.time)
         for name, arr, shape in (("state", self.state, (t, 8)), ("action", self.action, (t, 8))):
             if arr.shape != shape:

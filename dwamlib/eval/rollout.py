@@ -151,14 +151,21 @@ def run_trial(job: tuple) -> dict:
     return out
 
 
+# what every trial row holds (``run_trial``); a line without them is not one
+TRIAL_KEYS = frozenset({"name", "task", "seed", "success", "config"})
+
+
 def _read_rows(path: Path) -> list[dict]:
     rows = []
     if path.exists():
         for line in path.read_text().splitlines():
             try:
-                rows.append(json.loads(line))
+                row = json.loads(line)
             except json.JSONDecodeError:  # a line cut by an interruption: run that trial again
                 continue
+            if isinstance(row, dict) and TRIAL_KEYS <= row.keys():
+                rows.append(row)  # anything else is not a trial of ours: run it again
+
     return rows
 
 

@@ -273,20 +273,33 @@ class EpisodeMotion:
 
     @classmethod
     def load(cls, path: str | os.PathLike, cfg: MotionConfig | None = None) -> EpisodeMotion:
-        """Load tables written by ``save``; with ``cfg`` given, check it matches the file's."""
-        with np.load(path, allow_pickle=False) as z:
-            stored = MotionConfig.from_dict(json.loads(str(z["cfg"])))
-            if cfg is not None and cfg != stored:
-                raise ValueError(f"{path} was computed with {stored}, not {cfg}")
-            return cls(
-                stored,
-                z["timestamps"],
-                z["stats"],
-                z["flow_rgb"],
-                z["pixel_valid"],
-                z["quality_valid"],
-                z["reliable_fraction"],
-            )
+        """Load tables written by ``save``; with ``cfg`` given, check it matches the file's. A
+        truncated or foreign file raises ``ValueError`` naming it."""
+        import zipfile
+        import zlib
+
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                stored = MotionConfig.from_dict(json.loads(str(z["cfg"])))
+                tables = cls(
+                    stored,
+                    z["timestamps"],
+                    z["stats"],
+                    z["flow_rgb"],
+                    z["pixel_valid"],
+                    z["quality_valid"],
+                    z["reliable_fraction"],
+                )
+        except FileNotFoundError:
+            raise FileNotFoundError(f"motion file not found: {path}") from None
+        except (zipfile.BadZipFile, zlib.error, KeyError, EOFError, OSError, TypeError) as e:
+            raise ValueError(
+                f"{path} is not a readable motion file ({type(e).__name__}: {e}); delete it and "
+                "rerun `python -m dwamlib collect` with the same --out to compute it again"
+            ) from None
+        if cfg is not None and cfg != stored:
+            raise ValueError(f"{path} was computed with {stored}, not {cfg}")
+        return tables
 
 
 def precompute_episode(

@@ -629,3 +629,48 @@ def test_a_query_checks_the_history_the_frame_and_the_state_against_the_policy()
         policy.query({"head": frame}, ["a"] * 8, ok, "pick")
     with pytest.raises(TypeError, match="camera -> "):
         policy.query(frame, state, ok, "pick")
+
+
+def test_misshapen_files_are_refused_naming_the_file_and_the_field(dataset, tmp_path):
+    from dwamlib.motion.history import EpisodeMotion
+
+    src = next((dataset / "motion").glob("*.npz"))
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(src.read_bytes()[:200])  # a truncated motion file
+    with pytest.raises(ValueError, match="cut.npz is not a readable motion file"):
+        EpisodeMotion.load(cut)
+    for name, change, match in [
+        ("not_a_list", lambda m: m.update(episodes={"a": 1}), "'episodes' must be a list"),
+        ("no_steps", lambda m: m["episodes"][0].pop("steps"), r"entry 0 .* lacks \['steps'\]"),
+    ]:
+        bad = tmp_path / name
+        shutil.copytree(dataset, bad, symlinks=True)
+        m = json.loads((bad / "manifest.json").read_text())
+        change(m)
+        (bad / "manifest.json").write_text(json.dumps(m))
+        with pytest.raises(ValueError, match=match):
+            DemoDataset(bad)
+
+
+def test_an_episode_meta_that_is_not_a_dict_is_refused_before_it_is_written(tmp_path):
+    t = 3
+    ep = Episode(
+        {"head": np.zeros((t, 8, 8, 3), np.uint8)},
+        np.zeros((t, 8), np.float32),
+        np.zeros((t, 8), np.float32),
+        np.arange(t) * 0.05,
+        np.zeros((t, 9)),
+        ["task", "line_cube"],
+    )
+    with pytest.raises(ValueError, match="meta must be a dict"):
+        save_episode(tmp_path / "e.npz", ep)
+    assert not (tmp_path / "e.npz").exists()
+
+
+def test_a_trial_file_line_that_is_not_a_trial_is_run_again(tmp_path):
+    from dwamlib.eval.rollout import _read_rows
+
+    path = tmp_path / "trials.jsonl"
+    good = {"name": "p", "task": "line_cube", "seed": 10000, "success": True, "config": "{}"}
+    path.write_text("\n".join([json.dumps([1, 2]), json.dumps({"name": "p"}), json.dumps(good)]))
+    assert _read_rows(path) == [good]
