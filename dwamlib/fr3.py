@@ -15,6 +15,7 @@ import numpy as np
 CONTROL_HZ = 20
 CONTROL_DT = 1.0 / CONTROL_HZ
 JOINTS = 7
+ACTION_DIM = JOINTS + 1  # an action: 7 joint position targets and the gripper command
 # Franka FCI limits
 Q_MAX = np.array([2.9007, 1.8361, 2.9007, -0.1169, 2.8763, 4.6216, 3.0508])
 Q_MIN = np.array([-2.9007, -1.8361, -2.9007, -3.0770, -2.8763, 0.4398, -3.0508])

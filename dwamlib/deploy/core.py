@@ -27,7 +27,7 @@ import numpy as np
 
 from dwamlib.deploy.inference import InferenceError, InferenceProcess
 from dwamlib.deploy.robot import Robot, SafetyLayer
-from dwamlib.fr3 import CONTROL_DT
+from dwamlib.fr3 import ACTION_DIM, CONTROL_DT
 from dwamlib.model.inputs import check_cameras
 from dwamlib.rtc import (
     JOINS,
@@ -185,14 +185,16 @@ class ChunkExecutor:
     def deliver(
         self, chunk: np.ndarray, obs_step: int, latency: float | None = None, kind: str = "plain"
     ) -> int | None:
-        """Enter a finished chunk; returns its id, or None when it is refused (non-finite: it
-        must never become the next query's guidance target) or stale (older than ``max_age``)."""
+        """Enter a finished chunk; returns its id, or None when it is refused (not (H, 8) or
+        non-finite: it must never become the next query's guidance target) or stale (older
+        than ``max_age``)."""
         mode = self._mode_of(obs_step)
         self._query_modes.pop(obs_step, None)
         if latency is not None:
             self.latency[kind].record(latency)
         chunk = np.asarray(chunk, dtype=np.float64)
-        if not np.isfinite(chunk).all():
+        shape = (self.rtc.horizon, ACTION_DIM)
+        if chunk.shape != shape or not np.isfinite(chunk).all():  # never the next query's guide
             self.refused += 1
             return None
         now = self.queue.step

@@ -43,11 +43,20 @@ class LatencyTracker:
         self._lat.append(float(seconds))
         self.count += 1
 
+    # a latency more than this many times the median of the others is one spike, not the
+    # machine's pace: it is left out of the estimate (it would freeze ``window`` prefixes)
+    SPIKE = 3.0
+
     def estimate(self) -> float | None:
-        """The largest of the recent latencies (None before the first one without ``initial``)."""
-        if self._lat:
-            return max(self._lat)
-        return self.initial
+        """The largest of the recent latencies, but for one spike: with 3 or more, the largest
+        is left out where it exceeds ``SPIKE`` times the median of the others (None before the
+        first one without ``initial``)."""
+        if not self._lat:
+            return self.initial
+        lat = sorted(self._lat)
+        if len(lat) >= 3 and lat[-1] > self.SPIKE * float(np.median(lat[:-1])):
+            return lat[-2]
+        return lat[-1]
 
     def delay_steps(self, dt: float, latency: float | None = None) -> int:
         """Control steps executed while one inference runs (``delay_steps``); 1 before any."""

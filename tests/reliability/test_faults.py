@@ -674,3 +674,24 @@ def test_a_trial_file_line_that_is_not_a_trial_is_run_again(tmp_path):
     good = {"name": "p", "task": "line_cube", "seed": 10000, "success": True, "config": "{}"}
     path.write_text("\n".join([json.dumps([1, 2]), json.dumps({"name": "p"}), json.dumps(good)]))
     assert _read_rows(path) == [good]
+
+
+def test_a_chunk_of_the_wrong_shape_is_refused_on_delivery_and_never_queued():
+    from dwamlib.deploy.core import ChunkExecutor
+
+    ex = ChunkExecutor("rtc")
+    assert ex.deliver(np.zeros((16, 7)), 0) is None  # one joint short
+    assert ex.deliver(np.zeros((3, 8)), 0) is None  # three actions
+    assert ex.refused == 2 and not len(ex.queue.remaining())
+    assert ex.deliver(np.zeros((16, 8)), 0) == 0  # the right shape is taken
+
+
+def test_one_latency_spike_does_not_freeze_the_next_prefixes():
+    from dwamlib.rtc import LatencyTracker
+
+    lt = LatencyTracker(window=10)
+    for lat in [0.2] * 5 + [0.89] + [0.2] * 3:  # one slow query among ordinary ones
+        lt.record(lat)
+    assert lt.estimate() == pytest.approx(0.2)  # not the spike: d stays that of 0.2 s
+    lt.record(0.85)  # two slow ones: the machine is slower now, and the estimate follows
+    assert lt.estimate() == pytest.approx(0.85)
