@@ -572,9 +572,12 @@ class RealCore:
         check_cameras(images, self.policy.cameras)  # any policy object with its cameras
         return {c: images[c] for c in self.policy.cameras}, np.asarray(state), motion
 
-    def warm_up(self, proc: InferenceProcess, timeout: float = 120.0) -> dict[str, float]:
+    def warm_up(self, proc: InferenceProcess, timeout: float | None = None) -> dict[str, float]:
         """Untimed then timed queries of each kind the loop will make, on the first observation;
-        seeds the executor's latency trackers with the timed round trips (s)."""
+        seeds the executor's latency trackers with the timed round trips (s). The robot is held
+        every period meanwhile, and a query unanswered after ``timeout`` (default the loop's
+        ``abort_after``) raises ``InferenceError``, as in the loop."""
+        timeout = self.abort_after if timeout is None else timeout
         hist = self.policy.new_history()
         images = self.robot.read_images()
         hist.push(images[self.policy.camera], 0.0)
@@ -589,11 +592,33 @@ class RealCore:
                 start = chunk[: self.rtc.request_at()]
                 kw = {"prefix": make_prefix(start, self.rtc.inference_delay, self.rtc)}
             for timed in (False, True):
-                chunk, _, rtt = proc.wait(proc.submit(*obs, self.instruction, kw), timeout)
+                chunk, rtt = self._wait_holding(
+                    proc, proc.submit(*obs, self.instruction, kw), timeout
+                )
                 if timed:
                     self.warmup_latency[kind] = rtt
                     self.ex.latency[kind].record(rtt)
         return dict(self.warmup_latency)
+
+    def _wait_holding(self, proc: InferenceProcess, rid: int, timeout: float):
+        """(chunk, round trip s) of query ``rid``, holding the robot every period until it comes;
+        ``InferenceError`` after ``timeout`` s or when the process ends."""
+        t0 = time.perf_counter()
+        while True:
+            for r, chunk, _, rtt in proc.poll():
+                if r == rid:
+                    return chunk, rtt
+            if not proc.alive:
+                raise InferenceError(
+                    f"the inference process ended (exit code {proc.exitcode}) during the warm-up"
+                )
+            waited = time.perf_counter() - t0
+            if waited > timeout:
+                raise InferenceError(
+                    f"no chunk for {waited:.1f} s in the warm-up: inference stalled"
+                )
+            self.robot.hold()
+            time.sleep(self.dt)
 
     def run(self, seconds: float) -> dict:
         """Run for ``seconds`` (or until the robot reports ``done``); returns the summary

@@ -157,14 +157,24 @@ class InferenceProcess:
         rid = self._next
         self._next += 1
         self._sent[rid] = time.perf_counter()
-        _send(self._out, (rid, images, state, motion, instruction, kwargs or {}))
+        try:
+            _send(self._out, (rid, images, state, motion, instruction, kwargs or {}))
+        except (BrokenPipeError, EOFError, OSError) as e:  # the child is gone
+            raise InferenceError(
+                f"the inference process is gone (exit code {self.exitcode}): {type(e).__name__}"
+            ) from None
         return rid
 
     def poll(self) -> list[tuple[int, np.ndarray, float, float]]:
         """Answered queries: (id, chunk, compute s, round trip s). Never blocks."""
         out = []
-        while self._in is not None and self._in.poll(0):
-            out.append(self._answer(_recv(self._in)))
+        try:
+            while self._in is not None and self._in.poll(0):
+                out.append(self._answer(_recv(self._in)))
+        except (EOFError, OSError) as e:  # the child died: one error type for every way
+            raise InferenceError(
+                f"the inference process is gone (exit code {self.exitcode}): {type(e).__name__}"
+            ) from None
         return out
 
     def wait(self, rid: int, timeout: float) -> tuple[np.ndarray, float, float]:

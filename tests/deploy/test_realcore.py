@@ -202,3 +202,53 @@ def test_ctrl_c_ends_with_a_summary(policy):
     assert out["interrupted"] and out["ticks"] + out["late_ticks"] == 6
     assert not core.inference.alive
     robot.close()
+
+
+def test_a_policy_that_hangs_in_the_warm_up_is_held_and_aborted_within_abort_after(policy):
+    robot = _CountingRobot(make_env("line_cube", seed=0, clock="realtime", cameras=("head",)))
+    hung = _Slow(policy, slow_call=1, seconds=3600.0)  # the very first (warm-up) query hangs
+    core = RealCore(
+        hung, robot, robot.instruction, execution="realcore", timeout=0.5, abort_after=1.0
+    )
+    t0 = time.perf_counter()
+    with pytest.raises(InferenceError, match="warm-up"):
+        core.run(30.0)
+    took = time.perf_counter() - t0
+    holds = [t for k, t in robot.log if k == "hold"]
+    assert not any(k == "command" for k, _ in robot.log)  # nothing moved
+    assert len(holds) >= 10  # held every period while the query hung (1 s at 20 Hz)
+    assert np.diff(holds).max() < 5 * core.dt  # never left unattended (a loaded machine)
+    assert took < 1.0 + 10.0  # abort_after, plus starting and stopping the process
+    assert not core.inference.alive
+    robot.close()
+
+
+def test_a_dead_inference_process_is_one_error_type_on_submit_and_poll(policy):
+    import signal
+
+    from dwamlib.deploy.inference import InferenceProcess
+
+    proc = InferenceProcess(policy, threads=1).start()
+    try:
+        os.kill(proc.pid, signal.SIGKILL)
+        deadline = time.perf_counter() + 10
+        while proc.alive and time.perf_counter() < deadline:
+            time.sleep(0.05)
+        obs = core_observation(policy)
+        with pytest.raises(InferenceError):
+            for _ in range(50):  # the pipe may take a few writes to report the dead reader
+                proc.submit(*obs, "pick", {})
+        with pytest.raises(InferenceError):
+            proc.poll()
+    finally:
+        proc.close()
+
+
+def core_observation(policy):
+    """(images, state, motion) of a first observation, as RealCore submits them."""
+    from dwamlib.fr3 import HOME_Q
+
+    frame = np.zeros((64, 64, 3), np.uint8)
+    hist = policy.new_history()
+    hist.push(frame, 0.0)
+    return {c: frame for c in policy.cameras}, np.concatenate([HOME_Q, [1.0]]), hist.observation()
