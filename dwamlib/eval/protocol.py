@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from dwamlib.sim.tasks import TASKS
+from dwamlib.utils.checks import is_count
 
 PAPER_LATENCY = 0.1737  # s per query on an RTX 5090 (the paper)
 LATENCIES = (0.0, 0.1, 0.2, 0.4)  # s: the latency study's points
@@ -37,14 +38,9 @@ class Protocol:
         unknown = [t for t in self.tasks if t not in TASKS]
         if unknown or not self.tasks:
             raise ValueError(f"Protocol: unknown or no tasks {unknown}; tasks: {list(TASKS)}")
-        if not (isinstance(self.trials, int) and not isinstance(self.trials, bool)) or (
-            self.trials < 1
-        ):
+        if not is_count(self.trials):
             raise ValueError(f"Protocol: trials must be an integer >= 1, got {self.trials!r}")
-        if self.workers is not None and not (
-            isinstance(self.workers, int) and not isinstance(self.workers, bool)
-            and self.workers >= 1
-        ):  # fmt: skip
+        if self.workers is not None and not is_count(self.workers):
             raise ValueError(
                 f"Protocol: workers must be an integer >= 1 (None: every core), got "
                 f"{self.workers!r}"

@@ -23,6 +23,7 @@ import torch
 from tqdm.auto import tqdm
 
 from dwamlib.sim.tasks import TASKS
+from dwamlib.utils.checks import is_count
 from dwamlib.utils.stats import wilson_interval
 
 EVAL_SEED_OFFSET = 10_000  # collection uses seeds 0 .. episodes-1 per task
@@ -61,10 +62,7 @@ class EvalConfig:
                 f"EvalConfig.max_seconds must be a time > 0 s (None: the task's 30 s), "
                 f"got {self.max_seconds!r}"
             )
-        if self.num_steps is not None and not (
-            isinstance(self.num_steps, int) and not isinstance(self.num_steps, bool)
-            and self.num_steps >= 1
-        ):  # fmt: skip
+        if self.num_steps is not None and not is_count(self.num_steps):
             raise ValueError(
                 f"EvalConfig.num_steps must be an integer >= 1 (None: the model's), "
                 f"got {self.num_steps!r}"

@@ -419,15 +419,7 @@ def _variant(recipe: Recipe, steps: Steps, train, vae, video, variant: str, task
 
     out = steps.out
     cfg = model_config(recipe, variant, train.motion_cfg.history_count)
-    batcher = LatentBatcher(
-        train,
-        vae,
-        cfg,
-        seed=recipe.stage2.seed,
-        windows_per_episode=recipe.windows_per_episode,
-        resample_windows=False,
-        cache_dir=out / "latent_cache",
-    )
+    batcher = LatentBatcher(train, vae, cfg, **_fixed_windows(recipe, out))
 
     def stage(n, tcfg, init):
         return lambda folder: _train_stage(recipe, batcher, folder, n, tcfg, init(), variant)
@@ -443,6 +435,17 @@ def _variant(recipe: Recipe, steps: Steps, train, vae, video, variant: str, task
     steps.run(f"{variant}/estimator", lambda f: _estimator(recipe, f, train, tasks))
     steps.run(f"{variant}/select", lambda f: _select(recipe, f, variant, tasks))
     return out / variant / "policy"
+
+
+def _fixed_windows(recipe: Recipe, out: Path) -> dict:
+    """The batcher settings of every training step: the recipe's fixed windows per episode,
+    their latents cached in ``out/latent_cache`` (shared by the variants and the sweep)."""
+    return dict(
+        seed=recipe.stage2.seed,
+        windows_per_episode=recipe.windows_per_episode,
+        resample_windows=False,
+        cache_dir=out / "latent_cache",
+    )
 
 
 def _train_stage(recipe: Recipe, batcher, folder: Path, n: int, tcfg, model, variant: str):
@@ -686,14 +689,7 @@ def run_sweep(
             if mcfg.history_count != init.cfg.history_count:
                 model = stages.convert_history(model, mcfg.history_count)
             policy = init.with_model(model, mcfg)
-            batcher = LatentBatcher.for_policy(
-                ds,
-                policy,
-                seed=recipe.stage2.seed,
-                windows_per_episode=recipe.windows_per_episode,
-                resample_windows=False,
-                cache_dir=out / "latent_cache",
-            )
+            batcher = LatentBatcher.for_policy(ds, policy, **_fixed_windows(recipe, out))
             batcher.descriptor_stats = ds.descriptor_stats  # the setting's own statistics
             tcfg = replace(
                 recipe.stage3, steps=recipe.sweep.steps, warmup=1 + recipe.sweep.steps // 20
