@@ -33,7 +33,12 @@ def ship(runs: str | Path, data: str | Path = "data", command: str = "") -> dict
     for name in ("vae", "teacher"):  # a recipe on the shipped VAE and teacher ships them again
         done = runs / name / "done.json"
         if not sources[name].exists() and done.exists():
-            sources[name] = Path(json.loads(done.read_text())["result"]["shipped"])
+            shipped = Path(json.loads(done.read_text())["result"]["shipped"])
+            if not shipped.exists():  # a checkout that moved: the one this package ships
+                from dwamlib.train.recipe import SHIPPED_TEACHER, SHIPPED_VAE
+
+                shipped = SHIPPED_VAE if name == "vae" else SHIPPED_TEACHER
+            sources[name] = shipped
     sources |= {f"policies/{v}": p for v, p in policy_dirs(runs).items()}
     for name, src in sources.items():
         if not (src / "weights.safetensors").exists():
