@@ -641,10 +641,11 @@ class RealCore:
         finally:
             try:
                 self.robot.hold()
+                proc.close(tick=self.robot.hold, period=self.dt)  # held every period meanwhile
                 self.robot.end_thread()
             except Exception as e:
                 error = error or e
-            proc.close()
+                proc.close()
             cv2.setNumThreads(cv_threads)
         if error is not None:
             raise error

@@ -109,8 +109,9 @@ class InferenceProcess:
             raise InferenceError(f"the inference process could not load the policy: {payload}")
         return self
 
-    def close(self, grace: float = 2.0) -> None:
-        """Stop the child (returns within about 2 grace seconds even if it hangs)."""
+    def close(self, grace: float = 2.0, tick=None, period: float = 0.05) -> None:
+        """Stop the child (returns within about 2 grace seconds even if it hangs). ``tick`` is
+        called every ``period`` s while it waits (the runtime holds the robot with it)."""
         if self._proc is None:
             return
         if self._out is not None:
@@ -121,15 +122,27 @@ class InferenceProcess:
         for stop in (None, self._proc.terminate, self._proc.kill):
             if stop is not None:
                 stop()
-            try:
-                self._proc.wait(grace / 4 if stop is None else grace)
+            if self._exited_within(grace / 4 if stop is None else grace, tick, period):
                 break
-            except subprocess.TimeoutExpired:
-                continue
         for c in (self._out, self._in):
             if c is not None:
                 c.close()
         self._out = self._in = None
+
+    def _exited_within(self, seconds: float, tick, period: float) -> bool:
+        if tick is None:
+            try:
+                self._proc.wait(seconds)
+                return True
+            except subprocess.TimeoutExpired:
+                return False
+        t_end = time.perf_counter() + seconds
+        while self._proc.poll() is None:
+            if time.perf_counter() > t_end:
+                return False
+            tick()
+            time.sleep(period)
+        return True
 
     def __enter__(self) -> InferenceProcess:
         return self.start()

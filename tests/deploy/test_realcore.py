@@ -158,7 +158,8 @@ def test_a_hung_policy_is_held_every_period_aborted_and_cleaned_up(policy):
     # one more period
     start = min(i for i in in_flight if tr.steps[i] >= tr.chunks[-1]["arrival"])
     assert (tr.steps[-1] + 1 - tr.steps[start]) * core.dt <= 1.5 + 2 * core.dt
-    assert t_raise - robot.log[-1][1] < 2.5  # the process was stopped promptly
+    # held every period while the process was stopped, up to the moment run() returned
+    assert t_raise - robot.log[-1][1] < 0.5
     # every control period got a command or a hold, also after the queue ran dry
     kinds = [k for k, _ in robot.log]
     assert kinds.count("command") + kinds.count("hold") >= len(tr.steps)
