@@ -16,9 +16,11 @@ from __future__ import annotations
 
 import os
 import pickle
+import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 import traceback
 from multiprocessing.connection import Connection
@@ -63,6 +65,11 @@ class InferenceProcess:
         self._in: Connection | None = None  # from the child
         self._sent: dict[int, float] = {}
         self._next = 0
+        # queries go out through a writer thread: a child that stops reading (hung) can fill the
+        # pipe, and ``submit`` must never block the control loop on it
+        self._outbox: queue.SimpleQueue | None = None
+        self._writer: threading.Thread | None = None
+        self._write_error: str | None = None
 
     # lifecycle ---------------------------------------------------------------------------------
     def start(self, timeout: float = 120.0) -> InferenceProcess:
@@ -107,14 +114,29 @@ class InferenceProcess:
         if kind == "error":
             self.close()
             raise InferenceError(f"the inference process could not load the policy: {payload}")
+        self._outbox, self._write_error = queue.SimpleQueue(), None
+        self._writer = threading.Thread(target=self._write_loop, args=(self._outbox, self._out))
+        self._writer.daemon = True
+        self._writer.start()
         return self
+
+    def _write_loop(self, outbox: queue.SimpleQueue, conn: Connection) -> None:
+        while (msg := outbox.get()) is not None:
+            try:
+                _send(conn, msg)
+            except (OSError, ValueError, EOFError) as e:  # the child is gone or closed
+                self._write_error = type(e).__name__
+                return
 
     def close(self, grace: float = 2.0, tick=None, period: float = 0.05) -> None:
         """Stop the child (returns within about 2 grace seconds even if it hangs). ``tick`` is
         called every ``period`` s while it waits (the runtime holds the robot with it)."""
         if self._proc is None:
             return
-        if self._out is not None:
+        if self._outbox is not None:  # the writer sends the child its stop, then ends
+            self._outbox.put(None)
+            self._outbox = None
+        if self._out is not None and self._writer is None:
             try:
                 _send(self._out, None)
             except (OSError, ValueError):
@@ -124,6 +146,9 @@ class InferenceProcess:
                 stop()
             if self._exited_within(grace / 4 if stop is None else grace, tick, period):
                 break
+        if self._writer is not None:  # unblocked: the child is gone, its pipe broken
+            self._writer.join(timeout=grace)
+            self._writer = None
         for c in (self._out, self._in):
             if c is not None:
                 c.close()
@@ -164,18 +189,19 @@ class InferenceProcess:
 
     # queries -----------------------------------------------------------------------------------
     def submit(self, images, state, motion, instruction: str, kwargs: dict | None = None) -> int:
-        """Send a query (``Policy.query`` arguments); returns its id."""
-        if self._out is None:
+        """Send a query (``Policy.query`` arguments); returns its id at once (a writer thread
+        sends it, so a hung child never blocks the caller)."""
+        if self._out is None or self._outbox is None:
             raise InferenceError("the inference process is not running: start() it first")
         rid = self._next
         self._next += 1
-        self._sent[rid] = time.perf_counter()
-        try:
-            _send(self._out, (rid, images, state, motion, instruction, kwargs or {}))
-        except (BrokenPipeError, EOFError, OSError) as e:  # the child is gone
+        if self._write_error is not None or not self.alive:  # the child is gone
             raise InferenceError(
-                f"the inference process is gone (exit code {self.exitcode}): {type(e).__name__}"
-            ) from None
+                f"the inference process is gone (exit code {self.exitcode}): "
+                f"{self._write_error or 'not running'}"
+            )
+        self._sent[rid] = time.perf_counter()
+        self._outbox.put((rid, images, state, motion, instruction, kwargs or {}))  # never blocks
         return rid
 
     def poll(self) -> list[tuple[int, np.ndarray, float, float]]:

@@ -74,8 +74,11 @@ def test_realtime_episode_asks_for_each_chunk_while_the_last_one_runs(policy):
     assert tr.steps[first] == tr.chunks[0]["arrival"]  # only the first chunk is waited for
     assert {c["kind"] for c in tr.chunks[1:]} == {"guided"}
     assert set(out["warmup_latency_ms"]) == {"plain", "guided"}
-    # the simulator advanced one control period per tick, in step with the wall clock
-    assert robot.env.time == pytest.approx(0.05 * (out["ticks"] + out["late_ticks"] + 1), abs=1e-6)
+    # the simulator advanced one control period per tick, in step with the wall clock, and one
+    # per hold of the warm-up and of stopping the inference process (held every period)
+    periods = robot.env.time / 0.05
+    assert periods == pytest.approx(round(periods), abs=1e-6)
+    assert round(periods) >= out["ticks"] + out["late_ticks"] + 1
     assert not core.inference.alive and _gone(core.inference.pid)
     robot.close()
 
@@ -253,3 +256,22 @@ def core_observation(policy):
     hist = policy.new_history()
     hist.push(frame, 0.0)
     return {c: frame for c in policy.cameras}, np.concatenate([HOME_Q, [1.0]]), hist.observation()
+
+
+def test_submit_never_blocks_on_a_hung_child_and_close_still_stops_it(policy):
+    from dwamlib.deploy.inference import InferenceProcess
+
+    proc = InferenceProcess(_Slow(policy, slow_call=1, seconds=3600.0), threads=1).start()
+    try:
+        images, state, motion = core_observation(policy)
+        big = {c: np.zeros((128, 160, 3), np.uint8) for c in images}  # ~60 KB a message
+        t0 = time.perf_counter()
+        proc.submit(images, state, motion, "pick", {})  # the child takes it and hangs
+        for _ in range(20):  # far more than the pipe holds while nobody reads
+            proc.submit(big, state, motion, "pick", {})
+        assert time.perf_counter() - t0 < 1.0  # returned at once, every time
+        assert proc.poll() == []  # nothing answered, nothing raised: it is merely hung
+    finally:
+        t1 = time.perf_counter()
+        proc.close()
+    assert time.perf_counter() - t1 < 10.0 and not proc.alive
