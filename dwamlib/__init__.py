@@ -21,4 +21,25 @@ def quick_mode() -> bool:
     return os.environ.get("DWAM_QUICK", "").strip().lower() not in ("", "0", "false", "no")
 
 
-__all__ = ["__version__", "quick_mode"]
+def register_envs() -> None:
+    """Register the twelve tasks as gymnasium environments under ``dwamlib/``
+    (``dwamlib.choices.GYM_IDS``; ``gymnasium.make("dwamlib/TTCube-v0")``). Called on import; a
+    second call changes nothing. Imports gymnasium, not MuJoCo: the environment is built on
+    ``make``."""
+    import gymnasium
+
+    from dwamlib.choices import GYM_EPISODE_STEPS, GYM_IDS
+
+    for task, env_id in GYM_IDS.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(
+                id=env_id,
+                entry_point="dwamlib.sim.gym_env:MovingTargetGymEnv",
+                kwargs={"task": task},
+                max_episode_steps=GYM_EPISODE_STEPS,
+            )
+
+
+register_envs()
+
+__all__ = ["__version__", "quick_mode", "register_envs"]

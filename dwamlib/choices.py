@@ -25,6 +25,30 @@ EXPERIMENT_NAMES = (
 )
 
 
+# sim.tasks.TASKS, in order, with their gymnasium ids (``dwamlib.sim.gym_env``): the title's
+# letters, as gymnasium's own ids are spelt ("TT-Cube" -> "dwamlib/TTCube-v0")
+TASK_TITLES = (
+    ("line_car", "Line Car"),
+    ("line_tennis", "Line Tennis"),
+    ("line_cube", "Line Cube"),
+    ("line_rat", "Line Rat"),
+    ("tt_ball", "TT-Ball"),
+    ("tt_cube", "TT-Cube"),
+    ("tt_snack", "TT-Snack"),
+    ("tt_rat", "TT-Rat"),
+    ("complex_rat", "Complex Rat"),
+    ("complex_cube_a", "Complex Cube A"),
+    ("complex_cube_b", "Complex Cube B"),
+    ("complex_tennis", "Complex Tennis"),
+)
+TASK_NAMES = tuple(name for name, _ in TASK_TITLES)
+GYM_IDS = {
+    name: "dwamlib/" + "".join(ch for ch in title if ch.isalnum()) + "-v0"
+    for name, title in TASK_TITLES
+}
+GYM_EPISODE_STEPS = 600  # sim.env.EPISODE_SECONDS (30 s) at 20 Hz
+
+
 # train.estimator.ESTIMATOR_BRANCHES (lever.py estimator --fit-only)
 ESTIMATOR_BRANCH_NAMES = ("latents", "frame", "pixels", "wrist")
 # the training recipes (dwamlib.train.recipe.RECIPES)

@@ -4,7 +4,8 @@
 (``InferenceProcess``); ``simulate_execution`` runs the same execution logic on the simulator's
 clock with a measured or injected latency; ``execution_metrics`` turns a ``Trace`` into the
 execution-ablation numbers (DESIGN section 6; the paper's "Effect of Real-Time Execution
-Components").
+Components"). ``LeRobotInterface`` gives any policy LeRobot's ``select_action`` /
+``predict_action_chunk`` face.
 """
 
 from dwamlib.deploy.core import (
@@ -16,6 +17,7 @@ from dwamlib.deploy.core import (
     simulate_execution,
 )
 from dwamlib.deploy.inference import InferenceError, InferenceProcess
+from dwamlib.deploy.lerobot import LeRobotInterface
 from dwamlib.deploy.robot import Robot, SafetyLayer
 from dwamlib.rtc import EXECUTIONS
 
@@ -24,6 +26,7 @@ __all__ = [
     "ChunkExecutor",
     "InferenceError",
     "InferenceProcess",
+    "LeRobotInterface",
     "RealCore",
     "Robot",
     "SafetyLayer",

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dwamlib.choices import TASK_TITLES, check_names
 from dwamlib.sim.trajectories import (
     Arc,
     Linear,
@@ -397,6 +398,7 @@ TASK_LIST: tuple[TaskSpec, ...] = (
 )
 
 TASKS: dict[str, TaskSpec] = {t.name: t for t in TASK_LIST}
+check_names("sim.tasks.TASKS", ((t.name, t.title) for t in TASK_LIST), TASK_TITLES)
 
 
 def get_task(name: str) -> TaskSpec:
