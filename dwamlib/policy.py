@@ -507,6 +507,75 @@ class Policy(StartHold):
             meta=rest,
         )
 
+    # Hub-style folders ----------------------------------------------------------------------
+    def save_pretrained(
+        self,
+        folder: str | os.PathLike,
+        *,
+        recipe: dict | None = None,
+        results: dict | None = None,
+    ) -> Path:
+        """This policy as a folder a Hub user recognises: the hashed checkpoint
+        (``weights.safetensors``, ``meta.json``), ``config.json`` and a model card
+        (``README.md``) with the Hub's YAML metadata, ``recipe`` (``Recipe.to_dict``) and the
+        measured ``results`` ({"protocol": str, "summary": a ``rollout.summarise`` block})
+        (``dwamlib.model.card``)."""
+        from dwamlib.model.card import write_hub_files
+
+        folder = self.save(folder)
+        write_hub_files(folder, self, recipe, results)
+        return folder
+
+    @classmethod
+    def from_pretrained(
+        cls, name_or_folder: str | os.PathLike, *, revision: str | None = None
+    ) -> Policy:
+        """A policy from a ``save_pretrained`` folder (or any checkpoint folder), its hashes
+        verified; a ``config.json`` that describes another checkpoint is refused. A name
+        ``owner/repo`` that is no folder here is downloaded from the Hugging Face Hub (online
+        only, with ``huggingface_hub``)."""
+        from dwamlib.model.card import check_hub_config
+
+        folder = Path(name_or_folder)
+        if not folder.exists():
+            folder = _hub_snapshot(str(name_or_folder), revision)
+        check_hub_config(folder)
+        policy = cls.load(folder)
+        policy.source = str(folder)
+        return policy
+
+    def push_to_hub(self, repo_id: str, *, private: bool = True, **save_kwargs) -> str:
+        """Upload ``save_pretrained``'s folder to the Hub as ``repo_id`` (the user's choice;
+        needs a network and a token, ``huggingface-cli login``). Returns the commit URL."""
+        import tempfile
+
+        from huggingface_hub import HfApi
+
+        api = HfApi()
+        api.create_repo(repo_id, private=private, exist_ok=True)
+        with tempfile.TemporaryDirectory() as tmp:
+            self.save_pretrained(tmp, **save_kwargs)
+            info = api.upload_folder(repo_id=repo_id, folder_path=tmp)
+        return str(info)
+
+
+def _hub_snapshot(name: str, revision: str | None) -> Path:
+    """The local copy of Hub repository ``name`` (``owner/repo``)."""
+    import re
+
+    if not re.fullmatch(r"[\w.-]+/[\w.-]+", name):
+        raise FileNotFoundError(
+            f"{name!r} is neither a folder here nor a Hub repository id (owner/repo)"
+        )
+    try:
+        from huggingface_hub import snapshot_download
+
+        return Path(snapshot_download(name, revision=revision))
+    except Exception as e:  # offline, unknown repository, no access
+        raise FileNotFoundError(
+            f"{name!r} is not a folder here and could not be fetched from the Hub: {e}"
+        ) from None
+
 
 def pretrained_candidates(variant: str = "full") -> list[Path]:
     """The folders ``Policy.load_pretrained`` looks at, in order."""
