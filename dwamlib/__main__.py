@@ -130,6 +130,34 @@ def _parser() -> argparse.ArgumentParser:
         "--workers", type=POSITIVE_INT, default=None, help="processes (default: all cores)"
     )
 
+    exl = sub.add_parser(
+        "export-lerobot", help="a dwamlib dataset as a LeRobotDataset v3.0 (dataset.lerobot)"
+    )
+    exl.add_argument("--data", required=True, help="the dwamlib dataset to export")
+    exl.add_argument("--out", required=True, help="the v3.0 dataset's folder (must be new)")
+    exl.add_argument(
+        "--video", action="store_true", help="cameras as AV1 video (lossy) instead of PNG frames"
+    )
+    exl.add_argument("--successes-only", action="store_true", help="leave out the failed episodes")
+    iml = sub.add_parser(
+        "import-lerobot",
+        help="a LeRobotDataset v3.0 (folder or Hub id) as a dwamlib dataset, flow recomputed",
+    )
+    iml.add_argument("--data", required=True, help="the v3.0 dataset: a folder or owner/name")
+    iml.add_argument("--out", required=True, help="the dwamlib dataset's folder (must be new)")
+    iml.add_argument(
+        "--rename",
+        default=None,
+        metavar="OLD=NEW,...",
+        help="rename cameras to the ones the model presets read (head, side): front=head",
+    )
+    iml.add_argument(
+        "--camera", default=None, help="the camera the motion history reads (default: head)"
+    )
+    iml.add_argument(
+        "--workers", type=POSITIVE_INT, default=None, help="processes (default: all cores)"
+    )
+
     view = sub.add_parser("view", help="serve the viser 3D viewer on localhost")
     view.add_argument("--task", default="tt_cube")
     view.add_argument("--seed", type=int, default=0)
@@ -344,6 +372,32 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{summary['episodes']} episodes in {summary['out']} ({summary['rendered']} "
             "rendered now, the rest already there)"
+        )
+    elif args.command == "export-lerobot":
+        from dwamlib.dataset.lerobot import export_lerobot
+
+        s = export_lerobot(
+            args.data, args.out, video=args.video, successes_only=args.successes_only
+        )
+        print(
+            f"{s['episodes']} episodes ({s['frames']} frames, {s['tasks']} instructions, "
+            f"cameras {', '.join(s['cameras'])}) written as a LeRobotDataset v3.0 in {s['out']}"
+        )
+    elif args.command == "import-lerobot":
+        from dwamlib.dataset.lerobot import import_lerobot
+
+        rename = {}
+        for pair in (args.rename or "").split(",") if args.rename else []:
+            old, sep, new = pair.partition("=")
+            if not sep or not old or not new:
+                raise SystemExit(f"import-lerobot: --rename takes OLD=NEW pairs, got {pair!r}")
+            rename[old] = new
+        s = import_lerobot(
+            args.data, args.out, camera=args.camera, rename=rename, workers=args.workers
+        )
+        print(
+            f"{s['episodes']} episodes ({s['frames']} frames, cameras {', '.join(s['cameras'])}; "
+            f"history flow from {s['flow_camera']}) written as a dwamlib dataset in {s['out']}"
         )
     elif args.command == "train":
         from dwamlib.train.cli import train_command

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+import shutil
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -319,6 +320,25 @@ def link_episodes(base: str | os.PathLike, out: str | os.PathLike, manifest: dic
             dst = out / sub / f"{e['name']}.npz"
             if not dst.exists():
                 dst.symlink_to(base / sub / f"{e['name']}.npz")
+
+
+def link_dataset(src: str | os.PathLike, out: str | os.PathLike) -> dict:
+    """The dataset ``src`` in ``out`` without copying: its episodes and flow linked, its
+    manifest and descriptor statistics copied (a recipe's demonstrations from an imported
+    dataset). ``src`` must be a loadable dataset with training episodes."""
+    from dwamlib.dataset.dataset import DemoDataset
+
+    src, out = Path(src).resolve(), Path(out)
+    train = DemoDataset(src, "train")  # names what is wrong with src
+    if len(train) == 0:
+        raise ValueError(f"{src} has no successful training episode to learn from")
+    manifest = _read_json(src / "manifest.json")
+    link_episodes(src, out, manifest)
+    if (src / "descriptor_stats.json").exists():
+        shutil.copyfile(src / "descriptor_stats.json", out / "descriptor_stats.json")
+    atomic_write_json(out / "manifest.json", {**manifest, "linked_from": str(src)})
+    n_ok = sum(bool(e["success"]) for e in manifest["episodes"])
+    return dict(episodes=len(manifest["episodes"]), successes=n_ok, out=str(out), source=str(src))
 
 
 def link_base(

@@ -21,15 +21,15 @@ def _with(tcfg, args):
 
 
 def recipe_command(args) -> None:
-    """``train --recipe NAME --out DIR [--variants ...] [--base ...] [--quick]``."""
+    """``train --recipe NAME --out DIR [--variants ...] [--base ...] [--data DIR] [--quick]``;
+    ``--data``: the recipe's demonstrations from that dataset (e.g. an imported LeRobot one)."""
     from dwamlib.train.recipe import get_recipe, run_recipe
 
-    if args.data is not None or args.stage is not None or args.pipeline or args.sweep:
-        raise SystemExit(
-            "train --recipe builds its own demonstrations and runs every stage: drop --data, "
-            "--stage, --pipeline and --sweep"
-        )
+    if args.stage is not None or args.pipeline or args.sweep:
+        raise SystemExit("train --recipe runs every stage: drop --stage, --pipeline and --sweep")
     recipe = get_recipe(args.recipe, quick=args.quick)
+    if args.data is not None:  # its demonstrations from this dataset instead of collecting
+        recipe = replace(recipe, demos=replace(recipe.demos, source=str(Path(args.data))))
     if args.base is not None:
         recipe = replace(recipe, base=args.base)
     variants = None if args.variants is None else tuple(args.variants.split(","))

@@ -181,7 +181,10 @@ def aux_target(entry: dict, privileged: np.ndarray | None) -> np.ndarray:
     if privileged is None:
         raise ValueError(
             f"the episode {entry['name']} was recorded without the privileged state the "
-            "auxiliary target head learns from: collect the dataset again with this dwamlib"
+            "auxiliary target head learns from: collect the dataset again with this dwamlib (an "
+            "imported LeRobot dataset needs observation.environment_state, the 12 values of "
+            "dwamlib.fr3.PRIVILEGED_FIELDS), or train without the target estimator "
+            "(`train --data`)"
         )
     return relative_target(privileged)
 

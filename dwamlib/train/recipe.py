@@ -69,7 +69,11 @@ class DemoRecipe:
     episodes: int = 200  # per task
     hold_start: float = 0.4  # s
     seed_offset: int = 50_000  # apart from the evaluation's (10000..) and validation's (11000..)
-    tasks: tuple[str, ...] = ()  # () : all twelve
+    tasks: tuple[str, ...] = ()  # () : all twelve (with a source: the suite's tasks it holds)
+    # a dwamlib dataset to train on instead of collecting (``import-lerobot``'s, for example):
+    # its episodes are linked in; the estimator rounds and the selection still roll out in the
+    # simulator, on the suite's tasks it holds
+    source: str | None = None
 
     def __post_init__(self):
         if not (isinstance(self.episodes, int) and self.episodes >= 1):
@@ -220,7 +224,21 @@ class Recipe:
     def tasks(self) -> list[str]:
         from dwamlib.sim import TASKS
 
-        return list(self.demos.tasks or TASKS)
+        if self.demos.tasks:
+            return list(self.demos.tasks)
+        if self.demos.source is None:
+            return list(TASKS)
+        path = Path(self.demos.source) / "manifest.json"
+        if not path.exists():
+            raise FileNotFoundError(f"{path} not found: the recipe's source is no dwamlib dataset")
+        held = {e["task"] for e in json.loads(path.read_text())["episodes"]}
+        tasks = [t for t in TASKS if t in held]
+        if not tasks:
+            raise ValueError(
+                f"{self.demos.source} holds none of the suite's tasks: the recipe's estimator "
+                "rounds and selection roll out in the simulator on them"
+            )
+        return tasks
 
     def to_dict(self) -> dict:
         """The recipe as JSON data (without the progress switches, which change nothing)."""
@@ -298,6 +316,17 @@ def model_config(recipe: Recipe, variant: str, history_count: int):
     )
 
 
+def _differ(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """The fields (dotted) that both recipes name and set differently, nested ones included."""
+    out = []
+    for k in old.keys() & new.keys():
+        if isinstance(old[k], dict) and isinstance(new[k], dict):
+            out += _differ(old[k], new[k], f"{prefix}{k}.")
+        elif old[k] != new[k]:
+            out.append(prefix + k)
+    return out
+
+
 def check_recipe_folder(recipe: Recipe, out: Path) -> None:
     """Record ``recipe`` in ``out/recipe.json``, or refuse a folder built with another: every
     field both know must agree (fields added to ``Recipe`` since are recorded, not refused)."""
@@ -305,14 +334,22 @@ def check_recipe_folder(recipe: Recipe, out: Path) -> None:
     new = recipe.to_dict()
     if saved.exists():
         old = json.loads(saved.read_text())
-        differ = sorted(k for k in old.keys() & new.keys() if old[k] != new[k])
+        differ = sorted(_differ(old, new))
         if differ:
             raise ValueError(
                 f"{out} was built with another recipe ({old.get('name')!r}; {differ} differ, see "
                 f"{saved}): give a new --out, or the same recipe to resume"
             )
-        new = {**old, **new}
+        new = _merged(old, new)
     atomic_write_json(saved, new)
+
+
+def _merged(old: dict, new: dict) -> dict:
+    """``old`` with ``new``'s fields added (nested ones too)."""
+    out = dict(old)
+    for k, v in new.items():
+        out[k] = _merged(old[k], v) if isinstance(old.get(k), dict) and isinstance(v, dict) else v
+    return out
 
 
 def run_recipe(
@@ -324,6 +361,7 @@ def run_recipe(
     """Carry ``recipe`` out into ``out`` (resumable; see the module docstring) for ``variants``
     (default: the recipe's); returns {variant: its policy folder}."""
     from dwamlib.dataset import CollectConfig, DemoDataset, collect
+    from dwamlib.dataset.collect import link_dataset
     from dwamlib.motion import MotionConfig
 
     variants = tuple(variants or recipe.variants)
@@ -340,6 +378,8 @@ def run_recipe(
 
     def demos(folder):
         d = recipe.demos
+        if d.source is not None:
+            return _scalars(link_dataset(d.source, folder))
         summary = collect(
             tasks,
             d.episodes,
