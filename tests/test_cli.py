@@ -134,6 +134,21 @@ def test_train_pipeline_quick_runs_every_stage_and_resumes(tmp_path):
     assert np.abs(a - b).max() < 1e-2 * (np.abs(a).max() + 1)
     (tmp_path / "data" / "vae" / "weights.safetensors").write_bytes(b"broken")
     assert verify(tmp_path / "data") == ["vae/weights.safetensors"]
+    # with the results, every shipped policy gets a model card stating its numbers
+    block = {"successes": 3, "trials": 4, "sr": 75.0, "sr_ci95": [30.06, 95.44], "ms": 80.0}
+    summary = {
+        "ablation": {"full": block},
+        "ablation_levels": {"full": {"2": block}},
+        "meta": {"date": "2026-12-25", "config": {"ablation_trials": 4, "tasks": ["tt_cube"]}},
+    }
+    ship(out, tmp_path / "carded", "test", summary=summary, recipe={"name": "test"})
+    card = (tmp_path / "carded" / "policies" / "full" / "README.md").read_text()
+    assert "| **overall** | 4 | 75.0 [30.1, 95.4] | 80.0 |" in card
+    assert (
+        "## Measured" not in (tmp_path / "carded" / "policies" / "static" / "README.md").read_text()
+    )
+    assert Policy.from_pretrained(tmp_path / "carded" / "policies" / "full").cfg.variant == "full"
+    assert not verify(tmp_path / "carded")
 
 
 def test_bench_train_quick_prints_every_stage(tmp_path):

@@ -27,7 +27,16 @@ from dwamlib.utils.io import atomic_write_json
 BUDGET_BYTES = 80 * 1024 * 1024
 
 
-def ship(runs: str | Path, data: str | Path = "data", command: str = "") -> dict:
+def ship(
+    runs: str | Path,
+    data: str | Path = "data",
+    command: str = "",
+    summary: dict | None = None,
+    recipe: dict | None = None,
+) -> dict:
+    """Copy a build's checkpoints into ``data`` (see the module docstring); with ``summary``
+    (``results/summary.json``'s content) every shipped policy gets its model card and
+    ``config.json`` (``write_cards``)."""
     runs, data = Path(runs), Path(data)
     sources = {"vae": runs / "vae" / "final", "teacher": runs / "teacher" / "final"}
     for name in ("vae", "teacher"):  # a recipe on the shipped VAE and teacher ships them again
@@ -53,7 +62,40 @@ def ship(runs: str | Path, data: str | Path = "data", command: str = "") -> dict
             convert_checkpoint(src, data / name)
     _, meta = load_checkpoint(data / "policies" / "full")
     atomic_write_json(data / "descriptor_stats.json", meta["descriptor_stats"])
+    if summary is not None:
+        write_cards(data, summary, recipe)
     return write_manifest(data, command or "python -m dwamlib reproduce", str(runs))
+
+
+def card_results(summary: dict, variant: str) -> dict | None:
+    """A variant's measured block for its model card, from ``results/summary.json``'s
+    ``ablation`` and ``ablation_levels`` entries (None where the ablation lacks it)."""
+    if variant not in summary.get("ablation", {}):
+        return None
+    block = dict(summary["ablation"][variant])
+    block["levels"] = summary.get("ablation_levels", {}).get(variant, {})
+    meta = summary.get("meta", {})
+    trials = meta.get("config", {}).get("ablation_trials")
+    tasks = meta.get("config", {}).get("tasks", [])
+    protocol = (
+        f"The ablation of `python -m dwamlib reproduce` ({meta.get('date', 'undated')}): "
+        f"{trials} trials per task on {len(tasks)} tasks, the test seeds 10000.. (the same for "
+        "every variant), as `results/summary.json` records it. SR: success rate in percent "
+        "with its 95 % Wilson interval; MS: manipulation score (0-100)."
+    )
+    return {"protocol": protocol, "summary": block}
+
+
+def write_cards(data: str | Path, summary: dict, recipe: dict | None = None) -> None:
+    """``config.json`` and ``README.md`` (``dwamlib.model.card``) beside every policy in
+    ``data/policies``, with the numbers ``summary`` holds for it."""
+    from dwamlib.model.card import write_hub_files
+    from dwamlib.policy import Policy
+
+    for folder in sorted((Path(data) / "policies").glob("*")):
+        if (folder / "weights.safetensors").exists():
+            policy = Policy.load(folder)
+            write_hub_files(folder, policy, recipe, card_results(summary, policy.cfg.variant))
 
 
 def add_artefacts(data: str | Path, sources: dict[str, str | Path], command: str) -> dict:

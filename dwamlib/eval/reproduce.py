@@ -151,7 +151,8 @@ def reproduce(
     cmd = "python -m dwamlib reproduce" + (" --quick" if quick else "")
     ship_to = work / "data" if quick else Path("data")
     summary["meta"]["artefacts"] = str(ship_to)
-    summary["meta"]["artefacts_bytes"] = ship(runs, ship_to, cmd)["total_bytes"]
+    shipped = ship(runs, ship_to, cmd, summary=summary, recipe=recipe.to_dict())
+    summary["meta"]["artefacts_bytes"] = shipped["total_bytes"]
     timings["total_s"] = time.time() - t0
     summary["meta"]["timings_s"] = timings
     atomic_write_json(results / "summary.json", summary)

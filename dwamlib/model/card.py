@@ -114,6 +114,10 @@ def model_card(policy, recipe: dict | None = None, results: dict | None = None) 
         "",
         'policy = Policy.from_pretrained("path/to/this/folder")',
         "chunk = policy(images, state, history, instruction)  # (H, 8) joint targets + gripper",
+        "",
+        "# or LeRobot's face, e.g. in the gymnasium suite (gymnasium.make('dwamlib/TTCube-v0'))",
+        "from dwamlib.deploy import LeRobotInterface",
+        "action = LeRobotInterface(policy).select_action(observation)  # LeRobot-keyed dict",
         "```",
         "",
         f"- inputs: cameras {list(policy.cameras)} at {policy.image_size[0]}x"
