@@ -250,12 +250,13 @@ def sampled(pols: dict[str, str], sampler: dict, out: str | Path) -> dict[str, s
     if not sampler:
         return dict(pols)
     from dwamlib.policy import Policy
+    from dwamlib.utils.checks import check_name
 
     return {
         n: str(
             Policy.load(f)
             .with_sampler(**sampler)
-            .save(Path(out) / "policies" / n, {"weights_from": f})
+            .save(Path(out) / "policies" / check_name(n, "the policy name"), {"weights_from": f})
         )
         for n, f in pols.items()
     }

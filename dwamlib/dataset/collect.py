@@ -29,6 +29,7 @@ from dwamlib.dataset.format import (
 )
 from dwamlib.fr3 import DEFAULT_IMAGE_SIZE
 from dwamlib.motion import DescriptorStats, EpisodeMotion, MotionConfig, precompute_episode
+from dwamlib.utils.checks import check_name
 from dwamlib.utils.io import atomic_write_json
 
 
@@ -316,6 +317,7 @@ def link_episodes(base: str | os.PathLike, out: str | os.PathLike, manifest: dic
     for sub in ("episodes", "motion"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     for e in manifest["episodes"]:
+        check_name(e["name"], f"{base / 'manifest.json'}: the episode name")
         for sub in ("episodes", "motion"):
             dst = out / sub / f"{e['name']}.npz"
             if not dst.exists():

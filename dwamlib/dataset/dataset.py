@@ -20,6 +20,7 @@ import numpy as np
 
 from dwamlib.dataset.format import VIEWS_DIR, Episode, load_episode, load_views
 from dwamlib.motion import DescriptorStats, EpisodeMotion, MotionConfig, past_frames
+from dwamlib.utils.checks import check_name
 
 
 @dataclass(frozen=True)
@@ -86,6 +87,7 @@ class DemoDataset:
                     f"{mpath}: episode entry {i} ({e.get('name', '?')}) lacks {lack}: recollect "
                     "the dataset"
                 )
+            check_name(e["name"], f"{mpath}: episode entry {i}'s name")
         self.entries = [
             e
             for e in entries

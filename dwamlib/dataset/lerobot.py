@@ -51,6 +51,7 @@ from dwamlib.dataset.format import (
     split_of,
 )
 from dwamlib.fr3 import CONTROL_HZ, PRIVILEGED_FIELDS
+from dwamlib.utils.checks import check_name
 from dwamlib.utils.io import atomic_write_json
 
 CODEBASE_VERSION = "v3.0"
@@ -632,6 +633,7 @@ def import_lerobot(
             else:
                 meta = _foreign_meta(instruction, ei, t)
             name = e.get("dwamlib/name") or episode_name(meta["task"], meta["seed"])
+            check_name(name, f"{src}: episode {ei}'s name")
             if name in seen:
                 raise ValueError(f"{src}: two episodes map to the name {name!r}")
             seen.add(name)

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from dwamlib.dataset.format import VIEWS_DIR, Episode, load_episode, save_episode, save_views
+from dwamlib.utils.checks import check_name
 from dwamlib.utils.io import atomic_write_json
 
 
@@ -139,7 +140,7 @@ def rerender_dataset(
         (out / sub).mkdir(parents=True, exist_ok=True)
     jobs = []
     for e in manifest["episodes"]:
-        name = f"{e['name']}.npz"
+        name = f"{check_name(e['name'], 'an episode name of ' + str(src))}.npz"
         link = out / "motion" / name
         if not link.exists():
             link.symlink_to((src / "motion" / name).resolve())
@@ -199,7 +200,7 @@ def add_cameras(
         (out / sub).mkdir(parents=True, exist_ok=True)
     jobs = []
     for e in manifest["episodes"]:
-        name = f"{e['name']}.npz"
+        name = f"{check_name(e['name'], 'an episode name of ' + str(src))}.npz"
         for sub in ("episodes", "motion"):
             link = out / sub / name
             if not link.exists():

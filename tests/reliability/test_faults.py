@@ -417,6 +417,27 @@ def test_a_foreign_manifest_is_named_when_a_dataset_is_opened(tmp_path):
         DemoDataset(tmp_path)
 
 
+def test_names_from_manifests_never_become_paths_outside_the_folder(tmp_path):
+    """An episode name ``../../x`` in a manifest: opening the dataset, linking it as a base
+    and renaming a sampler's policy are refused by name, and nothing is linked outside."""
+    from dwamlib.dataset.collect import link_episodes
+    from dwamlib.utils.checks import check_name
+
+    entry = {"name": "../../x", "task": "tt_cube", "split": "train", "success": True, "steps": 3}
+    manifest = {"motion": {}, "flow_camera": "head", "episodes": [entry]}
+    (tmp_path / "base").mkdir()
+    (tmp_path / "base" / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match=r"name '\.\./\.\./x' is not a plain file name"):
+        DemoDataset(tmp_path / "base")
+    with pytest.raises(ValueError, match="not a plain file name"):
+        link_episodes(tmp_path / "base", tmp_path / "out")
+    assert not any(p.is_symlink() for p in tmp_path.rglob("*"))
+    for bad in ("a/b", ".hidden", "..", "", "x\\y", 3):
+        with pytest.raises(ValueError):
+            check_name(bad, "a name")
+    assert check_name("tt_cube_s000001", "a name") == "tt_cube_s000001"
+
+
 # --------------------------------------------------------------------------------------------
 # checkpoints that cannot be verified, results that belong to another policy
 
