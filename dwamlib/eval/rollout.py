@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 
 from dwamlib.sim.tasks import TASKS
 from dwamlib.utils.checks import is_count
+from dwamlib.utils.io import exclusive
 from dwamlib.utils.stats import wilson_interval
 
 EVAL_SEED_OFFSET = 10_000  # collection uses seeds 0 .. episodes-1 per task
@@ -197,9 +198,16 @@ def evaluate(
     for name, folder in policies.items():
         if not (Path(folder) / "weights.safetensors").exists():
             raise FileNotFoundError(f"policy {name!r}: {folder} has no weights.safetensors")
+    path = Path(out) if out is not None else None
+    if path is None:
+        return _evaluate(policies, tasks, trials, cfg, None, workers, progress, desc, seed_offset)
+    with exclusive(path, "another evaluation"):  # two writers of one trial file are refused
+        return _evaluate(policies, tasks, trials, cfg, path, workers, progress, desc, seed_offset)
+
+
+def _evaluate(policies, tasks, trials, cfg, path, workers, progress, desc, seed_offset):
     from dwamlib.model.checkpoint import checkpoint_id
 
-    path = Path(out) if out is not None else None
     done = _read_rows(path) if path is not None else []
     key = cfg.key()
     # a trial is reused only for the same protocol and the same policy (its weights and
@@ -209,16 +217,21 @@ def evaluate(
     def reusable(r):
         return r.get("config") == key and ids.get(r["name"]) == r.get("policy_id")
 
-    have = {(r["name"], r["task"], r["seed"]) for r in done if reusable(r)}
+    seeds = range(seed_offset, seed_offset + trials)  # the rows asked for, and no others
+    # one row per (policy, task, seed): a file written twice over holds a trial once
+    kept = {
+        (r["name"], r["task"], r["seed"]): r
+        for r in done
+        if reusable(r) and r["task"] in tasks and r["seed"] in seeds
+    }
     jobs = [
         (name, str(folder), t, seed_offset + i, asdict(cfg))
         for name, folder in policies.items()
         for t in tasks
         for i in range(trials)
-        if (name, t, seed_offset + i) not in have
+        if (name, t, seed_offset + i) not in kept
     ]
-    seeds = range(seed_offset, seed_offset + trials)  # the rows asked for, and no others
-    rows = [r for r in done if reusable(r) and r["task"] in tasks and r["seed"] in seeds]
+    rows = list(kept.values())
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
     sink = open(path, "a") if path is not None else None  # noqa: SIM115

@@ -6,6 +6,7 @@ renames it over the destination (``os.replace`` is atomic on POSIX and Windows).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
@@ -65,3 +66,27 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
 def atomic_write_json(path: str | os.PathLike, obj: Any, *, indent: int = 2) -> Path:
     """Serialise ``obj`` as JSON and write it to ``path`` atomically."""
     return atomic_write_text(path, json.dumps(obj, indent=indent, sort_keys=True) + "\n")
+
+
+@contextlib.contextmanager
+def exclusive(path: str | os.PathLike, what: str = "another process"):
+    """Hold an exclusive lock on ``path`` (a ``<path>.lock`` file beside it) for the block, or
+    raise ``RuntimeError`` at once naming the file when ``what`` holds it already (two writers
+    of one file are refused rather than interleaved). The lock goes with the process, so a
+    killed writer leaves none behind."""
+    import fcntl
+
+    lock_path = Path(f"{path}.lock")
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock_path, "a") as f:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RuntimeError(
+                f"{path} is being written by {what} ({lock_path} is locked): wait for it to "
+                "finish or write elsewhere"
+            ) from None
+        try:
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)

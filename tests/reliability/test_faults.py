@@ -3,6 +3,8 @@ that names the input and the fix, and nothing already on disk is lost."""
 
 import json
 import shutil
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -598,6 +600,36 @@ def test_trials_of_a_file_that_holds_more_return_only_those_asked_for(tmp_path):
     two = evaluate({"p": folder}, ["line_cube"], 2, cfg, out=out, workers=1, progress=False)
     one = evaluate({"p": folder}, ["line_cube"], 1, cfg, out=out, workers=1, progress=False)
     assert len(two) == 2 and len(one) == 1 and one[0]["seed"] == two[0]["seed"]
+    # a file that holds a trial twice (two writers before the lock) counts it once
+    lines = out.read_text().splitlines()
+    out.write_text("\n".join(lines + lines) + "\n")
+    again = evaluate({"p": folder}, ["line_cube"], 2, cfg, out=out, workers=1, progress=False)
+    assert [r["seed"] for r in again] == [r["seed"] for r in two]
+
+
+def test_a_second_writer_of_a_trial_file_is_refused_by_name(tmp_path):
+    """While one evaluation holds a trial file, another one on it stops at once, naming it,
+    and writes nothing; once the first is done the file is free again."""
+    from dwamlib.eval import EvalConfig, evaluate
+    from dwamlib.policy import Policy
+    from dwamlib.utils.io import exclusive
+
+    folder = Policy.untrained(seed=0).save(tmp_path / "p")
+    out = tmp_path / "trials.jsonl"
+    with exclusive(out, "a test"):
+        code = (
+            "import sys; from dwamlib.eval import EvalConfig, evaluate; "
+            f"evaluate({{'p': {str(folder)!r}}}, ['line_cube'], 1, EvalConfig(max_seconds=0.3), "
+            f"out={str(out)!r}, workers=1, progress=False)"
+        )
+        res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        assert res.returncode != 0 and "trials.jsonl is being written by another evaluation" in (
+            res.stderr
+        )
+        assert not out.exists()
+    rows = evaluate({"p": folder}, ["line_cube"], 1, EvalConfig(max_seconds=0.3), out=out,
+                    workers=1, progress=False)  # fmt: skip
+    assert len(rows) == 1
 
 
 @pytest.mark.parametrize(
