@@ -382,6 +382,7 @@ def simulate_execution(
     on_tick: Callable | None = None,
     action_noise: float = 0.0,
     hold_start: float | None = None,
+    command_filter: bool = False,
 ) -> tuple[dict, Trace]:
     """One episode with the world advancing on the simulator's clock while the policy thinks.
 
@@ -394,8 +395,10 @@ def simulate_execution(
     executed joint target (seeded by ``seed``): how precise a policy must be. ``hold_start``
     (s; None: the policy's own ``Policy.hold_start``, 0 for policies without one): the robot
     first holds its start pose (gripper open) while the world moves on and the policy's history
-    fills, then queries (a policy that watches before it acts). ``on_tick(k,
-    executor, trace)`` is called after every tick. Returns (outcome and metrics, trace).
+    fills, then queries (a policy that watches before it acts). ``command_filter``: the safety
+    layer also keeps acceleration and jerk within the FR3's limits, as ``RealCore`` does on a
+    real arm (``SafetyLayer.limit_acceleration``). ``on_tick(k, executor, trace)`` is called
+    after every tick. Returns (outcome and metrics, trace).
     """
     check_execution(execution)
     if latency is not None and not (math.isfinite(latency) and latency >= 0):
@@ -409,7 +412,7 @@ def simulate_execution(
     expected = None if latency is None else {k: latency * c for k, c in cost.items()}
     ex = ChunkExecutor(execution, rtc, CONTROL_DT, expected=expected)
     trace = Trace(CONTROL_DT)
-    safety = SafetyLayer()
+    safety = SafetyLayer(limit_acceleration=command_filter)
     obs = env.reset(seed)
     history = policy.new_history()
     q_cmd, info = np.asarray(obs.state[:7], np.float64), None
@@ -458,6 +461,7 @@ def simulate_execution(
             a = np.concatenate([a[:7] + noise.normal(0.0, action_noise, 7), a[7:]])
         safe = None if a is None else safety.filter(a, q_cmd)
         if safe is None:
+            safety.hold()
             info = env.advance(CONTROL_DT) or info  # nothing moves under the frozen clock
         else:
             q_cmd = safe[0]
@@ -473,6 +477,7 @@ def simulate_execution(
         failure_reason=info.failure_reason if info else None,
         clipped_position=safety.clipped_position,
         clipped_velocity=safety.clipped_velocity,
+        limited=safety.limited,
         guided_cost=cost["guided"],
     )
     return out, trace
@@ -559,7 +564,8 @@ class RealCore:
         self.ex = ChunkExecutor(
             execution, self.rtc, self.dt, latency_margin=1.5, max_age=self.stale_after
         )
-        self.safety = safety or SafetyLayer(dt=self.dt)
+        # a real arm's runtime: acceleration and jerk within the FR3's limits too
+        self.safety = safety or SafetyLayer(dt=self.dt, limit_acceleration=True)
         self.on_tick, self.seed, self.threads, self.warmup = on_tick, seed, threads, warmup
         self.history = policy.new_history()
         self.hold_ticks = hold_ticks(policy, self.dt)  # Policy.hold_start
@@ -722,6 +728,7 @@ class RealCore:
                 safe = self.safety.filter(a, q_cmd)
             if safe is None:  # the watchdog: hold position
                 robot.hold()
+                self.safety.hold()
                 a = None
             else:
                 q_cmd = safe[0]

@@ -15,7 +15,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dwamlib.fr3 import CONTROL_DT, DQ_MAX, Q_MAX, Q_MIN, clip_command
+from dwamlib.fr3 import (
+    CONTROL_DT,
+    DDDQ_MAX,
+    DDQ_MAX,
+    DQ_MAX,
+    Q_MAX,
+    Q_MIN,
+    clip_command,
+    limit_command,
+)
 
 
 class Robot(ABC):
@@ -59,6 +68,13 @@ class SafetyLayer:
     action or the last command is non-finite, misshapen or out of range (the runtime then holds
     position). The command it returns always lies inside the position limits and within one
     period's velocity limit of the last command.
+
+    With ``limit_acceleration`` (on in ``RealCore``, the runtime of a real arm) the command also
+    keeps the joint acceleration and jerk within the FR3's limits (``dwamlib.fr3.limit_command``:
+    libfranka's ``kMaxJointAcceleration`` / ``kMaxJointJerk``), from the velocity and
+    acceleration of the commands it returned before; ``hold()`` tells it the robot held (its
+    command velocity is zero again). ``limited`` counts the joints whose command it changed
+    beyond the position and velocity limits.
     """
 
     q_min: np.ndarray = field(default_factory=lambda: Q_MIN.copy())
@@ -66,6 +82,10 @@ class SafetyLayer:
     dq_max: np.ndarray = field(default_factory=lambda: DQ_MAX.copy())
     dt: float = CONTROL_DT
     state_tolerance: float = 0.05  # rad beyond a limit that a reading may show (sensor noise)
+    limit_acceleration: bool = False
+    ddq_max: np.ndarray = field(default_factory=lambda: DDQ_MAX.copy())
+    dddq_max: np.ndarray = field(default_factory=lambda: DDDQ_MAX.copy())
+    limited: int = 0  # joints whose command the acceleration and jerk limits changed
     clipped_position: int = 0
     clipped_velocity: int = 0
     refused: int = 0  # actions refused (non-finite)
@@ -105,4 +125,21 @@ class SafetyLayer:
         )
         self.clipped_position += clipped_position
         self.clipped_velocity += clipped_velocity
+        if self.limit_acceleration:
+            v0, a0 = self._motion()
+            smooth, v, acc, _ = limit_command(
+                a[:7], last, v0, a0, q_min=self.q_min, q_max=self.q_max, dq_max=self.dq_max,
+                ddq_max=self.ddq_max, dddq_max=self.dddq_max, dt=self.dt,
+            )  # fmt: skip
+            self.limited += int(np.sum(np.abs(smooth - q) > 1e-12))
+            self._v, self._a, q = v, acc, smooth
         return q, float(np.clip(a[7], 0.0, 1.0))
+
+    def _motion(self) -> tuple[np.ndarray, np.ndarray]:
+        """The velocity and acceleration of the last command returned (zero after a hold)."""
+        v = getattr(self, "_v", None)
+        return (np.zeros(7), np.zeros(7)) if v is None else (v, self._a)
+
+    def hold(self) -> None:
+        """The robot held its position this period: the commands start again from rest."""
+        self._v = self._a = None

@@ -46,6 +46,8 @@ class EvalConfig:
     # a guided query's latency / an unguided one's (None: measured in each worker process)
     guided_cost: float | None = None
     action_noise: float = 0.0  # rad: N(0, .) added to every executed joint target
+    # the safety layer also limits acceleration and jerk (RealCore's filter on a real arm)
+    command_filter: bool = False
 
     def __post_init__(self):
         from dwamlib.rtc import EXECUTIONS
@@ -77,8 +79,9 @@ class EvalConfig:
 
     def key(self) -> str:
         d = asdict(self)
-        if not d["action_noise"]:  # added later: absent at its default, so older trials match
-            del d["action_noise"]
+        for late in ("action_noise", "command_filter"):  # added later: absent at their
+            if not d[late]:  # defaults, so older trials match
+                del d[late]
         return json.dumps(d, sort_keys=True)
 
 
@@ -144,6 +147,7 @@ def run_trial(job: tuple) -> dict:
         max_seconds=cfg.max_seconds,
         generator=torch.Generator().manual_seed(seed),
         action_noise=cfg.action_noise,
+        command_filter=cfg.command_filter,
     )
     env.close()
     out.update(name=name, task=task, level=TASKS[task].level, seed=seed, config=cfg.key())

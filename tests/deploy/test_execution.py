@@ -31,6 +31,59 @@ def test_safety_layer_enforces_limits_and_refuses_nan():
         s.filter(np.zeros(7), last)
 
 
+def _derivatives(q, dt=0.05):
+    """Velocity, acceleration and jerk of a command sequence (rest before the first)."""
+    q = np.asarray(q)
+    v = np.diff(q, axis=0, prepend=q[:1]) / dt
+    a = np.diff(v, axis=0, prepend=np.zeros((1, 7))) / dt
+    j = np.diff(a, axis=0, prepend=np.zeros((1, 7))) / dt
+    return v, a, j
+
+
+def test_the_command_filter_keeps_velocity_acceleration_and_jerk_within_the_fr3s():
+    """Random jumpy targets (chunk switches, a 1 rad jump): every command's velocity,
+    acceleration and jerk are within DQ_MAX, DDQ_MAX (libfranka's) and DDDQ_MAX, and a held
+    target is reached with next to no overshoot; the velocity clip alone passes 50 rad/s^2."""
+    from dwamlib.fr3 import DDDQ_MAX, DDQ_MAX
+
+    rng = np.random.default_rng(0)
+    targets = [HOME_Q + 0.05 * rng.standard_normal(7) for _ in range(60)]
+    targets += [HOME_Q + 1.0] * 60  # a 1 rad jump, then held
+    plain, smooth = SafetyLayer(dt=0.05), SafetyLayer(dt=0.05, limit_acceleration=True)
+    qp, qs = [HOME_Q.copy()], [HOME_Q.copy()]
+    for t in targets:
+        qp.append(plain.filter(np.r_[t, 1.0], qp[-1])[0])
+        qs.append(smooth.filter(np.r_[t, 1.0], qs[-1])[0])
+    v, a, j = _derivatives(qs)
+    assert np.all(np.abs(v) <= DQ_MAX + 1e-9) and np.all(np.abs(a) <= DDQ_MAX + 1e-6)
+    assert np.all(np.abs(j) <= DDDQ_MAX + 1e-3)
+    _, a_plain, _ = _derivatives(qp)
+    assert np.abs(a_plain).max() > 50.0 and smooth.limited > 0
+    # the held target is reached, passed by 5 mrad at most (the braking bound is per period)
+    final = np.asarray(qs[-60:])
+    np.testing.assert_allclose(final[-1], HOME_Q + 1.0, atol=1e-9)
+    assert np.all(final <= HOME_Q + 1.0 + 5e-3)
+    # after a hold the commands start again from rest
+    smooth.hold()
+    q0 = qs[-1]
+    q1, _ = smooth.filter(np.r_[q0 + 0.5, 1.0], q0)
+    assert np.all(np.abs(q1 - q0) <= DDQ_MAX * 0.05**2 + 1e-9)
+
+
+def test_realcore_filters_acceleration_and_evaluation_can(policy):
+    from dwamlib.deploy import RealCore
+    from dwamlib.fr3 import DDQ_MAX
+    from dwamlib.sim import MujocoRobot
+
+    robot = MujocoRobot(make_env("line_cube", seed=0, cameras=("head",), clock="realtime"))
+    assert RealCore(policy, robot, "pick up the cube").safety.limit_acceleration
+    out, trace = _run(policy, "realcore", 0.1, command_filter=True)
+    _, a, _ = _derivatives(trace.q)
+    moving = np.asarray(trace.executed)
+    assert moving.sum() > 10 and np.all(np.abs(a[moving]) <= DDQ_MAX + 1e-6)
+    assert out["limited"] >= 0
+
+
 PAPER = 0.1737  # s, the paper's query latency
 
 

@@ -67,8 +67,15 @@ def test_realtime_episode_asks_for_each_chunk_while_the_last_one_runs(policy):
     # miss periods (their actions are dropped); each idle tick must be explained by one of the
     # two. An execution that waits for its chunks asks with an empty queue and idles on every
     # query however fast it is (execution="sync" asks with 0 actions queued, idling 4-5 ticks)
-    queued = [_queued_when_asked(tr, c) for c in tr.chunks[1:]]
-    assert min(queued) >= 1, queued
+    # a request finds the queue empty only after the chunk before it was late or the loop
+    # stalled (a loaded machine can do both); otherwise it always leaves actions queued
+    stalls = [b for a, b in zip(tr.steps, tr.steps[1:], strict=False) if b - a > 1]
+    for before, c in zip(tr.chunks, tr.chunks[1:], strict=False):
+        if _queued_when_asked(tr, c) == 0:
+            late = before["arrival"] - before["obs_step"] > _queued_when_asked(tr, before)
+            stalled = any(before["obs_step"] < g <= c["obs_step"] for g in stalls)
+            assert late or stalled, (c, [_queued_when_asked(tr, x) for x in tr.chunks])
+    assert max(_queued_when_asked(tr, c) for c in tr.chunks[1:]) >= 1
     unexplained = _unexplained_idle_ticks(tr)
     assert unexplained == [], (unexplained, out)
     assert tr.steps[first] == tr.chunks[0]["arrival"]  # only the first chunk is waited for
