@@ -451,6 +451,7 @@ class Policy(StartHold):
             schedule=prefix.schedule,
             max_guidance_weight=prefix.max_guidance_weight,
             sigmas=field.sigmas,
+            guidance=prefix.guidance,
         )
 
     # ----------------------------------------------------------------------------------------

@@ -92,7 +92,8 @@ def test_bench_deploy_quick_prints_ratios_against_realcore():
     rows = {
         ln.split()[0]: ln.split() for ln in out.splitlines() if ln.strip()[:3] in ("rea", "rtc")
     }
-    assert set(rows) >= {"realcore", "rtc", "rtc_paper"}
+    assert set(rows) >= {"realcore", "rtc", "rtc_paper", "rtc_sg"}
+    assert "stop-gradient guidance (rtc_sg)" in out
     assert float(rows["realcore"][2]) == 1.0  # the ratios are against RealCore
     assert "inside the" in out and "median ratio" in out
 

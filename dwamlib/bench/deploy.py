@@ -30,6 +30,7 @@ ROWS = (
     ("rtc_hard", "rtc_hard", {}, True),
     ("rtc", "rtc", {}, True),
     ("rtc_paper", "rtc_paper", {}, True),
+    ("rtc_sg", "rtc_sg", {}, True),
     ("rtc, no VJP cost", "rtc", {}, False),
     ("rtc, beta 100", "rtc", {"max_guidance_weight": 100.0}, True),
 )
@@ -73,11 +74,17 @@ def run(quick: bool = False, tasks: tuple[str, ...] | None = None, seeds: int = 
     print(f"policy: {name}")
     threads = default_threads()
     torch.set_num_threads(threads)
-    cost = measure_guided_cost(policy, repeats=3 if quick else 10)
-    print(f"1. guided / unguided query cost, alone, {threads} thread(s): {cost:.2f}x")
+    repeats = 3 if quick else 10
+    cost = measure_guided_cost(policy, repeats=repeats)
+    sg_rtc = RTCConfig.for_execution("rtc_sg", horizon=policy.cfg.chunk)
+    sg_cost = measure_guided_cost(policy, sg_rtc, repeats=repeats)
+    print(
+        f"1. guided / unguided query cost, alone, {threads} thread(s): {cost:.2f}x with the "
+        f"vector-Jacobian product, {sg_cost:.2f}x with the stop-gradient guidance (rtc_sg)"
+    )
 
     res = {}
-    rows = ROWS[:1] + ROWS[3:5] if quick else ROWS
+    rows = ROWS[:1] + ROWS[3:6] if quick else ROWS
     for label, e, over, pay in rows:
         rtc = RTCConfig.for_execution(e, horizon=policy.cfg.chunk, **over)
         gaps, jerks = [], []
@@ -96,7 +103,7 @@ def run(quick: bool = False, tasks: tuple[str, ...] | None = None, seeds: int = 
                     execution=e,
                     rtc=rtc,
                     latency=PAPER_LATENCY,
-                    guided_cost=cost if pay else 1.0,
+                    guided_cost=(sg_cost if rtc.guidance == "identity" else cost) if pay else 1.0,
                     seed=10_000 + i,
                     max_seconds=seconds,
                     generator=torch.Generator().manual_seed(i),
@@ -164,6 +171,7 @@ def run(quick: bool = False, tasks: tuple[str, ...] | None = None, seeds: int = 
     return {
         "policy": name,
         "guided_cost": cost,
+        "guided_cost_identity": sg_cost,
         "simulated": res,
         "realcore": {
             "runs": runs,

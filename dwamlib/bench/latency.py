@@ -121,11 +121,15 @@ def run(
     print(f"  denoising, uncached (full forward every step) {_summary(parts['uncached'])}")
     print(f"  uncached / cached = {ratio:.2f}x   (paper: 550 -> 173.7 ms, 3.2x)")
     from dwamlib.deploy.core import measure_guided_cost
+    from dwamlib.rtc import RTCConfig
 
     res["guided_cost"] = measure_guided_cost(pol, repeats=3 if quick else 10)
+    sg = RTCConfig.for_execution("rtc_sg", horizon=pol.cfg.chunk)
+    res["guided_cost_identity"] = measure_guided_cost(pol, sg, repeats=3 if quick else 10)
     print(
-        f"  a guided (RTC) query / an unguided one = {res['guided_cost']:.2f}x   (the "
-        "vector-Jacobian product; RealCore's in-runtime latency: bench deploy)"
+        f"  a guided (RTC) query / an unguided one = {res['guided_cost']:.2f}x with the "
+        f"vector-Jacobian product, {res['guided_cost_identity']:.2f}x stop-gradient (rtc_sg; "
+        "RealCore's in-runtime latency: bench deploy)"
     )
     if paper_cpu:
         res["paper_cpu"] = paper_cpu_forwards()

@@ -345,9 +345,10 @@ def measure_guided_cost(policy, rtc: RTCConfig | None = None, repeats: int = 5) 
     object."""
     if not getattr(policy, "guided_sampling", True):  # a regressor: a guided query is a query
         return 1.0
-    if policy in _GUIDED_COST:
-        return _GUIDED_COST[policy]
     rtc = rtc or RTCConfig(horizon=policy.cfg.chunk)
+    known = _GUIDED_COST.setdefault(policy, {})  # per guidance mode
+    if rtc.guidance in known:
+        return known[rtc.guidance]
     images, state, motion = _probe_observation(policy)
     instruction = "pick up the object"
 
@@ -364,7 +365,7 @@ def measure_guided_cost(policy, rtc: RTCConfig | None = None, repeats: int = 5) 
         plain, _ = timed()
         guided, _ = timed(prefix=prefix)
         ratios.append(guided / plain)
-    _GUIDED_COST[policy] = ratio = float(np.median(ratios))
+    known[rtc.guidance] = ratio = float(np.median(ratios))
     return ratio
 
 
@@ -408,7 +409,8 @@ def simulate_execution(
     rtc = rtc or RTCConfig.for_execution(execution, horizon=policy.cfg.chunk)
     cost = {"plain": 1.0, "guided": 1.0}
     if JOINS[execution] == "guided" and latency:
-        cost["guided"] = guided_cost if guided_cost is not None else measure_guided_cost(policy)
+        measured = guided_cost is None
+        cost["guided"] = measure_guided_cost(policy, rtc) if measured else guided_cost
     expected = None if latency is None else {k: latency * c for k, c in cost.items()}
     ex = ChunkExecutor(execution, rtc, CONTROL_DT, expected=expected)
     trace = Trace(CONTROL_DT)

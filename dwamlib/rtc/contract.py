@@ -46,7 +46,10 @@ One execution enum names the whole behaviour (``EXECUTIONS``):
   gamma_max = 0.5 (``max_guidance_weight``) over a 4-step overlap (``overlap``: the soft region is
   cut to the 4 actions after the frozen d);
 - ``rtc_fallback``: ``rtc`` with ``fallback``: guided while the guided delay fits, synchronous
-  beyond.
+  beyond;
+- ``rtc_sg``: ``rtc`` with the stop-gradient guidance (``RTCConfig.guidance = "identity"``: the
+  correction without the Jacobian, no backward pass, so a guided query costs about an unguided
+  one and its delay is smaller).
 
 ``make_prefix`` is the one place that aligns the previous plan with the new chunk and computes its
 weights; the simulated-clock executor, ``RealCore`` and ``Policy.query`` all go through it.
@@ -59,7 +62,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 import torch
 
-from dwamlib.rtc.guidance import SCHEDULES, prefix_weights
+from dwamlib.rtc.guidance import GUIDANCE, SCHEDULES, prefix_weights
 
 EXECUTIONS: dict[str, str] = {
     "sync": "synchronous",
@@ -69,6 +72,7 @@ EXECUTIONS: dict[str, str] = {
     "rtc": "RealCore + RTC (reference)",
     "rtc_paper": "RealCore + RTC (paper)",
     "rtc_fallback": "RealCore + RTC, synchronous beyond the soft region",
+    "rtc_sg": "RealCore + RTC (stop-gradient)",
 }
 # how each execution joins a new chunk to the plan it replaces
 JOINS: dict[str, str] = {
@@ -79,6 +83,7 @@ JOINS: dict[str, str] = {
     "rtc": "guided",
     "rtc_paper": "guided",
     "rtc_fallback": "guided",
+    "rtc_sg": "guided",
 }
 
 
@@ -111,6 +116,7 @@ class RTCConfig:
     blend_overlap: int = 4
     blend_max_weight: float = 0.5
     fallback: bool = False
+    guidance: str = "vjp"  # "identity": stop-gradient guidance (``guidance.GUIDANCE``)
 
     def __post_init__(self):
         h, s, d = self.horizon, self.execution_horizon, self.inference_delay
@@ -123,6 +129,7 @@ class RTCConfig:
             (self.overlap is None or self.overlap >= 1, "overlap", "must be None or >= 1"),
             (0 <= self.blend_overlap <= h, "blend_overlap", f"must lie in [0, horizon={h}]"),
             (0 <= self.blend_max_weight <= 1, "blend_max_weight", "must lie in [0, 1]"),
+            (self.guidance in GUIDANCE, "guidance", f"must be one of {GUIDANCE}"),
         ]
         for ok, name, why in checks:
             if not ok:
@@ -141,12 +148,15 @@ class RTCConfig:
     @classmethod
     def for_execution(cls, execution: str, **kw) -> RTCConfig:
         """The default numbers of an execution: ``paper()`` for ``rtc_paper``, ``reference()``
-        with ``fallback`` for ``rtc_fallback``, else ``reference()``."""
+        with ``fallback`` for ``rtc_fallback``, with the stop-gradient guidance for ``rtc_sg``,
+        else ``reference()``."""
         check_execution(execution)
         if execution == "rtc_paper":
             return cls.paper(**kw)
         if execution == "rtc_fallback":
             return cls.reference(**{"fallback": True, **kw})
+        if execution == "rtc_sg":
+            return cls.reference(**{"guidance": "identity", **kw})
         return cls.reference(**kw)
 
     def fits(self, delay: int) -> bool:
@@ -185,6 +195,7 @@ class RTCPrefix:
     join: str
     schedule: str = "exp"
     max_guidance_weight: float = 5.0
+    guidance: str = "vjp"
 
     @property
     def horizon(self) -> int:
@@ -222,4 +233,4 @@ def make_prefix(
     end = n if rtc.overlap is None else min(n, d + rtc.overlap)
     y = np.zeros((h, prev.shape[1]), dtype=np.float64)
     y[:n] = prev[:n]
-    return RTCPrefix(y, n, d, end, join, rtc.schedule, rtc.max_guidance_weight)
+    return RTCPrefix(y, n, d, end, join, rtc.schedule, rtc.max_guidance_weight, rtc.guidance)

@@ -16,8 +16,10 @@ correction ``c = (d x0 / d x)^T [(y - x0) * w]`` is the same vector, and the gui
     g(t) = min(beta, (1 - t) / t * (t^2 + (1 - t)^2) / (1 - t)^2),   t = 1 - sigma,
 
 non-finite values (t = 0) mapped to beta. ``c`` is the true vector-Jacobian product through the
-velocity field (``torch.autograd.grad`` with the field evaluated under autograd), not the identity
-approximation.
+velocity field (``torch.autograd.grad`` with the field evaluated under autograd); the identity
+approximation (``guidance="identity"``, stop-gradient: ``c = (y - x0) * w``, no backward pass,
+as lerobot's RTC implements it) is the cheaper alternative, named ``rtc_sg`` among the
+executions.
 
 Baselines: ``naive_denoise`` (asynchronous switching without guidance: the new chunk replaces
 the old one after dropping the executed actions), ``hard_masked_denoise`` (hard prefix masking:
@@ -38,6 +40,15 @@ import torch
 from dwamlib.model.flow_matching import sigma_schedule
 
 SCHEDULES = ("ones", "zeros", "linear", "exp")
+# how the correction passes through the velocity field: the true vector-Jacobian product, or
+# the identity (stop-gradient: no backward pass, as lerobot's RTC does)
+GUIDANCE = ("vjp", "identity")
+
+
+def check_guidance(guidance: str) -> str:
+    if guidance not in GUIDANCE:
+        raise ValueError(f"guidance must be one of {GUIDANCE}, got {guidance!r}")
+    return guidance
 
 
 def prefix_weights(start: int, end: int, total: int, schedule: str = "exp") -> torch.Tensor:
@@ -110,15 +121,23 @@ def guided_step_velocity(
     y: torch.Tensor,
     weights: torch.Tensor,
     max_guidance_weight: float = 5.0,
+    guidance: str = "vjp",
 ) -> torch.Tensor:
-    """The guided velocity ``u - g (d x0/d x)^T [(y - x0) w]`` at one step (detached)."""
+    """The guided velocity ``u - g (d x0/d x)^T [(y - x0) w]`` at one step (detached); with
+    ``guidance="identity"`` the Jacobian is taken as the identity, ``u - g (y - x0) w``: one
+    forward without autograd, no backward pass."""
+    g = guidance_weight(float(sigma), max_guidance_weight)
+    wv = weights.view(*([1] * (x.dim() - 2)), -1, 1)
+    if check_guidance(guidance) == "identity":
+        with torch.no_grad():
+            u = velocity_fn(x.detach(), sigma)
+            return (u - g * (y - (x - sigma * u)) * wv).detach()
     with torch.enable_grad():
         xg = x.detach().requires_grad_(True)
         u = velocity_fn(xg, sigma)
         x0 = xg - sigma * u
-        err = (y - x0) * weights.view(*([1] * (x.dim() - 2)), -1, 1)
+        err = (y - x0) * wv
         (corr,) = torch.autograd.grad(x0, xg, grad_outputs=err.detach())
-    g = guidance_weight(float(sigma), max_guidance_weight)
     return (u - g * corr).detach()
 
 
@@ -133,6 +152,7 @@ def guided_denoise(
     schedule: str = "exp",
     max_guidance_weight: float = 5.0,
     sigmas=None,
+    guidance: str = "vjp",
 ) -> torch.Tensor:
     """Sample a chunk (..., H, A) from ``noise`` with RTC guidance towards ``prev_chunk``.
 
@@ -141,8 +161,10 @@ def guided_denoise(
     padded to H (the padding gets weight 0 when ``prefix_end`` stops before it);
     ``inference_delay`` = d actions are frozen, the weights decay until ``prefix_end`` = H - s.
     ``sigmas`` is the decreasing schedule from 1 to 0 (default: ``sigma_schedule(num_steps)``,
-    the model's own).
+    the model's own). ``guidance``: ``vjp`` (the true vector-Jacobian product) or ``identity``
+    (stop-gradient; ``guided_step_velocity``).
     """
+    check_guidance(guidance)
     if max_guidance_weight <= 0:
         raise ValueError(f"max_guidance_weight must be > 0, got {max_guidance_weight}")
     sig = _schedule(sigmas, num_steps).to(noise.device, noise.dtype)
@@ -150,7 +172,7 @@ def guided_denoise(
     w = prefix_weights(inference_delay, prefix_end, noise.shape[-2], schedule).to(noise)
     x = noise
     for i in range(len(sig) - 1):
-        u = guided_step_velocity(velocity_fn, x, sig[i], y, w, max_guidance_weight)
+        u = guided_step_velocity(velocity_fn, x, sig[i], y, w, max_guidance_weight, guidance)
         x = x + (sig[i + 1] - sig[i]) * u
     return x
 

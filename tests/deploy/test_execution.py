@@ -156,6 +156,13 @@ def test_rtc_freezes_the_prefix_through_the_policy(policy):
     assert err(guided, slice(0, 4)) < 0.25 * err(free, slice(0, 4))
     assert err(guided, 4) < 0.5 * err(free, 4)  # the first executed action is pulled too
     np.testing.assert_allclose(hard[:4], prev[:4], atol=1e-4)
+    sg = policy(  # the stop-gradient guidance pulls the prefix too, without a backward pass
+        *args,
+        generator=torch.Generator().manual_seed(2),
+        prefix=make_prefix(prev[:10], 4, RTCConfig.for_execution("rtc_sg")),
+    )
+    assert err(sg, slice(0, 4)) < 0.25 * err(free, slice(0, 4))
+    assert not np.array_equal(sg, guided)
     im = policy.imagine(
         obs.images,
         obs.state,

@@ -123,8 +123,13 @@ def test_paper_variant_caps_the_weight_and_guides_exactly_its_overlap():
 
 def test_one_enum_names_every_execution():
     assert list(EXECUTIONS) == [
-        "sync", "realcore", "blend", "rtc_hard", "rtc", "rtc_paper", "rtc_fallback"
+        "sync", "realcore", "blend", "rtc_hard", "rtc", "rtc_paper", "rtc_fallback", "rtc_sg"
     ]  # fmt: skip
+    sg = RTCConfig.for_execution("rtc_sg")
+    assert sg.guidance == "identity" and RTCConfig.for_execution("rtc").guidance == "vjp"
+    assert make_prefix(np.zeros((10, 8)), 4, sg).guidance == "identity"  # the query follows it
+    with pytest.raises(ValueError, match="guidance"):
+        RTCConfig(guidance="adjoint")
     assert set(JOINS) == set(EXECUTIONS)
     assert len(set(EXECUTIONS.values())) == len(EXECUTIONS)  # no two names for one thing
     with pytest.raises(ValueError, match="execution must be one of"):

@@ -113,6 +113,33 @@ def test_correction_is_the_true_vjp_not_the_identity():
     assert torch.allclose(got, want, atol=1e-10)
     identity = field(x, sigma) - 1.5 * e
     assert (got - identity).abs().max() > 0.1  # the approximation would differ
+    # the stop-gradient mode is exactly that approximation: the correction without J^T
+    sg = guided_step_velocity(
+        field, x, torch.tensor(sigma, dtype=D), y, w, max_guidance_weight=1.5,
+        guidance="identity",
+    )  # fmt: skip
+    assert torch.allclose(sg, identity, atol=1e-12) and not sg.requires_grad
+
+
+def test_stop_gradient_guidance_runs_no_backward_and_still_pulls_the_prefix():
+    field, noise, y = _setup()
+    sig = sigma_schedule(10)
+    calls = []
+
+    def counted(x, sigma):
+        calls.append(x.requires_grad or torch.is_grad_enabled())
+        return field(x, sigma)
+
+    free = naive_denoise(field, noise, sigmas=sig)
+    sg = guided_denoise(
+        counted, noise, y, inference_delay=2, prefix_end=6, sigmas=sig, guidance="identity"
+    )
+    assert len(calls) == 10 and not any(calls)  # one forward per step, no autograd
+    assert torch.equal(sg[:, 6:], free[:, 6:])  # the free tail as without guidance
+    assert (sg[:, :2] - y[:, :2]).abs().mean() < 0.2 * (free[:, :2] - y[:, :2]).abs().mean()
+    with pytest.raises(ValueError, match="guidance must be one of"):
+        guided_denoise(field, noise, y, inference_delay=2, prefix_end=6, sigmas=sig,
+                       guidance="adjoint")  # fmt: skip
 
 
 def test_guided_denoise_pulls_the_prefix_and_leaves_the_tail():

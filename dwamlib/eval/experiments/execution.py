@@ -33,31 +33,42 @@ METRICS = (
     "switch_gap",
 )
 PAPER = {"sync": 37.50, "realcore": 42.08, "rtc_paper": 46.67}  # real-world, 12 tasks
-ROWS = ("sync", "realcore", "rtc", "rtc_paper")
+ROWS = ("sync", "realcore", "rtc", "rtc_sg", "rtc_paper")
 
 
-def guided_cost_of(policy_folder: str | Path, keep: str | Path | None = None) -> float:
+def _cost_key(guidance: str) -> str:
+    return "guided_cost" if guidance == "vjp" else f"guided_cost_{guidance}"
+
+
+def guided_cost_of(
+    policy_folder: str | Path, keep: str | Path | None = None, guidance: str = "vjp"
+) -> float:
     """A guided query's latency over an unguided one for this policy on this machine, with one
-    PyTorch thread (the trials' setting); ``keep`` (.json) stores it, and a later call reads it
-    back instead of measuring again (a resumed evaluation keeps its configuration)."""
+    PyTorch thread (the trials' setting), for the ``guidance`` mode (``vjp`` or the
+    stop-gradient ``identity``); ``keep`` (.json) stores it, and a later call reads it back
+    instead of measuring again (a resumed evaluation keeps its configuration)."""
     import torch
 
     from dwamlib.deploy.core import measure_guided_cost
     from dwamlib.eval.rollout import load_any_policy
+    from dwamlib.rtc import RTCConfig
 
     path = None if keep is None else Path(keep)
-    if path is not None and path.exists():
-        saved = json.loads(path.read_text())
-        if saved.get("policy") == str(policy_folder):
-            return float(saved["guided_cost"])
+    saved = json.loads(path.read_text()) if path is not None and path.exists() else {}
+    if saved.get("policy") != str(policy_folder):
+        saved = {"policy": str(policy_folder)}
+    if _cost_key(guidance) in saved:
+        return float(saved[_cost_key(guidance)])
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        ratio = measure_guided_cost(load_any_policy(policy_folder), repeats=5)
+        policy = load_any_policy(policy_folder)
+        rtc = RTCConfig(horizon=policy.cfg.chunk, guidance=guidance)
+        ratio = measure_guided_cost(policy, rtc, repeats=5)
     finally:
         torch.set_num_threads(threads)
     if path is not None:
-        atomic_write_json(path, {"policy": str(policy_folder), "guided_cost": ratio})
+        atomic_write_json(path, {**saved, _cost_key(guidance): ratio})
     return ratio
 
 
@@ -75,12 +86,22 @@ def execution_ablation(
 
     The latency injected per query is ``protocol.latency`` (``measured_latency=True``: each
     query's measured wall time instead). ``guided_cost``: a guided query's latency relative to an
-    unguided one (None: measured once, kept beside the trials).
+    unguided one (None: measured once per guidance mode, kept beside the trials).
     """
+    from dwamlib.rtc import RTCConfig
+
     latency = None if measured_latency else protocol.latency
     rows_file = protocol.out / file
-    if guided_cost is None and latency and any(JOINS[e] == "guided" for e in executions):
-        guided_cost = guided_cost_of(policy_folder, rows_file.with_suffix(".guided_cost.json"))
+    guidance = {e: RTCConfig.for_execution(e).guidance for e in executions}
+    costs: dict[str, float | None] = {}
+    for e in executions:
+        if JOINS[e] != "guided":
+            costs[e] = None
+        elif guided_cost is not None or not latency:
+            costs[e] = guided_cost
+        else:
+            keep = rows_file.with_suffix(".guided_cost.json")
+            costs[e] = guided_cost_of(policy_folder, keep, guidance[e])
     rows = []
     for e in executions:
         cfg = EvalConfig(
@@ -88,7 +109,7 @@ def execution_ablation(
             execution=e,
             latency=latency,
             max_seconds=protocol.max_seconds,
-            guided_cost=guided_cost if JOINS[e] == "guided" else None,
+            guided_cost=costs[e],
         )
         rows += evaluate(
             {e: policy_folder},
@@ -102,13 +123,14 @@ def execution_ablation(
         )
     blocks = summarise(rows, by="name", extra=METRICS)
     for e, b in blocks.items():  # the cost the guided rows paid in latency
-        b["guided_cost"] = guided_cost if JOINS[e] == "guided" else None
+        b["guided_cost"] = costs.get(e)
     return {
         "policy": str(policy_folder),
         "latency": "measured" if latency is None else latency,
         "tasks": list(protocol.tasks),
         "trials_per_task": protocol.trials,
-        "guided_cost": guided_cost,
+        "guided_cost": costs.get("rtc", guided_cost),
+        "guided_cost_identity": costs.get("rtc_sg"),
         "execution": blocks,
         "rows": rows,
     }
