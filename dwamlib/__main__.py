@@ -296,8 +296,14 @@ def _parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="benchmarks that print measured numbers")
     bench.add_argument(
-        "name", choices=["motion", "sim", "latency", "train", "deploy"], help="what to measure"
+        "name",
+        choices=["motion", "sim", "latency", "train", "deploy", "gpu"],
+        help="what to measure",
     )
+    bench.add_argument(
+        "--device", default=None, help="gpu: the torch device (default: cuda where there is one)"
+    )
+    bench.add_argument("--out", default="results/gpu.json", help="gpu: the results file")
     bench.add_argument("--queries", type=POSITIVE_INT, default=200, help="policy queries (latency)")
     bench.add_argument(
         "--paper-cpu",
@@ -468,6 +474,10 @@ def main(argv: list[str] | None = None) -> int:
             from dwamlib.bench import deploy as bench_deploy
 
             bench_deploy.run(quick=args.quick)
+        elif args.name == "gpu":
+            from dwamlib.bench import gpu as bench_gpu
+
+            bench_gpu.run(args.out, quick=args.quick, device=args.device)
     return 0
 
 

@@ -152,6 +152,24 @@ def test_train_pipeline_quick_runs_every_stage_and_resumes(tmp_path):
     assert not verify(tmp_path / "carded")
 
 
+def test_bench_gpu_checks_its_path_on_the_cpu_and_says_when_there_is_no_gpu(tmp_path):
+    out = tmp_path / "gpu.json"
+    res = run("bench", "gpu", "--device", "cpu", "--quick", "--out", str(out))
+    assert res.returncode == 0, res.stderr[-2000:]
+    got = json.loads(out.read_text())
+    q = got["query_bf16"]
+    assert got["device"] == "cpu" and got["config"].startswith("tiny")
+    assert q["uncached_ms"] > q["cached_ms"] > 0 and q["peak_memory_gib"] > 0
+    assert got["stage3_tiny"]["steps_per_s"] > 0 and got["stage3_tiny"]["batch"] == 16
+    import torch
+
+    if not torch.cuda.is_available():
+        none = tmp_path / "none.json"
+        res = run("bench", "gpu", "--out", str(none))
+        assert res.returncode == 0 and "no GPU on this machine" in res.stdout
+        assert not none.exists()
+
+
 def test_bench_train_quick_prints_every_stage(tmp_path):
     """Every stage is timed, in a scratch folder that is gone afterwards."""
     import os
