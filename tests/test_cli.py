@@ -176,5 +176,6 @@ def test_bench_train_quick_prints_every_stage(tmp_path):
 
     res = run("bench", "train", "--quick", env={**os.environ, "TMPDIR": str(tmp_path)})
     assert not list(tmp_path.glob("dwam_*")), list(tmp_path.iterdir())
-    for stage in ("vae", "teacher", "distill", "stage2", "stage3"):
+    for stage in ("vae", "teacher", "distill", "stage2", "stage3", "stage3_warm_cache"):
         assert f"| {stage} |" in res.stdout
+    assert "Stage 3 on fixed windows:" in res.stdout and "while encoding" in res.stdout

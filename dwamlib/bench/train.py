@@ -120,6 +120,21 @@ def _measure(root: str, steps: int, batch: int, quick: bool) -> dict:
     ):
         fn(2)  # warm-up: latent cache, text cache, allocator
         res[name] = {"samples_per_s": _time_stage(fn, steps, batch), "peak_mib": _peak_mib()}
+    # Stage 3 on the recipe's fixed windows: a cold cache (the frozen VAE encodes each step's
+    # new windows, batched) and a warm one (every window's latents precomputed)
+    from dwamlib.train.data import LatentBatcher
+
+    fixed = dict(windows_per_episode=2, resample_windows=False)
+    for name, warm in (("stage3_cold_cache", False), ("stage3_warm_cache", True)):
+        b = LatentBatcher(ds, vae, batcher.cfg, **fixed)
+        if warm:
+            b.precompute(progress=False)
+        model = stages.build_policy_model(ModelConfig.tiny(), _video_state(), None)
+        t0 = time.perf_counter()
+        stages.train_policy(
+            b, f"{root}/{name}", _cfg(steps, batch), variant="full", stage=3, model=model
+        )
+        res[name] = {"samples_per_s": steps * batch / (time.perf_counter() - t0)}
     if not quick:
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
@@ -153,4 +168,10 @@ def run(steps: int = 20, batch: int = 16, quick: bool = False) -> dict:
     print("| stage | samples/s | peak memory (MiB) |\n|---|---|---|")
     for k, v in res.items():
         print(f"| {k} | {v['samples_per_s']:.1f} | {v.get('peak_mib', float('nan')):.0f} |")
+    cold, warm = res["stage3_cold_cache"], res["stage3_warm_cache"]
+    print(
+        f"Stage 3 on fixed windows: {warm['samples_per_s'] / batch:.2f} steps/s with the latents "
+        f"precomputed, {cold['samples_per_s'] / batch:.2f} while encoding "
+        f"({warm['samples_per_s'] / cold['samples_per_s']:.1f}x)"
+    )
     return res

@@ -396,11 +396,19 @@ class LatentBatcher:
         with torch.no_grad():
             return self.vae.encode(video)
 
-    def _cached(self, key: tuple, latents_fn) -> torch.Tensor:
-        """The latents of ``key``, computed by ``latents_fn`` once (the VAE is frozen)."""
-        if key in self.latents:
-            return self.latents.get(key)
-        return self.latents.put(key, latents_fn())
+    def _cached_batch(self, keys: list[tuple], encode) -> torch.Tensor:
+        """The latents of ``keys`` stacked; those not cached yet are computed by one call of
+        ``encode(rows)`` on the batch rows that need them (the frozen VAE on a batch: about 4x
+        faster on 2 cores than window by window), each key once."""
+        first: dict[tuple, int] = {}
+        for j, k in enumerate(keys):
+            if k not in self.latents and k not in first:
+                first[k] = j
+        if first:
+            rows = list(first.values())
+            for k, z in zip(first, encode(rows), strict=True):
+                self.latents.put(k, z)
+        return torch.stack([self.latents.get(k) for k in keys])
 
     def inputs(self, items: list[tuple[int, int]], variant: str | None = None):
         """(WAMInputs, future latents (B, C, Ff, h, w), actions (B, H, A), action mask (B, H))."""
@@ -408,29 +416,13 @@ class LatentBatcher:
         cfg = enc.cfg
         b = make_batch(self.ds, items, self.batch_cfg)
         kind = cfg.history_kind
-        cond = torch.stack(
-            [
-                self._cached(
-                    ("cond", kind, self._episodes[e], t),
-                    lambda j=j: enc.condition(
-                        b["images"][j : j + 1],
-                        b["flow_rgb"][j : j + 1],
-                        b["past_rgb"][j : j + 1],
-                    )[0],
-                )
-                for j, (e, t) in enumerate(items)
-            ]
+        cond = self._cached_batch(
+            [("cond", kind, self._episodes[e], t) for e, t in items],
+            lambda rows: enc.condition(b["images"][rows], b["flow_rgb"][rows], b["past_rgb"][rows]),
         )
-        clip = torch.stack(
-            [
-                self._cached(
-                    ("future", self._episodes[e], t),
-                    lambda j=j: self._vae_encode(
-                        future_video(b["images"][j : j + 1], b["future"][j : j + 1], cfg)
-                    )[0],
-                )
-                for j, (e, t) in enumerate(items)
-            ]
+        clip = self._cached_batch(
+            [("future", self._episodes[e], t) for e, t in items],
+            lambda rows: self._vae_encode(future_video(b["images"][rows], b["future"][rows], cfg)),
         )  # (B, C, 1 + Ff, h, w): the causal VAE's first latent is O_t alone
         fut = clip[:, :, 1:]
         x = enc.inputs(
@@ -449,6 +441,30 @@ class LatentBatcher:
         )
         actions = torch.from_numpy(self.action_norm.normalise(b["actions"]))
         return x, fut, actions, torch.from_numpy(b["action_mask"])
+
+    def precompute(self, batch: int = 32, variant: str | None = None, progress: bool = True) -> int:
+        """Encode the latents of every window of the stream's first epoch that the cache lacks
+        (with fixed windows: every window training will read), ``batch`` windows per VAE call,
+        and save the cache where there is one. Returns how many windows were encoded."""
+        from tqdm.auto import tqdm
+
+        kind = self.encoder(variant).cfg.history_kind
+        items = self.stream.global_items(0, self.stream.per_epoch)
+        todo = [
+            (e, t)
+            for e, t in items
+            if ("cond", kind, self._episodes[e], t) not in self.latents
+            or ("future", self._episodes[e], t) not in self.latents
+        ]
+        todo = list(dict.fromkeys(todo))
+        bar = tqdm(total=len(todo), desc="latents", unit="window", disable=not progress)
+        for i in range(0, len(todo), batch):
+            self.inputs(todo[i : i + batch], variant)
+            bar.update(len(todo[i : i + batch]))
+        bar.close()
+        if todo and self.cache_path is not None:
+            self.save_cache()
+        return len(todo)
 
     def step_items(self, step: int, batch: int, rank: int = 0, world: int = 1) -> list:
         """The (episode, step) windows of this process's share of global step ``step``."""

@@ -464,6 +464,12 @@ def _variant(recipe: Recipe, steps: Steps, train, vae, video, variant: str, task
     def stage(n, tcfg, init):
         return lambda folder: _train_stage(recipe, batcher, folder, n, tcfg, init(), variant)
 
+    # the frozen VAE's latents of every fixed window, in batches, once (shared through the
+    # cache by the variants of one history kind and by the sweep)
+    steps.run(
+        f"{variant}/latents", lambda f: {"encoded": batcher.precompute(progress=steps.progress)}
+    )
+
     steps.run(
         f"{variant}/stage2",
         stage(2, recipe.stage2, lambda: stages.build_policy_model(cfg, video.state_dict(), None)),

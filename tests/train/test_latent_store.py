@@ -117,6 +117,29 @@ def test_a_batcher_past_the_start_hold_draws_no_window_inside_it(batcher):
     assert actions.shape[0] == 2 and mask.any()
 
 
+def test_precompute_encodes_every_fixed_window_once_in_batches(batcher, tmp_path, monkeypatch):
+    """The fixed windows' latents in batched VAE calls equal the window-by-window ones (to
+    float error), are saved, and a later batcher encodes nothing."""
+    from dwamlib.train.data import LatentBatcher
+
+    kw = dict(windows_per_episode=2, resample_windows=False, cache_dir=tmp_path)
+    first = LatentBatcher(batcher.ds, batcher.vae, batcher.cfg, **kw)
+    calls = []
+    encode = first.vae.encode
+    monkeypatch.setattr(first.vae, "encode", lambda v: calls.append(len(v)) or encode(v))
+    n = first.precompute(batch=8, progress=False)
+    items = first.stream.global_items(0, first.stream.per_epoch)
+    assert n == len(set(items)) and max(calls) > 1 and first.cache_path.exists()
+    one = LatentBatcher(batcher.ds, batcher.vae, batcher.cfg, windows_per_episode=2,
+                        resample_windows=False)  # fmt: skip
+    x1, f1, _, _ = one.inputs(items[:1])
+    x2, f2, _, _ = first.inputs(items[:1])
+    torch.testing.assert_close(x2.cond_latents, x1.cond_latents, atol=1e-5, rtol=0)
+    torch.testing.assert_close(f2, f1, atol=1e-5, rtol=0)
+    again = LatentBatcher(batcher.ds, batcher.vae, batcher.cfg, **kw)
+    assert again.precompute(progress=False) == 0
+
+
 def _encode_all(b) -> list:
     items = b.stream.global_items(0, b.stream.per_epoch)
     b.inputs(items)

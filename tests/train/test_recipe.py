@@ -164,7 +164,7 @@ def test_the_quick_recipe_builds_every_step_and_a_second_run_redoes_none(tmp_pat
     assert res.returncode == 0, res.stderr[-3000:]
     log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     steps = [e["step"] for e in log]
-    per_variant = ["stage2", "stage3", "estimator", "select"]
+    per_variant = ["latents", "stage2", "stage3", "estimator", "select"]
     assert steps == ["demos", "vae", "teacher", "distill"] + [
         f"{v}/{s}" for v in ("full", "static") for s in per_variant
     ]
