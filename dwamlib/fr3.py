@@ -1,4 +1,5 @@
-"""The FR3 facts that the runtime and the simulator share, without MuJoCo (DESIGN section 7).
+"""The FR3 facts that the runtime and the simulator share, without MuJoCo (the paper's Section 5.1
+and appendix "Real-World Task Suite").
 
 The Franka FCI joint limits, the home pose, the 20 Hz control period and the one rule that turns
 a joint target into a command the arm may execute (``clip_command``). ``dwamlib.sim`` applies it

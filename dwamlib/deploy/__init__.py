@@ -3,7 +3,7 @@
 ``RealCore`` runs a policy on a robot at 20 Hz on the wall clock with the policy in its own process
 (``InferenceProcess``); ``simulate_execution`` runs the same execution logic on the simulator's
 clock with a measured or injected latency; ``execution_metrics`` turns a ``Trace`` into the
-execution-ablation numbers (DESIGN section 6; the paper's "Effect of Real-Time Execution
+execution-ablation numbers (the paper's Section 3.4; the paper's "Effect of Real-Time Execution
 Components"). ``LeRobotInterface`` gives any policy LeRobot's ``select_action`` /
 ``predict_action_chunk`` face.
 """

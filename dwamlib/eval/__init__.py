@@ -1,4 +1,5 @@
-"""Evaluation that mirrors the paper's tables (DESIGN section 8).
+"""Evaluation that mirrors the paper's tables (the paper's Sections 4-5 and appendix "Evaluation
+Details").
 
 ``evaluate`` runs N trials per task of saved policies on fixed seeds disjoint from training,
 in parallel and resumable; ``summarise`` gives successes / trials, the success rate with its

@@ -1,4 +1,5 @@
-"""Rollout evaluation: N trials per task on fixed seeds disjoint from training (DESIGN section 8).
+"""Rollout evaluation: N trials per task on fixed seeds disjoint from training (the paper's
+Sections 4-5 and appendix "Evaluation Details").
 
 A trial is one episode of a saved policy on one task and seed under an ``EvalConfig``: the clock
 (``frozen``: the world frozen while the policy infers, 16 actions executed per query, DOMINO's

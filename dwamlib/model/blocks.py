@@ -2,7 +2,8 @@
 
 Both blocks split their work around the self-attention so that ``joint_attention`` can run one
 attention over the concatenated keys and values of both streams (paper "World-Action Backbone":
-video and action queries attend to both streams, no mask). DESIGN section 4 gives the Wan block:
+video and action queries attend to both streams, no mask). The paper's appendix "DynamicWAM Model
+Configuration" gives the Wan block:
 a learned per-block modulation (1, 6, d) added to the projected timestep embedding and split into
 six; self-attention on ``LayerNorm(x) (1 + scale) + shift`` with a gate; text cross-attention on
 an affine LayerNorm, ungated; an FFN Linear-GELU(tanh)-Linear with its own shift/scale/gate; q and

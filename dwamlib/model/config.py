@@ -1,4 +1,5 @@
-"""Model configuration with the paper's values and named presets (DESIGN section 4).
+"""Model configuration with the paper's values and named presets (the paper's Section 3.1 and
+appendix "DynamicWAM Model Configuration").
 
 ``ModelConfig.paper()`` is the paper's configuration (appendix "Model Configuration"): a 12-layer
 Wan2.2-style video expert (d 2048, FFN 8192, 16 heads of 128) and a 12-layer action expert
@@ -97,8 +98,8 @@ class ModelConfig:
     # lever of issue 15, not in the paper
     estimate_shifts: int = 0
     variant: str = "full"
-    # the camera layout of the observation (the release's multi-view composite, DESIGN section
-    # 4 "Observation layout"): the first view is the head camera, whose frames also feed the
+    # the camera layout of the observation (the release's multi-view composite): the first view is
+    # the head camera, whose frames also feed the
     # history flow; the others are tiled below it at half its size; ("head",): one view
     views: tuple[str, ...] = ("head",)
     # a training-only head on the state token that regresses the target's state relative to the
@@ -463,7 +464,8 @@ class ModelConfig:
 
     def with_history(self, history_count: int) -> ModelConfig:
         """The same model on K = ``history_count`` history intervals (the motion sweep's K2 /
-        K8, DESIGN section 8): its condition latent frame count follows K (K 8 -> 3)."""
+        K8, the paper's "Additional Ablation Studies"): its condition latent frame count follows K
+        (K 8 -> 3)."""
         return replace(self, **_fit_condition({"vae": self.vae}, {"history_count": history_count}))
 
     @property

@@ -1,4 +1,5 @@
-"""Conditional flow matching (DESIGN section 4).
+"""Conditional flow matching (the paper's Section 3.1 and appendix "DynamicWAM Model
+Configuration").
 
 dwamlib's convention: ``x_s = (1 - s) x + s eps`` with s = 1 pure noise and s = 0 data; the model
 predicts the velocity ``u = eps - x``; sampling integrates ``dx/ds = u`` from s = 1 down to 0 with

@@ -1,5 +1,5 @@
 """The frozen video VAE: a small causal VAE with Wan2.2's structure, and an adapter for
-diffusers' ``AutoencoderKLWan`` (DESIGN section 1).
+diffusers' ``AutoencoderKLWan`` (dwamlib's stand-in for the paper's frozen Wan2.2 VAE).
 
 Structure (as Wan2.2's VAE, at a tiny size): a 2x2 patchify of the frames, causal 3D convolutions
 (time is padded on the past side only, so latent frame j never sees frames after its own), spatial

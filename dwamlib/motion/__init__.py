@@ -1,5 +1,5 @@
 """The dual-path motion representation (paper "History-Flow Conditioning", "Kinematic Token
-Conditioning", appendix "Motion Representation Construction"; DESIGN section 3).
+Conditioning", appendix "Motion Representation Construction"; the paper's Section 3.2).
 
 - ``masked_flow`` / ``render_flow``: forward-backward-checked Farneback flow and its rendering
   rho, the history-flow frames that the frozen video VAE encodes (where motion is);

@@ -1,6 +1,6 @@
 """Configuration of the dual-path motion representation.
 
-Defaults are the paper's (appendix "Motion Representation Construction"; DESIGN section 3):
+Defaults are the paper's (appendix "Motion Representation Construction"; the paper's Section 3.2):
 K = 4 history intervals of Delta = 4 policy steps, Farneback flow on 64x64 grayscale frames,
 a forward-backward consistency check, and a rendering scaled by the 99th-percentile magnitude.
 """

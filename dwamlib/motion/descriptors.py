@@ -1,7 +1,7 @@
 """The 12-D kinematic descriptors m_k and their standardisation.
 
 Paper "Kinematic Token Conditioning" and appendix "Kinematic Descriptor Construction"
-(DESIGN section 3). For interval k with displacement statistics
+(the paper's Section 3.2). For interval k with displacement statistics
 ``(mean dx, mean dy, mean |d|, p99 |d|)`` and duration dt_k = tau_k - tau_{k-1}:
 
     m_k = [mean dx, mean dy, mean |d|, p99 |d|,          flow-grid pixels
@@ -127,7 +127,8 @@ class DescriptorStats:
     """Per-dimension mean and standard deviation of the descriptors over a training set.
 
     Fitted over all valid intervals; the acceleration dimensions only over intervals with a valid
-    acceleration (DESIGN section 3). Stored with every checkpoint as JSON.
+    acceleration (the paper's appendix "Kinematic Descriptor Construction"). Stored with every
+    checkpoint as JSON.
     """
 
     mean: np.ndarray  # (12,)

@@ -1,6 +1,6 @@
 """Masked optical flow, the history-flow rendering rho and per-interval displacement statistics.
 
-Paper appendix "Motion Representation Construction" (DESIGN section 3):
+Paper appendix "Motion Representation Construction" (the paper's Section 3.2):
 
 - frames are resized to 64x64 with area interpolation and converted to grayscale;
 - OpenCV Farneback gives the forward flow U (start -> end) and the backward flow V;

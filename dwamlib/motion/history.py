@@ -1,6 +1,6 @@
 """History intervals at a chunk boundary: offline, per episode, and streaming.
 
-Paper appendix "Temporal Sampling and Alignment" (DESIGN section 3). At policy step t the
+Paper appendix "Temporal Sampling and Alignment" (the paper's Section 3.2). At policy step t the
 history endpoints are ``n_k = t - (K - k) Delta`` for k = 0..K and interval k spans
 ``[n_{k-1}, n_k]``. dwamlib computes K + 1 intervals and returns the last K, so that the first
 returned interval has a predecessor and can carry a valid acceleration. An interval whose start

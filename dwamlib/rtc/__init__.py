@@ -1,4 +1,4 @@
-"""Real-time chunking (RTC) and the rolling action queue (DESIGN section 6).
+"""Real-time chunking (RTC) and the rolling action queue (the paper's Section 3.4; `docs/rtc.md`).
 
 ``prefix_weights``, ``guidance_weight`` and ``guided_denoise`` implement guided inpainting in
 dwamlib's sigma convention; ``hard_masked_denoise``, ``naive_denoise`` and ``blend_chunks`` are the

@@ -1,7 +1,7 @@
 """The RTC contract: when a chunk is requested, what its prefix is, how it joins the old one.
 
-DESIGN section 6, with Black et al.'s symbols. A chunk holds H actions. While the robot executes
-chunk n, chunk n+1 is requested when H - s actions of chunk n are left (s, the *execution
+The paper's Section 3.4, with Black et al.'s symbols. A chunk holds H actions. While the robot
+executes chunk n, chunk n+1 is requested when H - s actions of chunk n are left (s, the *execution
 horizon*: how many actions of a chunk run before the next one is asked for). Inference takes d
 control steps (the *inference delay*, floor(L / dt) + 1 for a latency L), during which d more of
 those H - s actions run. The new chunk is sampled from the observation of the request step, so

@@ -1,6 +1,7 @@
 """Real-time chunking by guided inpainting (Black et al. 2025), in dwamlib's sigma convention.
 
-DESIGN section 6. While chunk n+1 is being computed the robot executes ``d`` more actions of
+The paper's Section 3.4 and appendix "RTC-Based Asynchronous Execution"; `docs/rtc.md`. While chunk
+n+1 is being computed the robot executes ``d`` more actions of
 chunk n (``d`` = the inference delay in control steps), so the first ``d`` actions of the new chunk
 are already fixed, and the next few should stay close to what chunk n planned. RTC samples the new
 chunk as an inpainting problem: at every denoising step the velocity is corrected so that the

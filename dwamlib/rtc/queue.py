@@ -1,4 +1,5 @@
-"""The rolling action queue at the control rate and the latency tracker (DESIGN section 6).
+"""The rolling action queue at the control rate and the latency tracker (the paper's Section 3.4;
+`docs/rtc.md`).
 
 Timeline. A chunk sampled from the observation of control step ``k`` holds the actions meant for
 steps ``k, k + 1, ...``. While it is computed the robot keeps executing the current plan, so when

@@ -1,4 +1,5 @@
-"""The MuJoCo FR3 moving-target simulator (DESIGN section 7).
+"""The MuJoCo FR3 moving-target simulator (the paper's Section 5.1 and appendix "Real-World Task
+Suite").
 
 ``make_env(task, ...)`` builds one of the 12 tasks in ``TASKS``; ``ScriptedExpert`` is the
 privileged interception planner that produces demonstrations.

@@ -10,7 +10,8 @@ Clocks: ``"frozen"`` freezes the world while the policy infers (``advance`` does
 protocol); ``"realtime"`` lets the world run on during ``advance(seconds)``, with the robot holding
 its last command, which is what breaks slow synchronous policies on a real robot.
 
-Success (DESIGN section 7): the target is held by both fingers, at least 0.03 m above its carrier
+Success (the paper's Section 5.1 and appendix "Real-World Task Suite"): the target is held by both
+fingers, at least 0.03 m above its carrier
 and touching nothing else, for 0.5 s, within 30 s and without a collision reset. The manipulation
 score is ``MS = RC x penalties`` with RC = 100 on success and ``100 clip((d0 - dT) / d0, 0, 1)``
 otherwise, x0.5 if the target left the workspace, x0.8 per object hit.

@@ -1,4 +1,5 @@
-"""The scripted expert: a privileged interception planner (DESIGN section 7).
+"""The scripted expert: a privileged interception planner (the paper's Section 5.1 and appendix
+"Real-World Task Suite").
 
 It reads the true target state and the carrier's trajectory (privileged information no policy
 gets), predicts where the target will be, chooses the earliest interception time at which the

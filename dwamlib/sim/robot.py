@@ -1,4 +1,5 @@
-"""The FR3 arm with the Franka hand, loaded from MuJoCo Menagerie (DESIGN section 7).
+"""The FR3 arm with the Franka hand, loaded from MuJoCo Menagerie (the paper's Section 5.1 and
+appendix "Real-World Task Suite").
 
 The arm and the hand come from the ``mujoco-menagerie`` package (``franka_fr3`` and the
 ``franka_emika_panda`` hand). With ``MENAGERIE_ROOT`` set it reads a local copy; without it the

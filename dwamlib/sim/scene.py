@@ -2,8 +2,8 @@
 
 Geom groups: 0 = scene (table, props, carrier, target), 2 = robot visual meshes, 3 = robot
 collision meshes. Policy and dataset cameras draw groups 0 and 3 (about 1 ms a frame on the
-software renderer), pictures and the viewer groups 0 and 2. Shadows are off (DESIGN section 7 and
-ENVIRONMENT.md: a shadow map costs about 47 ms a frame on the software renderer).
+software renderer), pictures and the viewer groups 0 and 2. Shadows are off (a shadow map costs
+about 47 ms a frame on the software renderer).
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ check_names("sim.scene.VISUAL_SHIFTS", (k for k in VISUAL_SHIFTS if k is not Non
 
 def random_style(rng: np.random.Generator) -> VisualStyle:
     """A randomised scene (domain randomisation, as the paper's randomised training episodes;
-    a lever of issue 15, not DESIGN's protocol): table, floor and wall colours uniform in
+    a lever of issue 15, not the paper's protocol): table, floor and wall colours uniform in
     [0.1, 0.9] per channel, the key light's colour in [0.4, 1.0] per channel, its direction
     anywhere from above (x, y in [-0.7, 0.7], z in [-1, -0.6]), the ambient light grey-ish in
     [0.08, 0.45]. The target keeps its kind's colour (the instruction names the object). Every

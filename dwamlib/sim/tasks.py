@@ -1,4 +1,5 @@
-"""The 12 moving-target tasks of the paper's real-world suite, re-created (DESIGN section 7A).
+"""The 12 moving-target tasks of the paper's real-world suite, re-created (the paper's appendix
+"Real-World Task Suite").
 
 Every task is "intercept and grasp a moving target": a physical target rests on a physical
 carrier whose motion is randomised per seed. Seeds come in direction-ambiguous pairs: seeds 2k and

@@ -1,4 +1,5 @@
-"""Carrier trajectories: how the vehicle, belt, rail, tray or turntable moves (DESIGN section 7).
+"""Carrier trajectories: how the vehicle, belt, rail, tray or turntable moves (the paper's Section
+5.1 and appendix "Real-World Task Suite").
 
 A carrier is a platform with four prescribed joints (x, y, z, yaw) and, for turntables, a spinning
 disc. A ``Trajectory`` gives the platform's pose and velocity at any time; the simulator writes
@@ -193,7 +194,7 @@ class Workspace:
 
 
 # --------------------------------------------------------------------------------------------
-# DOMINO-style target motion (DESIGN section 7B)
+# DOMINO-style target motion (the paper's appendix "DOMINO Benchmark and Task Definitions")
 # --------------------------------------------------------------------------------------------
 
 

@@ -1,6 +1,7 @@
 """Stage 1: distilling the compact video expert from the larger teacher video model.
 
-Paper appendix "Compact Video Expert and Distillation" (DESIGN section 5): the student (paper: 12
+Paper appendix "Compact Video Expert and Distillation" (the paper's appendix "Multi-Stage Training
+Procedure"): the student (paper: 12
 layers) learns ground-truth flow matching, plus hidden-state distillation (student layers
 {1, 3, 5, 7, 9, 12} regress PCA-projected (dim 256) activations of teacher layers
 {1, 4, 8, 14, 20, 30}) and motion distillation (student layers {6, 8, 10, 12} match the temporal

@@ -214,7 +214,8 @@ def train_variant(
 
 
 def sweep_settings(base: MotionConfig, fixed_scale: float) -> dict[str, MotionConfig]:
-    """The sensitivity study's motion settings around ``base`` (DESIGN section 8): history
+    """The sensitivity study's motion settings around ``base`` (the paper's Sections 4-5 and
+    appendix "Evaluation Details"): history
     length K in {2, 4, 8}, stride Delta in {2, 4, 8}, rendering scale p95 / p99 / fixed
     (``fixed_scale`` flow-grid pixels). The base setting appears once, as ``base``."""
     return {

@@ -1,4 +1,5 @@
-"""Schedules of the training recipe (DESIGN section 5; paper appendix "Multi-Stage Training").
+"""Schedules of the training recipe (the paper's appendix "Multi-Stage
+Training Procedure").
 
 - learning rate: linear warmup, then cosine decay to ``min_lr_ratio`` of the peak;
 - Stage-1 distillation weights: hidden and motion 0.2, then 0.1 from progress 0.35, then 0 from

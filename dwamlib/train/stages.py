@@ -1,6 +1,7 @@
 """The training recipe: Stage 0 (VAE, teacher), Stage 1 (distillation), Stages 2 and 3.
 
-Paper appendix "Multi-Stage Training Procedure" (DESIGN section 5):
+Paper appendix "Multi-Stage Training Procedure" (the paper's appendix "Multi-Stage Training
+Procedure"):
 
 - Stage 0a trains the causal video VAE on simulator frames and flow renderings; it is frozen for
   everything after. Stage 0b trains the teacher video model (``teacher_tiny``) to predict future

@@ -1,4 +1,5 @@
-"""Where the kinematic tokens look: their attention onto the condition frames (DESIGN section 8).
+"""Where the kinematic tokens look: their attention onto the condition frames (the paper's Sections
+4-5 and appendix "Evaluation Details").
 
 The paper visualises the attention of its motion (kinematic) tokens onto the condition frames.
 ``kinematic_attention`` recomputes ``softmax(Q_kin K_cond^T / sqrt(d))`` from the projected
