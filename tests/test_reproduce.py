@@ -43,8 +43,10 @@ def test_reproduce_quick_writes_the_results_and_resumes(tmp_path):
     refs = s["references"]  # trained on the same demonstrations, the same protocol
     assert sorted(refs) == sorted(REFERENCES)
     assert all(b["trials"] == N for b in refs.values())
-    assert sorted(s["execution"]) == ["realcore", "rtc", "rtc_paper", "sync"]
+    assert sorted(s["execution"]) == ["realcore", "rtc", "rtc_paper", "rtc_sg", "sync"]
     assert s["execution"]["rtc"]["guided_cost"] > 1  # the guided rows paid for their VJP
+    # the stop-gradient rows paid their own, smaller cost (no backward pass)
+    assert s["execution"]["rtc_sg"]["guided_cost"] < s["execution"]["rtc"]["guided_cost"]
     assert s["execution"]["sync"]["timing_offset_ms"] > s["execution"]["rtc"]["timing_offset_ms"]
     assert set(s["latency_study"]) == {"static", "full"}
     vis = s["visual_shifts"]["full"]
@@ -78,6 +80,9 @@ def test_reproduce_quick_writes_the_results_and_resumes(tmp_path):
     manifest = json.loads((work / "data" / "manifest.json").read_text())
     assert manifest["total_bytes"] < BUDGET_BYTES and not verify(work / "data")
     assert "policies/full/weights.safetensors" in manifest["files"]
+    card = (work / "data" / "policies" / "full" / "README.md").read_text()  # the model card
+    full = s["ablation"]["full"]
+    assert f"| **overall** | {full['trials']} | {full['sr']:.1f} [" in card
     # a second run finds every step done and rewrites the same numbers
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=1500)
     assert again.returncode == 0, again.stderr[-3000:]
