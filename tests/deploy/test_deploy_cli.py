@@ -58,11 +58,15 @@ def test_execution_ablation_rows_and_summary(checkpoint, tmp_path):
     )
     res = execution.execution_ablation(checkpoint, protocol, progress=False)
     summ = res["execution"]
-    assert list(summ) == ["sync", "realcore", "rtc", "rtc_paper"]
+    assert list(summ) == ["sync", "realcore", "rtc", "rtc_sg", "rtc_paper"]
     assert all(summ[m]["trials"] == 1 for m in summ)
     assert summ["sync"]["idle_ticks"] > summ["realcore"]["idle_ticks"] == 3
     assert summ["sync"]["timing_offset_ms"] == pytest.approx(150.0)
     assert summ["rtc"]["timing_offset_ms"] == 0.0
-    assert res["guided_cost"] > 1  # measured once, paid by both guided rows
+    assert res["guided_cost"] > 1  # measured once, paid by both guided rows of the VJP
+    assert summ["rtc_paper"]["guided_cost"] == res["guided_cost"]
+    # the stop-gradient row measured and paid its own, smaller cost
+    assert summ["rtc_sg"]["guided_cost"] == res["guided_cost_identity"] < res["guided_cost"]
     table = execution.table(summ)
     assert "RealCore + RTC (reference)" in table and "RealCore + RTC (paper)" in table
+    assert "RealCore + RTC (stop-gradient)" in table
