@@ -100,7 +100,7 @@ def limit_command(
     ddq_max: np.ndarray = DDQ_MAX,
     dddq_max: np.ndarray = DDDQ_MAX,
     dt: float = CONTROL_DT,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The joint command (7,) for one control period whose velocity, acceleration and jerk
     (by finite differences over the period, from the last command's ``last_velocity`` and
     ``last_acceleration``) stay within the FR3's limits, after ``clip_command``'s position
@@ -108,7 +108,7 @@ def limit_command(
     braking bound: the speed towards the target never exceeds what the acceleration limit can
     stop, period by period, within the distance left, so the command does not overshoot (by a
     few mrad at most, from the discretisation).
-    Returns (command, its velocity, its acceleration, joints whose command was limited)."""
+    Returns (command, its velocity, its acceleration)."""
     target = np.clip(np.asarray(target, dtype=np.float64), q_min, q_max)
     last = np.clip(np.asarray(last, dtype=np.float64), q_min, q_max)
     v0 = np.asarray(last_velocity, dtype=np.float64)
@@ -126,6 +126,4 @@ def limit_command(
     v = np.clip(v0 + a * dt, -dq_max, dq_max)  # velocity
     q = np.clip(last + v * dt, q_min, q_max)  # position
     v = (q - last) / dt
-    a = (v - v0) / dt
-    limited = int(np.sum(np.abs(q - target) > 1e-12))
-    return q, v, a, limited
+    return q, v, (v - v0) / dt

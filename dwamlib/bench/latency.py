@@ -139,30 +139,15 @@ def run(
 
 
 def _paper_gpu(quick: bool) -> dict:  # pragma: no cover - needs a GPU
-    from dwamlib.model import DynamicWAM, ModelConfig
+    """The paper configuration's bf16 query on the GPU (``bench gpu``'s measurement)."""
+    from dwamlib.bench.gpu import query_latency
+    from dwamlib.model import ModelConfig
 
-    cfg = ModelConfig.paper()
-    dev, dt = torch.device("cuda"), torch.bfloat16
-    model = DynamicWAM(cfg).to(dev, dt).eval()
-    x = _random_inputs(cfg, dev, dt)
-    out = {}
-    for name, kw in (("cached", {}), ("uncached", {"video_every_step": True})):
-        for _ in range(2):
-            model.predict(x, **kw)
-        torch.cuda.synchronize()
-        times = []
-        for _ in range(3 if quick else 20):
-            t0 = time.perf_counter()
-            model.predict(x, **kw)
-            torch.cuda.synchronize()
-            times.append(1e3 * (time.perf_counter() - t0))
-        out[name] = float(np.mean(times))
-    out["memory_gib"] = torch.cuda.max_memory_allocated() / 2**30
-    out["speedup"] = out["uncached"] / out["cached"]
+    out = query_latency(ModelConfig.paper(), torch.device("cuda"), repeats=3 if quick else 20)
     print(
         f"paper configuration, bf16, {torch.cuda.get_device_name()}: cached "
-        f"{out['cached']:.1f} ms, uncached {out['uncached']:.1f} ms "
-        f"({out['speedup']:.2f}x), peak memory {out['memory_gib']:.1f} GiB"
+        f"{out['cached_ms']:.1f} ms, uncached {out['uncached_ms']:.1f} ms "
+        f"({out['uncached_over_cached']:.2f}x), peak memory {out['peak_memory_gib']:.1f} GiB"
     )
     return out
 

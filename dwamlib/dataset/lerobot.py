@@ -116,7 +116,14 @@ def _image_stats(frames: np.ndarray) -> dict:
     return {k: (v if k == "count" else [[[c]] for c in v]) for k, v in s.items()}
 
 
-def _episodes_of(data: Path, successes_only: bool) -> list[dict]:
+def _staging(out: Path) -> Path:
+    """A new hidden folder beside ``out`` (on its file system, so that renaming it into place
+    is atomic), its parents made."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+
+
+def _episodes_of(data: Path, successes_only: bool) -> tuple[dict, list[dict]]:
     mpath = data / "manifest.json"
     if not mpath.exists():
         raise FileNotFoundError(f"{mpath} not found: is {data} a dwamlib dataset?")
@@ -165,9 +172,7 @@ def export_lerobot(
     images = {c: [] for c in cameras}
     frames_for_stats = {c: [] for c in cameras}
     ep_rows, index = [], 0
-    tmp = Path(
-        tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent if out.parent.exists() else None)
-    )
+    tmp = _staging(out)
     writers = {}
     try:
         for ei, e in enumerate(tqdm(entries, desc="export", unit="episode", disable=not progress)):
@@ -570,16 +575,13 @@ def import_lerobot(
     dw = info.get("dwamlib", {})
     motion_cfg = MotionConfig.from_dict(dw["motion"]) if dw.get("motion") else MotionConfig()
 
-    tmp = Path(
-        tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent if out.parent.exists() else None)
-    )
+    tmp = _staging(out)
     try:
         (tmp / "episodes").mkdir()
         cols = {k: frames.column(k) for k in frames.column_names}
         ep_col = np.asarray(cols["episode_index"].to_numpy())
-        videos = {}
-        for key in video_keys:  # one file per (chunk, file) holds episodes one after another
-            videos[key] = {}
+        # per camera, its decoded files: one (chunk, file) holds episodes one after another
+        videos: dict[str, dict] = {key: {} for key in video_keys}
         entries, seen = [], set()
         for e in episodes:
             ei = int(e["episode_index"])

@@ -28,6 +28,7 @@ from collections import deque
 import numpy as np
 import torch
 
+from dwamlib.deploy.core import hold_ticks
 from dwamlib.fr3 import ACTION_DIM, CONTROL_DT
 from dwamlib.rtc import RTCConfig, make_prefix
 
@@ -136,7 +137,7 @@ class LeRobotInterface:
         self._frames = 0  # frames pushed this episode
         self._ticks = 0  # select_action calls this episode
         self._start: np.ndarray | None = None
-        self._hold = int(round(float(getattr(self.policy, "hold_start", 0.0)) / self.dt))
+        self._hold = hold_ticks(self.policy, self.dt)
 
     # ---------------------------------------------------------------------------------------
     def _read(self, obs: dict) -> tuple[dict, np.ndarray, str, dict]:

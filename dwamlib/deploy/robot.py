@@ -86,6 +86,9 @@ class SafetyLayer:
     ddq_max: np.ndarray = field(default_factory=lambda: DDQ_MAX.copy())
     dddq_max: np.ndarray = field(default_factory=lambda: DDDQ_MAX.copy())
     limited: int = 0  # joints whose command the acceleration and jerk limits changed
+    # the velocity and acceleration of the last command returned (None: from rest)
+    _v: np.ndarray | None = field(default=None, init=False, repr=False)
+    _a: np.ndarray | None = field(default=None, init=False, repr=False)
     clipped_position: int = 0
     clipped_velocity: int = 0
     refused: int = 0  # actions refused (non-finite)
@@ -126,19 +129,15 @@ class SafetyLayer:
         self.clipped_position += clipped_position
         self.clipped_velocity += clipped_velocity
         if self.limit_acceleration:
-            v0, a0 = self._motion()
-            smooth, v, acc, _ = limit_command(
+            rest = self._v is None
+            v0, a0 = (np.zeros(7), np.zeros(7)) if rest else (self._v, self._a)
+            smooth, v, acc = limit_command(
                 a[:7], last, v0, a0, q_min=self.q_min, q_max=self.q_max, dq_max=self.dq_max,
                 ddq_max=self.ddq_max, dddq_max=self.dddq_max, dt=self.dt,
             )  # fmt: skip
             self.limited += int(np.sum(np.abs(smooth - q) > 1e-12))
             self._v, self._a, q = v, acc, smooth
         return q, float(np.clip(a[7], 0.0, 1.0))
-
-    def _motion(self) -> tuple[np.ndarray, np.ndarray]:
-        """The velocity and acceleration of the last command returned (zero after a hold)."""
-        v = getattr(self, "_v", None)
-        return (np.zeros(7), np.zeros(7)) if v is None else (v, self._a)
 
     def hold(self) -> None:
         """The robot held its position this period: the commands start again from rest."""

@@ -11,6 +11,7 @@ The trials are the evaluator's (``dwamlib.eval.rollout``): trial i of a task run
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import numpy as np
@@ -28,9 +29,9 @@ def run_episode(agent, env, seed: int, max_seconds: float | None = None) -> dict
     with it, as the evaluator does), else plainly."""
     from dwamlib.sim.gym_env import lerobot_observation
 
-    try:
+    if "seed" in inspect.signature(agent.reset).parameters:
         agent.reset(seed=seed)
-    except TypeError:
+    else:
         agent.reset()
     obs, info = env.reset(seed=int(seed))
     steps, reward, commands = 0, 0.0, []

@@ -152,7 +152,7 @@ class MovingTargetGymEnv(gymnasium.Env):
                 f"action must have shape {self.action_space.shape}: 7 joint targets (rad) and "
                 f"the gripper command in [0, 1], got {a.shape}"
             )
-        was = self.sim._success
+        was = self._info.get("is_success", False)
         _, step = self.sim.step(a)
         info = self._make_info(step)
         self._info = info

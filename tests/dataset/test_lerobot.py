@@ -110,8 +110,9 @@ def test_the_export_follows_the_v3_layout(demos, exported):
 
 
 def test_video_export_is_av1_and_imports_lossily(demos, tmp_path):
-    out = tmp_path / "v3_video"
+    out = tmp_path / "not" / "yet" / "v3_video"  # its parents are made, its staging beside it
     export_lerobot(demos, out, video=True, progress=False)
+    assert [p.name for p in out.parent.iterdir()] == ["v3_video"]
     info = json.loads((out / "meta" / "info.json").read_text())
     feat = info["features"]["observation.images.head"]
     assert feat["dtype"] == "video" and feat["info"]["video.codec"] == "av1"
