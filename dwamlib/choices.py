@@ -13,7 +13,7 @@ from collections.abc import Iterable
 SHIFT_NAMES = ("background", "object_color", "lighting")  # sim.scene.VISUAL_SHIFTS but None
 RANDOMISED = "randomised"  # a visual_shift: a new style per episode, drawn from its seed
 SCENE_CHOICES = (*SHIFT_NAMES, RANDOMISED)  # every visual_shift but None (the clean scene)
-# eval.experiments.EXPERIMENTS, in the registry's order
+# eval.experiments.EXPERIMENTS then DIAGNOSTICS, in the registry's order
 EXPERIMENT_NAMES = (
     "ablation",
     "references",
@@ -22,6 +22,9 @@ EXPERIMENT_NAMES = (
     "latency",
     "visual",
     "sweep",
+    "estimate",
+    "open_loop",
+    "grasp",
 )
 
 
@@ -49,8 +52,6 @@ GYM_IDS = {
 GYM_EPISODE_STEPS = 600  # sim.env.EPISODE_SECONDS (30 s) at 20 Hz
 
 
-# train.estimator.ESTIMATOR_BRANCHES (lever.py estimator --fit-only)
-ESTIMATOR_BRANCH_NAMES = ("latents", "frame", "pixels", "wrist")
 # the training recipes (dwamlib.train.recipe.RECIPES)
 RECIPE_NAMES = ("competent",)
 
@@ -66,7 +67,6 @@ def check_names(what: str, names: Iterable, expected: tuple[str, ...]) -> None:
 
 
 __all__ = [
-    "ESTIMATOR_BRANCH_NAMES",
     "EXPERIMENT_NAMES",
     "RECIPE_NAMES",
     "RANDOMISED",

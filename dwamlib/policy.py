@@ -19,7 +19,7 @@ import torch
 
 from dwamlib.fr3 import DEFAULT_IMAGE_SIZE, Q_MAX, Q_MIN
 from dwamlib.model.checkpoint import load_checkpoint, load_state_strict, save_checkpoint
-from dwamlib.model.config import ModelConfig
+from dwamlib.model.config import RETIRED_FIELDS, ModelConfig
 from dwamlib.model.dynamicwam import DynamicWAM
 from dwamlib.model.inputs import Normalizer, ObservationEncoder
 from dwamlib.model.sampling import action_field, draw_action_noise, predict, sample
@@ -150,13 +150,23 @@ class InferenceConfig:
     cached_video_steps: int = 2  # full video forwards at steps {0, 1}, then cached (paper)
     # the chunk's Euler path starts from N(0, scale^2) instead of N(0, 1): colder sampling
     action_noise_scale: float = 1.0
-    action_samples: int = 1  # chunks drawn per query and averaged
     shift: float = 5.0  # the sigma schedule's shift (the paper's 5)
-    estimate_shifts: int = 0  # px: the target estimate averaged over shifted copies (0: none)
 
     @classmethod
     def sampler_fields(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls) if f.name != "hold_start")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> InferenceConfig:
+        """The settings of ``d`` (a recipe's ``select`` result), a retired lever at its neutral
+        value dropped (``ModelConfig`` refuses one in use)."""
+        d = dict(d)
+        for field in set(d) & set(RETIRED_FIELDS):
+            if d.pop(field) != RETIRED_FIELDS[field]:
+                raise ValueError(
+                    f"the inference settings use the retired lever {field} (docs/levers.md)"
+                )
+        return cls(**d)
 
 
 class Policy(StartHold):
@@ -261,10 +271,8 @@ class Policy(StartHold):
 
     @property
     def cameras(self) -> tuple[str, ...]:
-        """The cameras a query reads (``ModelConfig.views``, the head camera first; and the wrist
-        camera where only the pixel estimator reads it, ``aux_target_wrist``)."""
-        views = self.cfg.views
-        return views + (("wrist",) if self.cfg.aux_target_wrist and "wrist" not in views else ())
+        """The cameras a query reads (``ModelConfig.views``, the head camera first)."""
+        return self.cfg.views
 
     # shift: the sigma schedule's (the paper's 5); at inference it spaces the Euler steps, but
     # a policy trained on from here also draws its training sigmas with it
@@ -290,9 +298,8 @@ class Policy(StartHold):
 
     def with_sampler(self, **fields) -> Policy:
         """This policy sampling its chunks otherwise (``SAMPLER_FIELDS`` of its ``ModelConfig``,
-        e.g. ``action_noise_scale=0.0``; ``estimate_shifts`` averages its target estimate over
-        shifted copies of the estimator's pixels); the weights are untouched. Changes it in
-        place and returns it; a saved policy keeps the setting."""
+        e.g. ``action_noise_scale=0.0``); the weights are untouched. Changes it in place and
+        returns it; a saved policy keeps the setting."""
         bad = sorted(set(fields) - set(self.SAMPLER_FIELDS))
         if bad:
             raise ValueError(f"{bad} are not sampler settings; those are {self.SAMPLER_FIELDS}")
@@ -321,13 +328,12 @@ class Policy(StartHold):
 
     @property
     def image_size(self) -> tuple[int, int]:
-        """(H, W) the cameras render at for this policy: finer than the simulator's default
-        where its estimator's pixel branch asks for it (``ModelConfig.render_size``; every other
-        path resizes from there), else the default."""
-        return self.cfg.render_size or DEFAULT_IMAGE_SIZE
+        """(H, W) the cameras render at for this policy (the simulator's default; every path
+        resizes from there)."""
+        return DEFAULT_IMAGE_SIZE
 
     def new_history(self) -> MotionHistory:
-        keep = self.cfg.history_kind == "rgb" or self.cfg.aux_target_past
+        keep = self.cfg.history_kind == "rgb" or self.cfg.estimator == "past"
         return MotionHistory(self.motion_cfg, keep_rgb=keep)
 
     def __call__(
@@ -392,11 +398,6 @@ class Policy(StartHold):
             raise ValueError(
                 f"the prefix spans {prefix.horizon} actions, the policy's chunk {self.cfg.chunk}: "
                 "build it with RTCConfig(horizon=policy.cfg.chunk)"
-            )
-        if prefix is not None and self.cfg.action_samples > 1:
-            raise ValueError(
-                f"action_samples={self.cfg.action_samples} averages independent draws; real-time "
-                "chunking guides a single one: use with_sampler(action_samples=1) with a prefix"
             )
         t0 = time.perf_counter() if _motion_start is None else _motion_start
         x, t = self._encode(images, state, motion, instruction, t0)
@@ -496,6 +497,8 @@ class Policy(StartHold):
                 "weights_sha256",
             )
         }
+        if "aux_norm" in rest:  # saved before the estimator's one name (docs/levers.md)
+            rest["target_norm"] = rest.pop("aux_norm")
         return cls(
             model,
             vae,

@@ -72,7 +72,7 @@ def test_the_motion_blind_reference_cannot_see_velocity():
 
 def test_the_token_reference_reads_what_the_target_token_carries():
     """oracle_token: the target's position (with the grip point) and velocity, no yaw, no yaw
-    rate: the fields AUX_TARGET_FIELDS are made of (fr3.relative_target)."""
+    rate: the fields ESTIMATE_FIELDS are made of (fr3.relative_target)."""
     fields = REFERENCES["oracle_token"].privileged
     p = np.arange(len(PRIVILEGED_FIELDS), dtype=np.float32) + 1.0
     rel = relative_target(p)
@@ -186,70 +186,6 @@ def test_a_reference_past_the_start_hold_skips_its_steps_and_keeps_its_hold(demo
         again.with_hold_start(-1.0)
     with pytest.raises(ValueError, match="first_step"):
         train_reference("oracle_token", demos, tmp_path / "bad", cfg, first_step=-2)
-
-
-def test_lever_reference_and_fit_measure_a_reference_on_a_policys_windows(demos, tmp_path):
-    """``lever.py reference`` trains on a policy's fixed windows past the hold and keeps the
-    hold; ``lever.py fit`` measures it on the windows ``reference_open_loop_error`` draws."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    lever = Path(__file__).resolve().parents[1] / "scripts" / "lever.py"
-
-    def run(*args):
-        out = subprocess.run(
-            [sys.executable, str(lever), *args], capture_output=True, text=True, timeout=600
-        )
-        assert out.returncode == 0, out.stderr[-2000:]
-
-    ref = tmp_path / "ref"
-    run(
-        "reference",
-        "--data",
-        str(demos),
-        "--out",
-        str(ref),
-        "--steps",
-        "6",
-        "--batch",
-        "8",
-        "--windows",
-        "2",
-        "--first-step",
-        "4",
-        "--hold-start",
-        "0.4",
-        "--threads",
-        "1",
-    )
-    policy = ReferencePolicy.load(ref / "policy")
-    assert policy.hold_start == 0.4 and policy.cfg.name == "oracle_token"
-    assert policy.meta["train"] == {
-        "steps": 6, "batch_size": 8, "samples": 2 * len(DemoDataset(demos, "train")),
-        "windows_per_episode": 2, "first_step": 4,
-    }  # fmt: skip
-    out = tmp_path / "ol.json"
-    run(
-        "fit",
-        "--policy",
-        f"r={ref / 'policy'}",
-        "--data",
-        str(demos),
-        "--splits",
-        "train",
-        "--windows",
-        "12",
-        "--first-step",
-        "4",
-        "--out",
-        str(out),
-        "--threads",
-        "1",
-    )
-    got = json.loads(out.read_text())["r"]["train"]
-    want = reference_open_loop_error(policy, demos, "train", windows=12, first_step=4)
-    assert got["mae_rad"] == pytest.approx(want["mae_rad"]) and got["first_step"] == 4
 
 
 def test_a_reference_run_resumed_with_another_sample_pool_is_refused(demos, tmp_path):

@@ -113,38 +113,25 @@ def test_open_loop_error_is_the_distance_to_the_demonstrated_chunks(tmp_path):
     far = np.abs(b["actions"][..., :7] - HOME_Q).mean(-1)[b["action_mask"]].mean()
     assert far > 0.1  # the demonstrations leave home: the test can tell
     assert abs(out["mae_rad"] - far) < 0.03
-    # truth=True: a token policy reads the recorded target instead of its estimate
-    from dataclasses import replace
+    # truth=True: a policy with an estimator reads the recorded target instead of its estimate
 
     import torch
 
     from dwamlib.model import ModelConfig
     from dwamlib.model.inputs import Normalizer
 
-    with pytest.raises(ValueError, match="target-estimate token"):
+    with pytest.raises(ValueError, match="target estimator"):
         open_loop_error(policy, tmp_path / "d", "train", windows=2, truth=True)
-    cfg = replace(ModelConfig.tiny(variant="full"), aux_target_size=6, aux_target_mode="token")
+    cfg = ModelConfig.tiny(variant="full", estimator="motion")
     token = Policy.untrained(cfg, seed=0, action_std=0.5)
     torch.nn.init.normal_(token.model.action.target_in.weight, std=3.0)
-    token.meta["aux_norm"] = Normalizer(np.zeros(6), np.full(6, 0.01)).to_dict()
+    token.meta["target_norm"] = Normalizer(np.zeros(6), np.full(6, 0.01)).to_dict()
     estimator = token.model.action.target_estimator
     own = open_loop_error(token, tmp_path / "d", "train", windows=8, seed=3)
     true = open_loop_error(token, tmp_path / "d", "train", windows=8, seed=3, truth=True)
     assert true["truth"] and not own["truth"]
     assert abs(true["mae_rad"] - own["mae_rad"]) > 1e-3  # the token moved the chunks
     assert token.model.action.target_estimator is estimator  # and the estimator is back
-    assert "direct_mae_rad" not in own
-    # the direct path: with the flow's head at zero and sampling from the origin the chunk is the
-    # direct path's mean chunk, so both errors agree; they are reported apart
-    direct = Policy.untrained(replace(cfg, action_direct=32), seed=0, action_std=0.5)
-    direct.meta["aux_norm"] = token.meta["aux_norm"]
-    torch.nn.init.normal_(direct.model.action.direct.net[-1].weight, std=1.0)
-    torch.nn.init.zeros_(direct.model.action.head.weight)  # the flow's residual velocity: 0
-    direct.with_sampler(action_noise_scale=0.0)
-    both = open_loop_error(direct, tmp_path / "d", "train", windows=8, seed=3)
-    assert both["direct_mae_rad"] == pytest.approx(both["mae_rad"], rel=1e-4)
-    assert both["direct_mae_first4_rad"] == pytest.approx(both["mae_first4_rad"], rel=1e-4)
-    assert abs(both["mae_rad"] - own["mae_rad"]) > 1e-3  # the direct chunk is what moved
 
 
 def test_grasp_timing_finds_a_policy_that_shuts_its_gripper_at_once(tmp_path):
@@ -217,3 +204,45 @@ def test_paired_outcomes_count_only_the_pairs_both_ran():
     out = paired_outcomes(a, b)
     assert (out["pairs"], out["a_only"], out["b_only"]) == (5, 2, 1)
     assert out["p"] == 1.0  # 2 P(X <= 1), X ~ Bin(3, 1/2) = 1
+
+
+def test_the_diagnostics_run_on_a_recipe_folder_and_write_their_tables(tmp_path):
+    """``experiment estimate|open_loop|grasp`` on a recipe folder's full policy: the true
+    target with no noise is read back exactly, the open-loop rows cover both splits with and
+    without the truth, the grasp rows set the policy beside the expert; reproduce leaves them
+    out."""
+    import json
+
+    from dwamlib.dataset import CollectConfig, collect
+    from dwamlib.eval.experiments import DIAGNOSTICS, EXPERIMENTS
+    from dwamlib.eval.reproduce import run_experiment
+    from dwamlib.model import ModelConfig
+    from dwamlib.model.inputs import Normalizer
+
+    runs = tmp_path / "runs"
+    cfg = CollectConfig(hold_start=0.4)  # seeds 18 and 19 are a validation pair
+    collect(["line_cube"], 4, runs / "demos", cfg=cfg, seed_offset=16, progress=False)
+    (runs / "recipe.json").write_text("{}")
+    policy = Policy.untrained(ModelConfig.tiny(variant="full", estimator="motion"), seed=0)
+    policy.meta["target_norm"] = Normalizer(np.zeros(6), np.full(6, 0.1)).to_dict()
+    policy.with_hold_start(0.4).save(runs / "full" / "policy")
+    assert not set(DIAGNOSTICS) & set(EXPERIMENTS)
+    kw = dict(trials=1, tasks=("line_cube",), workers=1, max_seconds=1.0)
+    est = run_experiment("estimate", runs, tmp_path / "est", **kw)
+    assert est["oracle"]["0.0"]["error_std"] == pytest.approx(0.0, abs=1e-6)
+    assert set(est["oracle"]) == {"0.0", "0.25", "0.5", "1.0"}
+    md = (tmp_path / "est" / "estimate.md").read_text()
+    assert "truth + N(0, 0.5^2)" in md and "true position, estimated velocity" in md
+    assert (tmp_path / "est" / "estimate.png").stat().st_size > 0
+    ol = run_experiment("open_loop", runs, tmp_path / "ol", **kw)
+    assert set(ol["rows"]) == {
+        "train",
+        "validation",
+        "train (true target)",
+        "validation (true target)",
+    }
+    assert all(r["windows"] == 8 and r["first_step"] == 8 for r in ol["rows"].values())
+    gr = run_experiment("grasp", runs, tmp_path / "gr", **kw)
+    assert gr["full"]["trials"][0]["task"] == "line_cube"
+    assert gr["expert"]["median_approach_cm"]["0.80"] > 0
+    assert json.loads((tmp_path / "gr" / "grasp.json").read_text())["policy"] == gr["policy"]

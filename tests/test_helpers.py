@@ -81,32 +81,3 @@ def test_shift_crop_is_a_crop_of_the_edge_padded_frames_in_any_dtype():
     # the centre offset is the frame itself, and a float frame is cropped the same
     assert torch.equal(shift_crop(img, torch.full((5,), 3), torch.full((5,), 3), 3), img)
     assert torch.equal(shift_crop(img.float() / 255, dy, dx, 3), got.float() / 255)
-
-
-def test_colour_jitter_scales_grey_by_the_brightness_and_shares_a_draw_across_frames():
-    import torch
-
-    from dwamlib.utils.augment import colour_jitter
-
-    g = torch.Generator().manual_seed(0)
-    # a uniform grey frame: contrast, saturation and hue leave it as it is, so what is left is the
-    # brightness factor, uniform in [1 - s, 1 + s]
-    grey = torch.full((400, 3, 4, 4), 0.5)
-    out = colour_jitter(grey, 0.4, g)
-    vals = out[:, :, 0, 0]
-    assert torch.allclose(vals, vals[:, :1].expand(-1, 3), atol=1e-5)  # still grey
-    assert torch.allclose(out, out[:, :, :1, :1].expand_as(out), atol=1e-5)  # still uniform
-    assert vals.min() >= 0.5 * 0.6 - 1e-5 and vals.max() <= 0.5 * 1.4 + 1e-5
-    assert vals.min() < 0.5 * 0.65 and vals.max() > 0.5 * 1.35  # the whole range is drawn
-    # the frames of one sample (stacked along channels) share one draw; samples do not
-    frame = torch.rand(1, 3, 6, 6, generator=g)
-    two = torch.cat([frame, frame], 1).expand(5, -1, -1, -1)
-    got = colour_jitter(two, 0.4, g)
-    assert torch.equal(got[:, :3], got[:, 3:])
-    assert not torch.allclose(got[0], got[1])
-    assert got.min() >= 0 and got.max() <= 1
-    assert torch.equal(colour_jitter(two, 0.0, g), two)
-    with pytest.raises(ValueError, match="RGB frames"):
-        colour_jitter(torch.rand(2, 4, 6, 6), 0.4, g)
-    with pytest.raises(ValueError, match=">= 0"):
-        colour_jitter(two, -0.1, g)

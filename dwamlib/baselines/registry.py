@@ -6,8 +6,8 @@ oracle_state              robot state + the true target position, velocity, yaw 
 oracle_state_no_velocity  the same without the target's velocity and the yaw rate: the
                           motion-blind ceiling (it still sees where the target is)
 oracle_token              the same without the target's yaw and the yaw rate: what
-                          DynamicWAM's target-estimate token carries (the target's position
-                          relative to the grip point and its velocity, AUX_TARGET_FIELDS), so
+                          DynamicWAM's target estimate carries (the target's position
+                          relative to the grip point and its velocity, ESTIMATE_FIELDS), so
                           its row is the ceiling of an action expert that reads that token
 bc_image                  plain image behaviour cloning: the head frames at t and t - 4,
                           a conv encoder with spatial-softmax keypoints, random-shift

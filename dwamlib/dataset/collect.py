@@ -116,8 +116,7 @@ def start_pose(seed: int, jitter: float) -> np.ndarray | None:
 class EpisodeRecorder:
     """The steps of one episode in the demonstration format: the observation before each action
     (camera frames, state, time, full simulator state, privileged target state) and the action
-    stored for it. ``record_episode`` stores what the expert did; on-policy relabelling
-    (``dwamlib.dataset.relabel``) stores what the expert would have done."""
+    stored for it (``record_episode``: what the expert did)."""
 
     def __init__(self, task: str, seed: int, cfg: CollectConfig):
         from dwamlib.sim import make_env
@@ -573,7 +572,7 @@ def _manifest_order():
 
 def write_manifest(out: Path, cfg: CollectConfig, motion_cfg: MotionConfig) -> dict:
     """Index every episode, fit descriptor statistics on the training split, write the manifest.
-    The episodes linked in from a base (``collect(base=...)``, ``merge_relabelled``) come first,
+    The episodes linked in from a base (``collect(base=...)``) come first,
     in the base's own order, then the folder's own in name order: a merge begins with its base's
     episodes as the base lists them, so the windows a ``WindowSampler`` draws for them are the
     base's and their cached latents serve the merge (``LatentBatcher``)."""

@@ -29,9 +29,6 @@ class BatchConfig:
     future_frames: int = 4  # future frames of the cameras for the video target
     future_stride: int = 4  # policy steps between future frames
     cameras: tuple[str, ...] = ("head",)  # the views handed to the model (ModelConfig.views)
-    # the wrist camera's current frame too, for a pixel estimator that reads it
-    # (ModelConfig.aux_target_wrist; the batch's "wrist")
-    wrist: bool = False
 
     def __post_init__(self) -> None:
         for name in ("chunk", "future_stride"):
@@ -267,7 +264,6 @@ def make_batch(
         actions (B, H, 8) float32          the chunk a_t..a_{t+H-1}, the last action repeated
         action_mask (B, H) bool            False where the chunk ran past the episode's end
         future (B, F, V, H, W, 3) uint8    the cameras' frames at t + stride, ..., t + F stride
-        wrist (B, H, W, 3) uint8           the wrist camera's current frames (``cfg.wrist`` only)
         instruction, task: lists of str; episode, step: (B,) int64
     """
     out: dict[str, list] = {
@@ -308,13 +304,6 @@ def make_batch(
         out["action_mask"].append(idx < n)
         fut = np.minimum(t + cfg.future_stride * np.arange(1, cfg.future_frames + 1), n - 1)
         out["future"].append(np.stack([ep.images[c][fut] for c in cfg.cameras], axis=1))
-        if cfg.wrist:
-            if "wrist" not in ep.images:
-                raise ValueError(
-                    f"episode {i} of {dataset.root} has no wrist camera frames (recorded: "
-                    f"{sorted(ep.images)}): python -m dwamlib rerender --add-camera wrist"
-                )
-            out.setdefault("wrist", []).append(ep.images["wrist"][t])
         out["instruction"].append(ep.instruction)
         out["task"].append(ep.task)
         out["episode"].append(i)

@@ -180,9 +180,9 @@ def add_cameras(
     changing its episodes: ``out``'s episode and motion files link to ``src``'s, the new
     cameras' frames lie in ``out/views/<episode>.npz`` and join each episode's images when
     ``DemoDataset`` loads it. So the episodes keep their digests, and the latents cached for
-    ``src``'s training windows serve ``out``'s (``LatentBatcher(cache_dir=...)``): a pixel
-    estimator that reads the wrist camera (``ModelConfig.aux_target_wrist``) trains on the
-    demonstrations already encoded. Resumable; the manifest is written last. Returns
+    ``src``'s training windows serve ``out``'s (``LatentBatcher(cache_dir=...)``): a layout
+    with another view (``ModelConfig.views``) trains on the demonstrations already recorded.
+    Resumable; the manifest is written last. Returns
     {"episodes", "rendered", "out"}."""
     src, out = Path(src).resolve(), Path(out)
     mpath = src / "manifest.json"

@@ -19,8 +19,8 @@ not); lower on training windows means it overfits.
 (synchronous protocol): a policy that closes at the demonstrations' time whatever the distance
 replays their schedule instead of looking.
 
-``target_token_study``: for a policy with the target-estimate token (``aux_target_mode
-"token"``), how far its estimate of the target lies from the truth in closed loop, and what the
+``target_token_study``: for a policy with a target estimator (``ModelConfig.estimator``), how
+far its estimate of the target lies from the truth in closed loop, and what the
 same weights achieve when the estimate is replaced by the true relative target state (plus
 N(0, sigma) in standardised units): the success a better estimator could buy.
 """
@@ -118,11 +118,9 @@ def open_loop_error(
     chunks at ``windows`` random boundaries of ``data``'s ``split`` (seeded; the policy's own
     VAE, layout and normalisation): over every valid step of the chunk and over its first 4
     (what a 4-action protocol would execute). Joint 7 (the gripper) is left out. With
-    ``truth`` a token policy's estimate is replaced by the recorded true target (how precise is
-    the action expert when its token is right? The privileged references reach about 0.01
-    rad). A policy with the direct path (``ModelConfig.action_direct``) also reports its mean
-    chunk's own error (``direct_mae_rad``, ``direct_mae_first4_rad``): the flow's residual
-    sample against the regressor alone. ``first_step`` draws the boundaries from that step of
+    ``truth`` the estimate of a policy with an estimator is replaced by the recorded true
+    target (how precise is the action expert when its token is right? The privileged
+    references reach about 0.01 rad). ``first_step`` draws the boundaries from that step of
     each episode on (past a start hold in which a policy that watches first never queries)."""
     import torch
 
@@ -136,14 +134,12 @@ def open_loop_error(
     batcher = LatentBatcher.for_policy(ds, policy)
     items = open_loop_items(ds.lengths(), windows, seed, first_step)
     err_all, err_first, n_all, n_first = 0.0, 0.0, 0, 0
-    direct_all = direct_first = 0.0
-    has_direct = policy.model.action.direct is not None
     if truth:
         _require_token(policy, "open_loop_error(truth=True)")
     for i in range(0, len(items), batch):
         x, _, actions, mask = batcher.inputs(items[i : i + batch])
         g = torch.Generator().manual_seed(seed * 7919 + i)
-        given = batcher.aux_targets(items[i : i + batch]).to(x.state) if truth else None
+        given = batcher.target_states(items[i : i + batch]).to(x.state) if truth else None
         a = predict(policy.model, x, None, True, generator=g, token_target=given)
         pred = policy.action_norm.denormalise(a.numpy())
         true = policy.action_norm.denormalise(actions.numpy())
@@ -151,12 +147,6 @@ def open_loop_error(
         e_all, c_all, e_first, c_first = _chunk_errors(pred, true, m)
         err_all, n_all = err_all + e_all, n_all + c_all
         err_first, n_first = err_first + e_first, n_first + c_first
-        if has_direct:
-            with torch.no_grad():
-                d = policy.model.action.context(x, given).direct
-            d_all, _, d_first, _ = _chunk_errors(policy.action_norm.denormalise(d.numpy()), true, m)
-            direct_all += d_all
-            direct_first += d_first
     out = {
         "split": split,
         "truth": truth,
@@ -165,8 +155,6 @@ def open_loop_error(
         "mae_first4_rad": err_first / n_first,
         **({"first_step": first_step} if first_step else {}),
     }
-    if has_direct:
-        out.update(direct_mae_rad=direct_all / n_all, direct_mae_first4_rad=direct_first / n_first)
     return out
 
 
@@ -312,11 +300,11 @@ def grasp_timing(
     closes), the grip point's horizontal distance to the target then (cm) and the target's
     height relative to the grip point then (cm; the scripted expert's in ``expert_approach``);
     with medians.
-    ``policy``: a policy or its folder. ``truth``: a token policy reads the true target state in
-    its token instead of its estimate (``EstimateProbe(oracle=True)``): how its action expert
-    closes on a right token. Each trial also has ``approach_cm``: the grip point's distance to
-    the target (3-D, cm) at ``APPROACH_TIMES`` s (None past the episode's end), with medians
-    in ``median_approach_cm`` (``expert_approach`` gives the scripted expert's)."""
+    ``policy``: a policy or its folder. ``truth``: a policy with an estimator reads the true target
+    state in its token instead of its estimate (``EstimateProbe(oracle=True)``): how its action
+    expert closes on a right token. Each trial also has ``approach_cm``: the grip point's distance
+    to the target (3-D, cm) at ``APPROACH_TIMES`` s (None past the episode's end), with medians in
+    ``median_approach_cm`` (``expert_approach`` gives the scripted expert's)."""
     from dwamlib.eval.rollout import load_any_policy
 
     if isinstance(policy, (str, Path)):
@@ -453,34 +441,33 @@ def _grasp_trial(policy, task: str, seed: int, max_seconds: float, probe=None) -
 
 
 def _require_token(policy, what: str) -> None:
-    """Refuse, naming ``what``, a policy whose action expert has no target-estimate token
-    (``aux_target_mode`` other than 'token', or a reference policy without a model)."""
+    """Refuse, naming ``what``, a policy without a target estimator (``ModelConfig.estimator``
+    None, or a reference policy without a model)."""
     action = getattr(getattr(policy, "model", None), "action", None)
     if getattr(action, "target_estimator", None) is None:
         raise ValueError(
-            f"{what} needs a policy with the target-estimate token (aux_target_mode 'token'); "
-            "this policy has no target-estimate token"
+            f"{what} needs a policy with a target estimator (ModelConfig.estimator); this "
+            "policy has none"
         )
 
 
 def target_norm_of(policy) -> Normalizer:
-    """The normaliser of a token policy's target estimate (saved with policies trained since
-    it was recorded, ``meta["aux_norm"]``)."""
-    d = policy.meta.get("aux_norm")
+    """The normaliser of a policy's target estimate (``meta["target_norm"]``)."""
+    d = policy.meta.get("target_norm")
     if d is None:
         raise ValueError(
-            "the policy does not record its target normaliser (meta['aux_norm']): pass "
-            "target_norm= (e.g. LatentBatcher(...).aux_norm after aux_targets())"
+            "the policy does not record its target normaliser (meta['target_norm']): pass "
+            "target_norm= (e.g. LatentBatcher(...).target_norm after target_states())"
         )
     return Normalizer.from_dict(d)
 
 
 class EstimateProbe:
-    """Wraps a token policy's ``TargetEstimator`` while it drives: at every query it records the
+    """Wraps a policy's ``TargetEstimator`` while it drives: at every query it records the
     truth (the environment's target state relative to the grip point, standardised with ``norm``)
     beside the estimate, with ``keep_inputs`` also the estimator's inputs (for
     ``dwamlib.train.estimator``), and with ``oracle`` returns the truth plus N(0, noise^2) instead
-    of the estimate; with ``truth_fields`` (indices into ``AUX_TARGET_FIELDS``) it returns the
+    of the estimate; with ``truth_fields`` (indices into ``ESTIMATE_FIELDS``) it returns the
     estimate with those fields replaced by the truth (which of the estimate's errors cost the
     grasps?), with ``truth_queries`` = n only at each episode's first n queries (is it the first
     query's error?), and with ``truth_range`` = (lo, hi) m the truth in every field at the queries
@@ -505,7 +492,7 @@ class EstimateProbe:
 
         self.action = policy.model.action
         if self.action.target_estimator is None:
-            raise ValueError("the policy has no target-estimate token (aux_target_mode 'token')")
+            raise ValueError("the policy has no target estimator (ModelConfig.estimator)")
         self.estimator = self.action.target_estimator
         self.norm, self.oracle, self.noise, self.keep_inputs = norm, oracle, noise, keep_inputs
         self.truth_fields, self.truth_queries = list(truth_fields), int(truth_queries)
@@ -525,8 +512,7 @@ class EstimateProbe:
         self.rng = np.random.default_rng(seed)
         self._env, self.episode_queries = None, 0
         self.rows: list[tuple[float, np.ndarray, np.ndarray]] = []  # (time, truth, estimate)
-        # (cond (C, Fc, h, w), frame or None, state (S,), image (3, H', W') uint8 or None,
-        # kinematics (K (12 + 2),) or None)
+        # (image (3 (1 + K'), H, W) uint8, kinematics (K (12 + 2),) or None)
         self.inputs: list[tuple] = []
         self.module = torch.nn.Module()
         self.module.forward = self.forward
@@ -546,7 +532,7 @@ class EstimateProbe:
     def remove(self) -> None:
         self.action.target_estimator = self.estimator
 
-    def forward(self, cond_latents, frame=None, state=None, image=None, kinematics=None):
+    def forward(self, image, kinematics=None):
         import torch
 
         from dwamlib.fr3 import relative_target
@@ -556,9 +542,9 @@ class EstimateProbe:
         if self.oracle:
             est = torch.as_tensor(
                 truth + self.noise * self.rng.standard_normal(truth.shape), dtype=torch.float32
-            ).to(cond_latents)
+            ).to(image)
         else:
-            est = self.estimator(cond_latents, frame, state, image, kinematics)
+            est = self.estimator(image, kinematics)
             n = self.truth_queries
             if self.truth_fields and (not n or self.episode_queries < n):
                 est = est.detach().clone()
@@ -575,10 +561,7 @@ class EstimateProbe:
 
             self.inputs.append(
                 (
-                    cond_latents[0].detach().cpu(),
-                    None if frame is None else frame[0].detach().cpu(),
-                    state[0].detach().cpu(),
-                    None if image is None else frame_bytes(image[0]).cpu(),
+                    frame_bytes(image[0]).cpu(),
                     None if kinematics is None else kinematics[0].detach().cpu(),
                 )
             )
@@ -667,9 +650,9 @@ def target_token_study(
     near: float | None = None,
     visual_shift: str | None = None,
 ) -> dict:
-    """A token policy's learned estimate in closed loop against the truth, and its success with
-    the estimate replaced by the truth (+ N(0, sigma^2) standardised, per ``noises``), on
-    ``seeds`` evaluation seeds per task (synchronous protocol, held-out instructions; in scenes
+    """The learned estimate of a policy with an estimator in closed loop against the truth, and its
+    success with the estimate replaced by the truth (+ N(0, sigma^2) standardised, per ``noises``),
+    on ``seeds`` evaluation seeds per task (synchronous protocol, held-out instructions; in scenes
     changed by ``visual_shift``: does a shift cost the estimate or the action expert?).
 
     Returns {"learned": block, "oracle": {sigma (str): block}}, with ``partial`` also

@@ -49,7 +49,7 @@ def deviations(cfg: ModelConfig) -> list[str]:
     if small:
         shown = ", ".join(f"{k} {v} (paper {getattr(paper, k)})" for k, v in small.items())
         out.append(f"Sized for a 2-core CPU: {shown}.")
-    if cfg.target_token:
+    if cfg.estimator is not None:
         reads = {
             "rgb": "the current frame and raw past frames",
             "flow": "the current frame and the flow renderings",

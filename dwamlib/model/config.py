@@ -14,10 +14,21 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 
-# what the auxiliary target head regresses (from the recorded privileged state): the target
-# relative to the grip point (m) and the target's velocity (m/s)
-AUX_TARGET_FIELDS = ("dx", "dy", "dz", "vx", "vy", "vz")
-AUX_TARGET_MODES = ("head", "token")
+# what the target estimator estimates (from the recorded privileged state): the target relative
+# to the grip point (m) and the target's velocity (m/s)
+ESTIMATE_FIELDS = ("dx", "dy", "dz", "vx", "vy", "vz")
+ESTIMATOR_INPUTS = ("motion", "past")
+# the levers of the competent-policy study that the recipe does not keep (docs/levers.md): a
+# checkpoint that used one loads only at the commit the lever log names
+RETIRED_FIELDS = {
+    "action_samples": 1,
+    "estimate_shifts": 0,
+    "aux_target_frame": False,
+    "aux_target_image_size": None,
+    "aux_target_wrist": False,
+    "action_direct": 0,
+}
+LEVER_COMMIT = "1e3e048"
 
 # views tiled below the head view, side by side at half its size (the release: two wrists)
 MAX_TILES = 2
@@ -84,85 +95,26 @@ class ModelConfig:
     sampling_steps: int = 10
     cached_video_steps: int = 2  # full video forwards at action steps {0, 1}
     # the scale of the action noise a chunk is sampled from (1: the paper's N(0, I); 0: the
-    # flow's deterministic path from the origin, a sampling temperature; an inference-time lever
-    # of issue 15, not in the paper; training always draws N(0, I))
+    # flow's deterministic path from the origin, a sampling temperature; an inference-time
+    # setting the recipe chooses on validation seeds, not in the paper; training always draws
+    # N(0, I))
     action_noise_scale: float = 1.0
-    # the number of chunks drawn (from independent noise) and averaged into the one a query
-    # returns: a Monte-Carlo estimate of the mean chunk given the observation (1: the paper's
-    # single draw; an inference-time lever of issue 15, not in the paper)
-    action_samples: int = 1
-    # with the estimator's pixel branch: its estimate is the mean over the 3 x 3 copies of its
-    # input shifted by -n, 0 and n pixels (edge-padded), a test-time augmentation matching the
-    # fit's random shifts (the target and the grip point move together, so the truth is the
-    # same in every copy); 0: one pass. Inference only (training always reads one copy); a
-    # lever of issue 15, not in the paper
-    estimate_shifts: int = 0
     variant: str = "full"
     # the camera layout of the observation (the release's multi-view composite): the first view is
     # the head camera, whose frames also feed the
     # history flow; the others are tiled below it at half its size; ("head",): one view
     views: tuple[str, ...] = ("head",)
-    # a training-only head on the state token that regresses the target's state relative to the
-    # grip point (AUX_TARGET_FIELDS; a lever of issue 15, not in the paper); 0: no head
-    aux_target_size: int = 0
-    # with the auxiliary targets: "head" regresses them from the state token's last hidden
-    # state; "token" estimates them from the condition latents with a small conv net
-    # (TargetEstimator) and adds the estimate's embedding to the state token, so the action
-    # expert reads where the target is (the estimate is trained on the auxiliary loss and by the
-    # action loss through the token; inference computes it from the latents alone)
-    aux_target_mode: str = "head"
-    # with the "token": the estimator also reads the current frame's own latent (O_t alone
-    # through the causal VAE, ``WAMInputs.frame``; in the condition video O_t shares its latent
-    # frame with three flow frames) and the robot state, through a second branch whose output
-    # starts at zero (a lever of issue 15, not in the paper)
-    aux_target_frame: bool = False
-    # with the "token": the estimator also reads the current observation frame's pixels
-    # (``WAMInputs.image``, the composite at ``frame_size``) through a small CoordConv net, a
-    # third branch whose output starts at zero: the head pixels localise the target better than
-    # the frozen VAE's latents do (``results/probe.json``; a lever of issue 15, not in the paper)
-    aux_target_pixels: bool = False
-    # with the pixel branch: it also reads the head frames at the K history intervals' start
-    # points (the frames the history flow was computed from, 4 to 16 policy steps back; black
-    # before the episode's first frame), stacked with the current frame along channels: the
-    # target's displacement between them is its velocity, which neither the current frame nor
-    # the frozen VAE's latents of the flow renderings give the estimator (a lever of issue 15)
-    aux_target_past: bool = False
-    # with the pixel branch: it reads the variant's own motion channels and nothing else
-    # (paper "History-Flow Conditioning"): the K history-flow renderings stacked with the
-    # current frame where the variant has flow (the rgb_history control's past frames where
-    # that is its history), and the K standardised kinematic descriptors with their validity
-    # flags beside the state where it has kinematic tokens; static reads the current frame
-    # alone. The renderings give where things move, the descriptors how fast; no raw past
-    # frame reaches a flow variant (``aux_target_past`` is the extension that reads them)
-    aux_target_motion: bool = False
-    # with the pixel branch: the head view's (H, W) in the frame it reads (the other views tiled
-    # below at half that, as ``frame_size``'s); None: the VAE's frame itself. A size finer than
-    # the VAE's asks the cameras for finer frames (``render_size``), which the VAE's path
-    # resizes to its own: the estimator sees the target at a finer grain than the video tokens
-    # (a lever of issue 15, not in the paper)
-    aux_target_image_size: tuple[int, int] | None = None
-    # whether the estimator's frame and pixel branches also read the robot state (False: the
-    # images alone). On demonstrations the expert's arm chases the target, so an estimator that
-    # reads the arm's state can read the target's motion off it, a shortcut that fails once the
-    # policy drives the arm (a lever of issue 15)
-    aux_target_state: bool = True
-    # whether the estimator keeps its first branch, the conv net on the condition latents
-    # (False, with the pixel branch: the estimate is the pixels' alone; the latents of the flow
-    # renderings also show the expert's arm chasing the target, the same shortcut as the state)
-    aux_target_latents: bool = True
-    # with the pixel branch: a fourth branch, zero-started, on the wrist camera's current frame
-    # (mounted on the FR3 hand, ``make_env(wrist_camera=True)``), resized to the head view's
-    # size in the estimator's frame and read after its channels (``WAMInputs.image``'s last
-    # three): in the final approach the arm hides the target from the head camera while the
-    # wrist camera sees it large and centred between the fingers. Only the estimator reads it;
-    # the VAE's observation keeps ``views`` (a lever of issue 15, not in the paper)
-    aux_target_wrist: bool = False
-    # with the "token": a direct path from the state and the token's target to the chunk (a lever
-    # of issue 15, not in the paper): an MLP of this width (0: none) regresses the mean chunk
-    # from the robot state, the target the token reads and the instruction's mean embedding, and
-    # the flow models the actions' residual around it (``ActionExpert.direct_chunk``); its last
-    # layer starts at zero, so a policy that gains it acts as before
-    action_direct: int = 0
+    # the target estimator (a deviation from the paper; docs/levers.md): a small CoordConv net
+    # estimates where the target is relative to the grip point and how it moves
+    # (ESTIMATE_FIELDS) from the current head frame and what the input names, and the state
+    # token reads the estimate (``TargetEstimator``). "motion": the variant's own motion
+    # channels and nothing else (paper "History-Flow Conditioning"): the K history-flow
+    # renderings stacked with the frame where the variant has flow (the rgb_history control's
+    # past frames where that is its history), the K standardised kinematic descriptors with
+    # their validity flags where it has kinematic tokens; static reads the frame alone.
+    # "past": the raw past head frames at the K intervals' start points instead (the
+    # extension row: motion from outside the paper's channels). None: no estimator.
+    estimator: str | None = None
     vae: VAEConfig = VAEConfig(
         latent_channels=48, image_size=(192, 160), spatial_downsamples=3, base_channels=96
     )
@@ -188,7 +140,6 @@ class ModelConfig:
             "text_tokens",
             "train_timesteps",
             "sampling_steps",
-            "action_samples",
         ):
             need(
                 isinstance(getattr(self, f), int) and getattr(self, f) >= 1,
@@ -199,16 +150,6 @@ class ModelConfig:
             isinstance(self.action_noise_scale, (int, float)) and self.action_noise_scale >= 0,
             "action_noise_scale",
             "must be a number >= 0",
-        )
-        need(
-            isinstance(self.estimate_shifts, int) and self.estimate_shifts >= 0,
-            "estimate_shifts",
-            "must be an integer >= 0 (pixels; 0: one pass)",
-        )
-        need(
-            not self.estimate_shifts or self.aux_target_pixels,
-            "estimate_shifts",
-            "shifts the estimator's pixel branch's input: needs aux_target_pixels",
         )
         need(
             self.action_layers == self.video_layers,
@@ -228,76 +169,9 @@ class ModelConfig:
         )
         need(self.history_count >= 1, "history_count", "must be >= 1")
         need(
-            self.aux_target_mode in AUX_TARGET_MODES,
-            "aux_target_mode",
-            f"must be one of {AUX_TARGET_MODES}",
-        )
-        token = self.target_token
-        for branch in ("aux_target_frame", "aux_target_pixels"):
-            need(
-                not getattr(self, branch) or token,
-                branch,
-                'feeds the target estimator: needs aux_target_size > 0 and aux_target_mode "token"',
-            )
-        need(
-            self.aux_target_latents or self.aux_target_frame or self.aux_target_pixels,
-            "aux_target_latents",
-            "the target estimator needs a branch: the latents, the frame or the pixels",
-        )
-        size = self.aux_target_image_size
-        need(
-            size is None
-            or (
-                self.aux_target_pixels
-                and len(size) == 2
-                and all(isinstance(v, int) and v >= 8 and v % 2 == 0 for v in size)
-            ),
-            "aux_target_image_size",
-            "the pixel branch's head view: None or (H, W), even and >= 8, with aux_target_pixels",
-        )
-        if size is not None and self.aux_target_pixels:
-            fh, fw = self.estimator_frame_size
-            r = pixel_fold((fh, fw))
-            need(
-                fh % r == 0 and fw % r == 0,
-                "aux_target_image_size",
-                f"the pixel branch folds its {fh}x{fw} frame into {r}x{r} cells: both must divide",
-            )
-        need(
-            not self.aux_target_wrist or self.aux_target_pixels,
-            "aux_target_wrist",
-            "the wrist frame joins the estimator's pixel branch's input: needs aux_target_pixels",
-        )
-        need(
-            not self.aux_target_past or self.aux_target_pixels,
-            "aux_target_past",
-            "the past head frames feed the estimator's pixel branch: needs aux_target_pixels",
-        )
-        need(
-            not self.aux_target_motion or self.aux_target_pixels,
-            "aux_target_motion",
-            "the motion channels feed the estimator's pixel branch: needs aux_target_pixels",
-        )
-        need(
-            not (self.aux_target_motion and self.aux_target_past),
-            "aux_target_motion",
-            "reads the variant's own motion channels; aux_target_past adds raw past frames: "
-            "choose one",
-        )
-        need(
-            self.aux_target_size in (0, len(AUX_TARGET_FIELDS)),
-            "aux_target_size",
-            f"must be 0 (no auxiliary head) or {len(AUX_TARGET_FIELDS)} ({AUX_TARGET_FIELDS})",
-        )
-        need(
-            isinstance(self.action_direct, int) and self.action_direct >= 0,
-            "action_direct",
-            "must be an integer >= 0 (0: no direct path)",
-        )
-        need(
-            not self.action_direct or token,
-            "action_direct",
-            'reads the token\'s target: needs aux_target_size > 0 and aux_target_mode "token"',
+            self.estimator is None or self.estimator in ESTIMATOR_INPUTS,
+            "estimator",
+            f"must be None (no target estimator) or what it reads, one of {ESTIMATOR_INPUTS}",
         )
         need(self.registers >= 0, "registers", "must be >= 0")
         need(
@@ -375,88 +249,35 @@ class ModelConfig:
         return self.variant in ("kinematic_only", "full")
 
     @property
-    def target_token(self) -> bool:
-        """Whether the model estimates the target's state and feeds it to the state token
-        (``aux_target_size`` with ``aux_target_mode`` "token": a token policy with a target
-        estimator), rather than regressing it as a training-only head or not at all."""
-        return bool(self.aux_target_size) and self.aux_target_mode == "token"
-
-    @property
     def estimator_history(self) -> str:
-        """Which history frames the pixel branch stacks with the current frame: "rgb" (the raw
-        past head frames: ``aux_target_past``, or the rgb_history control's own channel),
-        "flow" (the history-flow renderings, ``aux_target_motion`` on a flow variant) or
-        "none"."""
-        if not self.aux_target_pixels:
+        """Which history frames the estimator stacks with the current frame: "rgb" (the raw
+        past head frames: ``estimator="past"``, or the rgb_history control's own channel),
+        "flow" (the history-flow renderings of a flow variant) or "none"."""
+        if self.estimator is None:
             return "none"
-        if self.aux_target_past:
+        if self.estimator == "past":
             return "rgb"
-        if self.aux_target_motion and self.history_kind in ("flow", "rgb"):
-            return self.history_kind
-        return "none"
+        return self.history_kind if self.history_kind in ("flow", "rgb") else "none"
 
     @property
     def estimator_history_frames(self) -> int:
-        """How many history frames the pixel branch reads beside the current frame (K or 0)."""
+        """How many history frames the estimator reads beside the current frame (K or 0)."""
         return 0 if self.estimator_history == "none" else self.history_count
 
     @property
     def estimator_kinematics(self) -> int:
-        """The width of the kinematic input of the estimator's pixel branch: K x (12 + 2) (the
-        standardised descriptors, zeroed where invalid, and the two validity flags per interval)
-        with ``aux_target_motion`` on a variant with kinematic tokens, else 0."""
-        if self.aux_target_pixels and self.aux_target_motion and self.uses_kinematic_tokens:
+        """The width of the estimator's kinematic input: K x (12 + 2) (the standardised
+        descriptors, zeroed where invalid, and the two validity flags per interval) where it
+        reads the motion channels of a variant with kinematic tokens, else 0."""
+        if self.estimator == "motion" and self.uses_kinematic_tokens:
             return self.history_count * (self.descriptor_size + 2)
         return 0
-
-    @property
-    def estimator_reads_latents(self) -> bool:
-        """Whether the model has a target estimator with its branch on every condition latent
-        frame (``aux_target_size`` and ``aux_target_latents``): that branch's input layer fixes
-        the number of condition latent frames, so a conversion that changes it is refused."""
-        return bool(self.aux_target_size) and self.aux_target_latents
 
     @property
     def frame_size(self) -> tuple[int, int]:
         """(H, W) of the frames the VAE encodes: the head view at ``vae.image_size`` alone, or
         with the other views in a row of half-size tiles below it (``compose_views``)."""
         return _frame_size(self.vae, self.views)
-
-    @property
-    def estimator_frame_size(self) -> tuple[int, int]:
-        """(H, W) of the frame the estimator's pixel branch reads: ``frame_size``'s composite
-        with the head view at ``aux_target_image_size`` (or ``frame_size`` itself)."""
-        size = self.aux_target_image_size
-        return (
-            self.frame_size
-            if size is None
-            else _frame_size(replace(self.vae, image_size=size), self.views)
-        )
-
-    @property
-    def render_size(self) -> tuple[int, int] | None:
-        """The (H, W) the cameras should render at for this model: the pixel branch's head view
-        where it asks for one finer than the VAE's (every path resizes from there), else None
-        (the simulator's default; the VAE's path resizes as ever)."""
-        size = self.aux_target_image_size
-        if size is None or (
-            size[0] <= self.vae.image_size[0] and size[1] <= self.vae.image_size[1]
-        ):
-            return None
-        return tuple(size)
-
-    def check_frames(self, have: tuple[int, int], source: str, data: str = "DATA") -> None:
-        """Refuse frames of (H, W) ``have`` from ``source`` (a dataset, the rollouts) where they
-        are coarser than ``render_size`` asks for: a finer pixel branch cannot be fed from them,
-        while finer frames are resized down by every path. The error names the command that
-        renders the dataset ``data`` again at the size wanted."""
-        want = self.render_size
-        if want is not None and (have[0] < want[0] or have[1] < want[1]):
-            raise ValueError(
-                f"{source} holds {have[0]}x{have[1]} frames, the estimator's pixel branch reads "
-                f"{want[0]}x{want[1]}: python -m dwamlib rerender --data {data} --out OUT "
-                f"--image-size {want[0]}"
-            )
 
     def with_views(self, views: tuple[str, ...]) -> ModelConfig:
         """The same model on another camera layout (its latent grid follows the frame size)."""
@@ -506,7 +327,7 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
-        d = dict(d)
+        d = _migrate(dict(d))
         unknown = set(d) - set(cls.__dataclass_fields__)
         if unknown:
             raise ValueError(f"ModelConfig got unknown fields: {sorted(unknown)}")
@@ -514,7 +335,7 @@ class ModelConfig:
             v = dict(d["vae"])
             v["image_size"] = tuple(v["image_size"])
             d["vae"] = VAEConfig(**v)
-        for k in ("patch", "latent_grid", "views", "aux_target_image_size"):
+        for k in ("patch", "latent_grid", "views"):
             if d.get(k) is not None:
                 d[k] = tuple(d[k])
         return cls(**d)
@@ -559,11 +380,52 @@ def _fit_condition(base: dict, overrides: dict) -> dict:
     return out
 
 
+def _migrate(d: dict) -> dict:
+    """A configuration saved before the lever study's retirement, in today's fields: the
+    estimator's ``aux_target_*`` switches become ``estimator``; a retired lever at its neutral
+    value is dropped; one in use is refused, naming the commit that still runs it."""
+
+    def refuse(field, value):
+        raise ValueError(
+            f"this checkpoint uses the retired lever {field}={value!r} (docs/levers.md); load "
+            f"it at commit {LEVER_COMMIT}"
+        )
+
+    for field, neutral in RETIRED_FIELDS.items():
+        value = d.pop(field, neutral)
+        if value != neutral:
+            refuse(field, value)
+    old = [k for k in d if k.startswith("aux_target_")]
+    if not old:
+        return d
+    o = {k: d.pop(k) for k in old}
+    if not o.get("aux_target_size"):
+        d["estimator"] = None
+        return d
+    # (the value the recipe keeps, the old default)
+    kept = {
+        "aux_target_mode": ("token", "head"),
+        "aux_target_pixels": (True, False),
+        "aux_target_latents": (False, True),
+        "aux_target_state": (False, True),
+    }
+    for field, (value, default) in kept.items():
+        if o.get(field, default) != value:
+            refuse(field, o.get(field, default))
+    if o.get("aux_target_past"):
+        d["estimator"] = "past"
+    elif o.get("aux_target_motion"):
+        d["estimator"] = "motion"
+    else:
+        refuse("aux_target_motion", o.get("aux_target_motion", False))
+    return d
+
+
 def pixel_fold(size: tuple[int, int]) -> int:
-    """The side r of the r x r cells of pixels the estimator's pixel branch folds along channels
-    before its convolutions (``nn.PixelUnshuffle``): 1 below 128 px (a 64 px frame, a 96 x 64
-    composite: as ever), 2 from 128 px, 4 from 256 px, so the convolutions see the grid of a
-    64 px frame. A folded frame's sides must divide by r."""
+    """The side r of the r x r cells of pixels the estimator folds along channels before its
+    convolutions (``nn.PixelUnshuffle``): 1 below 128 px (a 64 px frame, a 96 x 64 composite),
+    2 from 128 px, 4 from 256 px, so the convolutions see the grid of a 64 px frame. A folded
+    frame's sides must divide by r."""
     r = 1
     while max(size) >= 128 * r:
         r *= 2

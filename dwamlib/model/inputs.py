@@ -34,10 +34,10 @@ class WAMInputs:
 
     cond_latents (B, C, Fc, h, w); text (B, Lt, text_dim); text_mask (B, Lt) bool;
     state (B, S) normalised; features (B, K, 12) standardised; interval_valid and
-    acceleration_valid (B, K) bool; frame (B, C, 1, h, w): the current frame's own latent, only
-    for a target estimator that reads it (``ModelConfig.aux_target_frame``), else None; image
-    (B, 3, H', W') in [0, 1]: the current observation frame (``compose_views``), only for an
-    estimator that reads pixels (``ModelConfig.aux_target_pixels``), else None.
+    acceleration_valid (B, K) bool; image (B, 3 (1 + K'), H, W) in [0, 1]: the current
+    observation frame (``compose_views``) and the history frames the target estimator reads
+    (``ObservationEncoder.frame_image``), only for a model with one (``ModelConfig.estimator``),
+    else None.
     """
 
     cond_latents: torch.Tensor
@@ -47,7 +47,6 @@ class WAMInputs:
     features: torch.Tensor
     interval_valid: torch.Tensor
     acceleration_valid: torch.Tensor
-    frame: torch.Tensor | None = None
     image: torch.Tensor | None = None
 
     @property
@@ -107,23 +106,20 @@ def _resize(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return out.reshape(*frames.shape[:-3], size[0], size[1], 3)
 
 
-def compose_views(
-    views: np.ndarray, cfg: ModelConfig, head_size: tuple[int, int] | None = None
-) -> np.ndarray:
+def compose_views(views: np.ndarray, cfg: ModelConfig) -> np.ndarray:
     """The observation frame of ``cfg.views``: (..., V, H, W, 3) uint8 -> (..., H', W', 3).
 
     One view is resized to ``cfg.vae.image_size``. Several follow the release's multi-view
     composite: the head view on top at that size, the others below it side by side at half its
     height and width (the head exactly twice a tile's size), the row centred and black where no
-    tile fills it. The frame is ``cfg.frame_size`` (with ``head_size`` in place of the VAE's
-    image size: the estimator's ``cfg.estimator_frame_size``).
+    tile fills it. The frame is ``cfg.frame_size``.
     """
     views = np.asarray(views)
     if views.ndim < 4 or views.shape[-4] != len(cfg.views) or views.shape[-1] != 3:
         raise ValueError(
             f"views must be (..., V={len(cfg.views)}, H, W, 3) for {cfg.views}, got {views.shape}"
         )
-    h, w = head_size or cfg.vae.image_size
+    h, w = cfg.vae.image_size
     head = _resize(views[..., 0, :, :, :], (h, w))
     if len(cfg.views) == 1:
         return head
@@ -250,36 +246,21 @@ class ObservationEncoder:
             raise ValueError(f"the views {list(self.cfg.views)} differ in size: {sorted(sizes)}")
         return np.stack([np.asarray(images[c]) for c in self.cfg.views])[None]
 
-    def wrist_view(self, images) -> np.ndarray | None:
-        """The wrist camera's current frame (1, H, W, 3) from a camera -> frame dict where the
-        pixel estimator reads it (``aux_target_wrist``), else None."""
-        if not self.cfg.aux_target_wrist:
-            return None
-        if not isinstance(images, dict) or "wrist" not in images:
-            got = list(images) if isinstance(images, dict) else type(images).__name__
-            raise ValueError(
-                "the pixel estimator reads the wrist camera (ModelConfig.aux_target_wrist): "
-                f"pass a camera -> frame dict with 'wrist' (got {got})"
-            )
-        return np.asarray(images["wrist"])[None]
-
     def frame_image(
         self,
         views: np.ndarray,
         past_rgb: np.ndarray | None = None,
-        wrist: np.ndarray | None = None,
         flow_rgb: np.ndarray | None = None,
     ) -> torch.Tensor:
         """The observation frame of (B, V, H, W, 3) uint8 current views (a single-view model also
-        takes (B, H, W, 3)) as the pixel estimator reads it: (B, 3, H', W') in [0, 1]. K history
+        takes (B, H, W, 3)) as the target estimator reads it: (B, 3, H', W') in [0, 1]. K history
         frames follow along channels where the estimator reads them
         (``ModelConfig.estimator_history``): the K past head frames ``past_rgb`` (B, K, H, W, 3)
         uint8 (the history's interval starts, ``MotionObservation.past_rgb``) or the K history-
         flow renderings ``flow_rgb`` (B, K, h, w, 3) uint8, resized to the frame:
-        (B, 3 (1 + K), H', W'); with ``aux_target_wrist`` the wrist camera's current frames
-        ``wrist`` (B, H, W, 3) uint8, resized to the frame, come last."""
+        (B, 3 (1 + K), H', W')."""
         cfg = self.cfg
-        frame = compose_views(_current_views(views, cfg), cfg, cfg.aux_target_image_size)
+        frame = compose_views(_current_views(views, cfg), cfg)
         parts = [_to_tensor(frame[:, None])[:, 0]]
         kind = cfg.estimator_history
         if kind != "none":
@@ -293,22 +274,11 @@ class ObservationEncoder:
                     else "the K history-flow renderings (MotionObservation.flow_rgb)"
                 )
                 raise ValueError(
-                    f"the pixel estimator reads {what}: {name} must be (B, K={k}, H, W, 3) uint8, "
-                    f"got {got}"
+                    f"the target estimator reads {what}: {name} must be (B, K={k}, H, W, 3) "
+                    f"uint8, got {got}"
                 )
-            hist = _to_tensor(_resize(np.asarray(src), cfg.estimator_frame_size))
+            hist = _to_tensor(_resize(np.asarray(src), cfg.frame_size))
             parts.append(hist.flatten(1, 2))  # (B, K, 3, H', W') -> (B, 3 K, H', W')
-        if cfg.aux_target_wrist:
-            n = len(parts[0])
-            if wrist is None or np.shape(wrist)[:1] != (n,) or np.ndim(wrist) != 4:
-                got = None if wrist is None else np.shape(wrist)
-                raise ValueError(
-                    "the pixel estimator reads the wrist camera's frame (ModelConfig."
-                    f"aux_target_wrist): wrist must be (B={n}, H, W, 3) uint8, got {got}"
-                )
-            parts.append(
-                _to_tensor(_resize(np.asarray(wrist), cfg.estimator_frame_size)[:, None])[:, 0]
-            )
         return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
     @torch.no_grad()
@@ -327,22 +297,15 @@ class ObservationEncoder:
         interval_valid: np.ndarray,
         acceleration_valid: np.ndarray,
         device="cpu",
-        frame: torch.Tensor | None = None,
         image: torch.Tensor | None = None,
     ) -> WAMInputs:
         """state (B, 8) in robot units; features (B, K, 12) raw descriptors with their masks
-        (B, K); standardised and normalised here; ``frame`` the current frames' own latents
-        (B, C, 1, h, w) and ``image`` the observation frames (B, 3, H', W'), needed when the
-        target estimator reads them (``aux_target_frame``, ``aux_target_pixels``)."""
-        if self.cfg.aux_target_frame and frame is None:
-            raise ValueError(
-                "the model's target estimator reads the current frame's own latent "
-                "(ModelConfig.aux_target_frame): pass frame= (ObservationEncoder.frame_latent)"
-            )
-        if self.cfg.aux_target_pixels and image is None:
+        (B, K); standardised and normalised here; ``image`` the observation frames
+        (``frame_image``), needed where the model has a target estimator."""
+        if self.cfg.estimator is not None and image is None:
             raise ValueError(
                 "the model's target estimator reads the current frame's pixels "
-                "(ModelConfig.aux_target_pixels): pass image= (ObservationEncoder.frame_image)"
+                "(ModelConfig.estimator): pass image= (ObservationEncoder.frame_image)"
             )
         feats = self.descriptor_stats.standardise(features, interval_valid, acceleration_valid)
         text, mask = self.text.encode(list(instructions))
@@ -358,7 +321,6 @@ class ObservationEncoder:
             t(feats),
             t(interval_valid, torch.bool),
             t(acceleration_valid, torch.bool),
-            None if frame is None else frame.to(device),
             None if image is None else image.to(device),
         )
 
@@ -372,19 +334,13 @@ class ObservationEncoder:
         self, cond, state: np.ndarray, motion, instruction: str, images=None
     ) -> WAMInputs:
         """``inputs`` of one query from its condition latents, state (8,), motion, instruction;
-        the current frames (``images``) are read only by a target estimator that reads the
-        frame's own latent or its pixels (``aux_target_frame``, ``aux_target_pixels``)."""
-        frame = image = None
-        if self.cfg.aux_target_frame or self.cfg.aux_target_pixels:
+        the current frames (``images``) are read only by a target estimator."""
+        image = None
+        if self.cfg.estimator is not None:
             if images is None:
                 raise ValueError("the model's target estimator needs the current frames: images=")
-            if self.cfg.aux_target_frame:
-                frame = self.frame_latent(images)
-            if self.cfg.aux_target_pixels:
-                past = None if motion.past_rgb is None else motion.past_rgb[None]
-                image = self.frame_image(
-                    self.views(images), past, self.wrist_view(images), motion.flow_rgb[None]
-                )
+            past = None if motion.past_rgb is None else motion.past_rgb[None]
+            image = self.frame_image(self.views(images), past, motion.flow_rgb[None])
         return self.inputs(
             cond,
             [instruction],
@@ -392,7 +348,6 @@ class ObservationEncoder:
             motion.features[None],
             motion.interval_valid[None],
             motion.acceleration_valid[None],
-            frame=frame,
             image=image,
         )
 

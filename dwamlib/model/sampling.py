@@ -10,14 +10,12 @@ the full joint forward at every step: the slow baseline the cache is measured ag
 
 ``ActionField`` exposes the procedure as a velocity field ``u(a, sigma)`` for other samplers
 (real-time chunking, ``dwamlib.rtc``); ``predict`` walks it with Euler steps; ``sample`` also
-returns the future latents the video expert imagined. With ``ModelConfig.action_samples`` = n > 1
-``sample`` draws n chunks per query from independent noise and returns their mean (a Monte-Carlo
-estimate of the mean chunk; the imagined future is the first draw's).
+returns the future latents the video expert imagined.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
 
@@ -103,17 +101,6 @@ class ActionField:
         return m(x, None, None, a, sb, cached_kv=kv, action_context=self._ctx).u_action
 
 
-def repeat_inputs(x: WAMInputs, n: int) -> WAMInputs:
-    """Each query of ``x`` repeated ``n`` times in a row (query b's copies at b*n ... b*n+n-1)."""
-    return WAMInputs(
-        **{
-            f.name: None if v is None else v.repeat_interleave(n, dim=0)
-            for f in fields(x)
-            for v in [getattr(x, f.name)]
-        }
-    )
-
-
 def draw_action_noise(cfg, batch: int, generator: torch.Generator | None = None) -> torch.Tensor:
     """Initial noise of an action chunk (B, H, A): N(0, I) scaled by ``cfg.action_noise_scale``
     (the same draw from ``generator`` whatever the scale)."""
@@ -139,8 +126,9 @@ def action_field(
 ) -> ActionField:
     """The action velocity field of one query, ``field(a, sigma) -> u``, for a sampler
     (``predict``, or ``dwamlib.rtc.guided_denoise``) that walks ``field.sigmas``.
-    ``token_target`` (B, 6, standardised): what a token policy's target token reads instead of
-    its estimate (``ActionExpert.context``; a diagnostic, e.g. the recorded true target)."""
+    ``token_target`` (B, 6, standardised): what the state token of a policy with an estimator
+    reads instead of its estimate (``ActionExpert.context``; a diagnostic, e.g. the recorded
+    true target)."""
     cfg = model.cfg
     z0 = video_noise if video_noise is not None else draw_video_noise(cfg, x.batch, generator)
     steps = num_steps or cfg.sampling_steps
@@ -160,20 +148,10 @@ def sample(
 ) -> Prediction:
     """An action chunk and the imagined future latents: Euler steps along ``action_field``.
     ``noise`` = (video noise (B, C, Ff, h, w), action noise (B, H, A)); by default drawn from
-    ``generator``; ``token_target`` as for ``action_field``. ``cfg.action_samples`` = n > 1:
-    the mean of n chunks per query, whose noise (B * n rows, query b's at b*n ... b*n+n-1) is
-    drawn or given as ``noise``."""
+    ``generator``; ``token_target`` as for ``action_field``."""
     cfg = model.cfg
-    n, batch = cfg.action_samples, x.batch
-    if n > 1:
-        x = repeat_inputs(x, n)
-        if token_target is not None:
-            token_target = token_target.repeat_interleave(n, dim=0)
     if noise is not None and noise[1].shape[0] != x.batch:
-        raise ValueError(
-            f"the action noise has {noise[1].shape[0]} rows, the sampler needs {x.batch} "
-            f"({batch} queries x action_samples {n})"
-        )
+        raise ValueError(f"the action noise has {noise[1].shape[0]} rows, the queries {x.batch}")
     if noise is None:
         noise = (
             draw_video_noise(cfg, x.batch, generator),
@@ -191,10 +169,6 @@ def sample(
     a, sig = noise[1].to(field.device, field.dtype), field.sigmas  # a: (B, H, A)
     for i in range(field.num_steps):
         a = a + (sig[i + 1] - sig[i]) * field(a, sig[i])
-    if n > 1:  # the mean chunk of each query's draws; the first draw's imagined future
-        a = a.reshape(batch, n, *a.shape[1:]).mean(dim=1)
-        video = field.video_estimate
-        return Prediction(a, None if video is None else video[::n])
     return Prediction(a, field.video_estimate)
 
 

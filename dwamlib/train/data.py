@@ -174,10 +174,10 @@ def _episode_slot(key: tuple) -> int:
     return 2 if key[0] == "cond" else 1
 
 
-def aux_target(entry: dict, privileged: np.ndarray | None) -> np.ndarray:
+def target_state(entry: dict, privileged: np.ndarray | None) -> np.ndarray:
     """(T, 6) the target relative to the grip point (m) and its velocity (m/s) of an episode
     (its manifest ``entry``), from its recorded ``MovingTargetEnv.privileged_state``
-    (``AUX_TARGET_FIELDS``)."""
+    (``ESTIMATE_FIELDS``)."""
     if privileged is None:
         raise ValueError(
             f"the episode {entry['name']} was recorded without the privileged state the "
@@ -199,12 +199,6 @@ def check_views(dataset: DemoDataset, cfg: ModelConfig) -> None:
         raise ValueError(
             f"{dataset.root} recorded the cameras {recorded}; the layout {list(cfg.views)} also "
             f"needs {missing} (collect with `--cameras {cams}`)"
-        )
-    if cfg.aux_target_wrist and "wrist" not in recorded:
-        raise ValueError(
-            f"{dataset.root} recorded the cameras {recorded}; the pixel estimator also reads "
-            "the wrist camera (aux_target_wrist): python -m dwamlib rerender --data "
-            f"{dataset.root} --out OUT --add-camera wrist"
         )
     if cfg.views[0] != dataset.flow_camera:
         raise ValueError(
@@ -236,7 +230,6 @@ class LatentBatcher:
             future_frames=4,
             future_stride=4,
             cameras=model_cfg.views,
-            wrist=model_cfg.aux_target_wrist,
         )
         check_views(dataset, model_cfg)
         if dataset.descriptor_stats is None:
@@ -278,8 +271,8 @@ class LatentBatcher:
         # the recorded target state per episode (None where an episode lacks it), kept for the
         # auxiliary head: its targets and their normaliser come from it when it first asks
         self._privileged = privileged
-        self._aux: list[np.ndarray] | None = None
-        self.aux_norm: Normalizer | None = None
+        self._targets: list[np.ndarray] | None = None
+        self.target_norm: Normalizer | None = None
         # the cache is keyed by episode digest, not index: the same episode in another dataset
         # (linked demonstrations of a merged or relabelled one) has the same latents
         self._episodes = dataset.episode_digests()
@@ -296,13 +289,13 @@ class LatentBatcher:
     def for_policy(cls, dataset: DemoDataset, policy: Policy, **kw) -> LatentBatcher:
         """Batches of ``dataset`` as a trained ``policy`` reads them: its frozen VAE, text
         encoder, layout, descriptor statistics, state/action normalisation and, where it has
-        one, its target normaliser (``meta["aux_norm"]``; not the ones this dataset would
+        one, its target normaliser (``meta["target_norm"]``; not the ones this dataset would
         give), e.g. to measure it on windows it never saw or to train it on more data."""
         b = cls(dataset, policy.vae, policy.cfg, text=policy.text, **kw)
         b.state_norm, b.action_norm = policy.state_norm, policy.action_norm
         b.descriptor_stats = policy.descriptor_stats
-        if "aux_norm" in policy.meta:
-            b.aux_norm = Normalizer.from_dict(policy.meta["aux_norm"])
+        if "target_norm" in policy.meta:
+            b.target_norm = Normalizer.from_dict(policy.meta["target_norm"])
         return b
 
     def encoder(self, variant: str | None = None) -> ObservationEncoder:
@@ -389,7 +382,7 @@ class LatentBatcher:
             text_encoder=self.text,
             camera=self.ds.flow_camera,
             # the target estimate's normaliser, so diagnostics read it in metres
-            meta=None if self.aux_norm is None else {"aux_norm": self.aux_norm.to_dict()},
+            meta=None if self.target_norm is None else {"target_norm": self.target_norm.to_dict()},
         )
 
     def _vae_encode(self, video: torch.Tensor) -> torch.Tensor:
@@ -432,10 +425,9 @@ class LatentBatcher:
             b["features"],
             b["interval_valid"],
             b["acceleration_valid"],
-            frame=clip[:, :, :1] if cfg.aux_target_frame else None,
             image=(
-                enc.frame_image(b["images"], b["past_rgb"], b.get("wrist"), b["flow_rgb"])
-                if cfg.aux_target_pixels
+                enc.frame_image(b["images"], b["past_rgb"], b["flow_rgb"])
+                if cfg.estimator is not None
                 else None
             ),
         )
@@ -475,13 +467,15 @@ class LatentBatcher:
     ):
         return self.inputs(self.step_items(step, batch, rank, world), variant)
 
-    def aux_targets(self, items: list[tuple[int, int]]) -> torch.Tensor:
-        """The auxiliary head's standardised targets (B, 6) at the windows' boundaries: the
-        target relative to the grip point and its velocity (``AUX_TARGET_FIELDS``), from the
+    def target_states(self, items: list[tuple[int, int]]) -> torch.Tensor:
+        """The estimator's standardised targets (B, 6) at the windows' boundaries: the
+        target relative to the grip point and its velocity (``ESTIMATE_FIELDS``), from the
         privileged state the demonstrations recorded."""
-        if self._aux is None:
-            self._aux = [aux_target(self.ds.entries[i], p) for i, p in enumerate(self._privileged)]
-            if self.aux_norm is None:
-                self.aux_norm = Normalizer.fit(np.concatenate(self._aux))
-        rows = [self._aux[e][t] for e, t in items]
-        return torch.from_numpy(self.aux_norm.normalise(np.stack(rows)))
+        if self._targets is None:
+            self._targets = [
+                target_state(self.ds.entries[i], p) for i, p in enumerate(self._privileged)
+            ]
+            if self.target_norm is None:
+                self.target_norm = Normalizer.fit(np.concatenate(self._targets))
+        rows = [self._targets[e][t] for e, t in items]
+        return torch.from_numpy(self.target_norm.normalise(np.stack(rows)))

@@ -9,7 +9,7 @@ resumes from its last checkpoint, an estimator round from its saved rollouts)::
     out/demos                  demonstrations that hold their start pose (collect --hold-start)
     out/vae, out/teacher       Stage 0a / 0b (``base="train"``), or the shipped ones' record
     out/distill                Stage 1: the compact video expert distilled from the teacher
-    out/<variant>/stage2       Stage 2: action expert, kinematic tokens, target token; video frozen
+    out/<variant>/stage2       Stage 2: action expert, kinematic tokens, estimator; video frozen
     out/<variant>/stage3       Stage 3: joint, the long schedule, a moving average of the weights
     out/<variant>/estimator    the target estimator: fitted on the demonstrations, then on rounds
                                of the policy's own rollouts (DAgger for the estimator alone)
@@ -20,7 +20,7 @@ resumes from its last checkpoint, an estimator round from its saved rollouts)::
 Motion reaches a variant only through its own channels (paper "History-Flow Conditioning" and
 "Kinematic Tokens"): the flow renderings through the frozen VAE, the descriptors through the
 kinematic tokens, and the target estimator reads the same and nothing else
-(``ModelConfig.aux_target_motion``): no raw past frame reaches any variant but the rgb_history
+(``ModelConfig.estimator`` "motion"): no raw past frame reaches any variant but the rgb_history
 control, whose channel they are. The target estimator and its token are a deviation from the
 paper (the lever study's; ``docs/levers.md``): the action expert reads where the estimator puts
 the target, trained with the true target in its token (teacher forcing).
@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from dwamlib.choices import RECIPE_NAMES, check_names
-from dwamlib.model.config import AUX_TARGET_FIELDS, DEFAULT_PRESET, VARIANTS
+from dwamlib.model.config import DEFAULT_PRESET, VARIANTS
 from dwamlib.policy import InferenceConfig
 from dwamlib.train.trainer import TrainConfig
 from dwamlib.utils.io import atomic_write_json
@@ -183,6 +183,7 @@ class Recipe:
         bad = [v for v in self.variants if v not in VARIANTS + ("rgb_history",)]
         if bad or not self.variants:
             raise ValueError(f"Recipe.variants: unknown or none {bad}; variants: {VARIANTS}")
+
         if not (self.teacher_noise >= 0):
             raise ValueError(f"Recipe.teacher_noise must be a std >= 0, got {self.teacher_noise!r}")
 
@@ -299,7 +300,7 @@ class Steps:
 
 
 def model_config(recipe: Recipe, variant: str, history_count: int):
-    """A variant's model: the preset with the target token, its estimator on the pixels of the
+    """A variant's model: the preset with the target estimator, on the pixels of the
     current frame and the variant's own motion channels (no latents' branch, no robot state:
     on demonstrations the arm chases the target, a shortcut that fails once the policy drives)."""
     from dwamlib.train.pipeline import trainable_preset
@@ -307,12 +308,7 @@ def model_config(recipe: Recipe, variant: str, history_count: int):
     return trainable_preset(recipe.preset).config(
         history_count=history_count,
         variant=variant,
-        aux_target_size=len(AUX_TARGET_FIELDS),
-        aux_target_mode="token",
-        aux_target_pixels=True,
-        aux_target_motion=True,
-        aux_target_latents=False,
-        aux_target_state=False,
+        estimator="motion",
     )
 
 
@@ -510,7 +506,7 @@ def _train_stage(recipe: Recipe, batcher, folder: Path, n: int, tcfg, model, var
         model=model,
         lambda_anneal_steps=recipe.lambda_anneal_steps,
         video_lr_ratio=recipe.video_lr_ratio,
-        lambda_aux=0.0,  # the estimator is fitted on its own afterwards
+        lambda_estimate=0.0,  # the estimator is fitted on its own afterwards
         teacher_noise=recipe.teacher_noise,
     )
     if batcher.cache_path is not None and len(batcher.latents) > cached:

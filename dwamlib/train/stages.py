@@ -20,7 +20,7 @@ are written to ``<run>/final``.
 
 from __future__ import annotations
 
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -31,9 +31,7 @@ from dwamlib.model.config import ModelConfig, VAEConfig, get_preset
 from dwamlib.model.dynamicwam import (
     DynamicWAM,
     VideoExpert,
-    check_gripper_weight,
     draw_noise,
-    masked_chunk_mean,
     video_forward,
 )
 from dwamlib.model.flow_matching import add_noise, shift_sigma, sigma_schedule, velocity_target
@@ -401,193 +399,23 @@ def build_policy_model(
     return model
 
 
-def widen_action_ffn(model: DynamicWAM, hidden: int, seed: int = 0) -> DynamicWAM:
-    """``model`` with every action block's feed-forward hidden layer widened to ``hidden``
-    units, acting exactly as before (a lever of issue 15: capacity for the action expert
-    without losing what it learnt). The old units keep their weights; each new unit has fresh
-    input weights (``seed``) and a zero output column, so it adds nothing until trained."""
-    old = model.cfg.action_ffn
-    if hidden < old:
-        raise ValueError(f"widen_action_ffn: hidden={hidden} is narrower than the model's {old}")
-    torch.manual_seed(seed)
-    wide = DynamicWAM(replace(model.cfg, action_ffn=hidden))
-    state = model.state_dict()
-    own = wide.state_dict()
-    for k, v in state.items():
-        if own[k].shape == v.shape:
-            own[k] = v
-            continue
-        if ".ffn." not in k:  # nothing but the feed-forward layers may change shape
-            raise ValueError(f"widen_action_ffn: {k} changed shape {tuple(v.shape)}")
-        w = own[k].clone()  # ffn.0 (hidden, d) and its bias (hidden,); ffn.2 (d, hidden)
-        if k.endswith("ffn.2.weight"):
-            w.zero_()
-            w[:, :old] = v
-        else:
-            w[:old] = v
-        own[k] = w
-    wide.load_state_dict(own, strict=True)
-    return wide
-
-
-def add_direct_path(model: DynamicWAM, width: int = 512, seed: int = 0) -> DynamicWAM:
-    """``model`` with the direct state-to-chunk path (``ModelConfig.action_direct`` = ``width``;
-    a lever of issue 15: an MLP of the references' kind gives the mean chunk and the flow models
-    the residual; its premise, a threefold open-loop gap to ``oracle_token``, compared two
-    datasets and did not hold on the policies' own, README "Data, samples or reading?").
-    Every trained weight carries over; the path's last layer starts at zero, so the model acts
-    exactly as before until it trains."""
-    if model.action.target_estimator is None:
-        raise ValueError("add_direct_path: the direct path reads the target token (aux_mode token)")
-    if model.cfg.action_direct:
-        raise ValueError(
-            f"add_direct_path: the model has one already (width {model.cfg.action_direct})"
-        )
-    torch.manual_seed(seed)
-    new = DynamicWAM(replace(model.cfg, action_direct=width))
-    missing, unexpected = new.load_state_dict(model.state_dict(), strict=False)
-    if unexpected or any(not k.startswith("action.direct.") for k in missing):
-        raise ValueError(f"add_direct_path: weights do not fit: {missing} {unexpected}")
-    return new
-
-
-def fit_direct_path(
-    model: DynamicWAM,
-    batcher: LatentBatcher,
-    *,
-    steps: int = 4000,
-    batch: int = 256,
-    lr: float = 1e-3,
-    held_out: float = 0.1,
-    seed: int = 0,
-    progress: bool = True,
-) -> dict:
-    """Fit ``model``'s direct path alone (``add_direct_path``) on the batcher's windows of one
-    epoch, reading the true target (what teacher forcing gives the token), as the privileged
-    references are fitted: AdamW on the masked mean squared error to the demonstrated chunks,
-    large batches, a ``held_out`` share of the episodes aside. The features are read once, so
-    the fit costs one pass of the batcher (cached latents: minutes) and then seconds per
-    thousand steps. Returns {"windows", "train_mse": [before, after], "held_out_mse": [before,
-    after]}; the model is changed in place."""
-    from tqdm.auto import tqdm
-
-    from dwamlib.train.estimator import held_out_episodes
-
-    direct = model.action.direct
-    if direct is None:
-        raise ValueError("fit_direct_path: the model has no direct path (add_direct_path)")
-    if not model.cfg.aux_target_size:
-        raise ValueError("fit_direct_path: the direct path reads the target token")
-    items = batcher.stream.global_items(0, batcher.stream.per_epoch)
-    feats, acts, masks, eps = [], [], [], []
-    for i in tqdm(range(0, len(items), 64), desc="direct windows", disable=not progress):
-        chunk = items[i : i + 64]
-        x, _, a, m = batcher.inputs(chunk)
-        feats.append(model.action.direct_features(x, batcher.aux_targets(chunk)))
-        acts.append(a)
-        masks.append(m)
-        eps.extend(e for e, _ in chunk)
-    f, a, m, ep = torch.cat(feats), torch.cat(acts), torch.cat(masks), torch.tensor(eps)
-    g = torch.Generator().manual_seed(seed)
-    val = held_out_episodes(ep, held_out, g)
-
-    def loss_of(sel):  # each window's mean over its valid actions, then over windows
-        return masked_chunk_mean((direct(f[sel]) - a[sel]).pow(2).mean(-1), m[sel])
-
-    def mse(sel):
-        with torch.no_grad():
-            return float(loss_of(sel))
-
-    before = (mse(~val), mse(val))
-    train_idx = torch.nonzero(~val).squeeze(1)
-    opt = torch.optim.AdamW(direct.parameters(), lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
-    for _ in tqdm(range(steps), desc="direct path", disable=not progress):
-        idx = train_idx[torch.randint(len(train_idx), (min(batch, len(train_idx)),), generator=g)]
-        loss = loss_of(idx)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-    return {
-        "windows": len(items),
-        "train_mse": [before[0], mse(~val)],
-        "held_out_mse": [before[1], mse(val)],
-    }
-
-
-def convert_variant(model: DynamicWAM, variant: str, *, past: bool | None = None) -> DynamicWAM:
-    """``model``'s weights serving another ablation ``variant`` (a lever of issue 15: every
-    variant fine-tuned from one trained trunk, so that the ablation compares inputs, not
-    training budgets). The video and action experts carry over (the 3D RoPE takes any number
-    of condition frames); a variant without kinematic tokens drops the kinematic module, and
-    ``static``, which has no history, drops the past head frames from the pixel estimator's
-    input (``aux_target_past``: its first convolution keeps the current frame's and the
-    coordinates' channels). ``past=False`` drops them for a variant with history too (its
-    motion then reaches the model only through the paper's flow frames and kinematic tokens);
-    ``None`` keeps what the model has; ``True`` insists on keeping them and refuses a model or
-    variant without them. Gaining what the model lacks (a kinematic module, past frames) is
-    refused: that would be a fresh module, not a conversion."""
-    src = model.cfg
-    cfg = src.with_variant(variant)
-    if past and not (src.aux_target_past and cfg.uses_flow):
-        raise ValueError(
-            f"convert_variant: past=True, but the {src.variant} model's estimator reads no past "
-            f"frames or {variant} has no history"
-        )
-    if not cfg.uses_flow or past is False:  # the estimator reads the current frame alone
-        cfg = replace(cfg, aux_target_past=False)
-    if cfg.uses_kinematic_tokens and not src.uses_kinematic_tokens:
-        raise ValueError(
-            f"convert_variant: {variant} reads kinematic tokens, the {src.variant} model has "
-            "no kinematic module to carry over"
-        )
-    if cfg.estimator_reads_latents and cfg.uses_flow != src.uses_flow:
-        raise ValueError(
-            "convert_variant: the estimator's latent branch reads every condition latent "
-            f"frame, whose number changes from {src.variant} to {variant}"
-        )
-    new = DynamicWAM(cfg)
-    own = new.state_dict()
-    state = {
-        k: v
-        for k, v in model.state_dict().items()
-        if not (k.startswith("action.kinematic.") and not cfg.uses_kinematic_tokens)
-    }
-    if _PAST_CONV in state and state[_PAST_CONV].shape != own[_PAST_CONV].shape:
-        state[_PAST_CONV] = _resize_past_channels(state[_PAST_CONV], src.history_count, 0)
-    for k, v in state.items():
-        if k not in own or own[k].shape != v.shape:
-            got = tuple(own[k].shape) if k in own else None
-            raise ValueError(f"convert_variant: {k} {tuple(v.shape)} does not fit {got}")
-    new.load_state_dict(state, strict=True)
-    return new
-
-
 def convert_history(model: DynamicWAM, history_count: int) -> DynamicWAM:
     """``model``'s weights on K = ``history_count`` history intervals at the same stride (the
     motion sweep's K2 / K8 on a trained policy, issue 15: another K without training from
     scratch). Only two tensors depend on K; both index the intervals oldest first, so the K'
     newest intervals keep their weights: the kinematic tokens' interval-position embeddings
     (the intervals a longer history adds, further back, start from the oldest one's) and, with
-    ``aux_target_past``, the pixel estimator's first convolution over the past head frames
-    (a longer history's extra frames start at zero weight, so the estimator reads exactly what
-    it read before; a shorter one drops the oldest frames' channels, as if they were grey). The
-    3D RoPE takes the other number of condition latent frames (K 8 -> 3). An estimator branch
-    on every condition latent frame (``aux_target_latents``) is refused when that number
-    changes: its input layer would be another layer."""
+    an estimator, its first convolution over the history frames (a longer history's extra
+    frames start at zero weight, so the estimator reads exactly what it read before; a shorter
+    one drops the oldest frames' channels, as if they were grey) and the columns of its head
+    that read the descriptors. The 3D RoPE takes the other number of condition latent frames
+    (K 8 -> 3)."""
     src = model.cfg
     if not src.uses_flow:
         raise ValueError(f"convert_history: the {src.variant} model has no history to resize")
     if history_count < 1:
         raise ValueError(f"convert_history: history_count must be >= 1, got {history_count}")
     cfg = src.with_history(history_count)
-    if src.estimator_reads_latents and cfg.condition_latent_frames != src.condition_latent_frames:
-        raise ValueError(
-            "convert_history: the estimator's latent branch reads every condition latent frame, "
-            f"{src.condition_latent_frames} at K {src.history_count}, "
-            f"{cfg.condition_latent_frames} at K {history_count}"
-        )
     k0, k1 = src.history_count, history_count
     new = DynamicWAM(cfg)
     state = model.state_dict()
@@ -604,10 +432,10 @@ def convert_history(model: DynamicWAM, history_count: int) -> DynamicWAM:
     return new
 
 
-# The pixel estimator's first convolution: the one tensor whose input channels count past frames.
+# The estimator's first convolution: the one tensor whose input channels count history frames.
 _PAST_CONV = "action.target_estimator.pixel_net.0.weight"
-# The pixel head's first layer: its last inputs are the K intervals' descriptors (``aux_target
-# _motion`` on a kinematic variant), ``kinematic_input``'s (K, 12 + 2) flattened oldest first.
+# The estimator head's first layer: its last inputs are the K intervals' descriptors (a
+# kinematic variant's), ``kinematic_input``'s (K, 12 + 2) flattened oldest first.
 _KIN_IN = "action.target_estimator.pixel_mlp.0.weight"
 
 
@@ -644,30 +472,20 @@ def train_policy(
     model: DynamicWAM,
     lambda_anneal_steps: int = 100,
     video_lr_ratio: float = 0.2,
-    lambda_aux: float = 0.1,
+    lambda_estimate: float = 0.1,
     teacher_noise: float | None = None,
-    teacher_blind_start: bool = False,
-    gripper_weight: float = 1.0,
     resume: bool = True,
 ) -> DynamicWAM:
-    """Stage 2 (video frozen, lambda_v = 0) or Stage 3 (joint) for one variant. A model with an
-    auxiliary target head (``ModelConfig.aux_target_size``) also regresses the target's state
-    relative to the grip point, weighted ``lambda_aux``. With ``teacher_noise`` (a std in
-    standardised units) a model with the target token reads the true target state plus
-    N(0, teacher_noise^2) instead of its estimate while it trains (teacher forcing; the
-    estimator learns from the auxiliary loss alone), so the action expert learns to act on
-    where the target is; inference still reads the estimate. With ``teacher_blind_start``
-    the token's velocity is the estimator's own (detached) wherever a history interval of the
-    window is invalid (an episode's first queries, before the history exists): no estimator
-    can know the velocity there, so the action expert learns those queries as it will meet
-    them instead of acting on a velocity it will not have. ``gripper_weight`` weighs the
-    gripper channel of the action loss against each joint (``DynamicWAM.loss``)."""
-    check_gripper_weight(gripper_weight)  # a bad weight is named before any work
-    if teacher_blind_start and teacher_noise is None:
-        raise ValueError("teacher_blind_start changes teacher forcing: give teacher_noise too")
+    """Stage 2 (video frozen, lambda_v = 0) or Stage 3 (joint) for one variant. A model with a
+    target estimator (``ModelConfig.estimator``) also regresses the target's state relative to
+    the grip point, weighted ``lambda_estimate``. With ``teacher_noise`` (a std in
+    standardised units) its state token reads the true target state plus N(0, teacher_noise^2)
+    instead of the estimate while it trains (teacher forcing; the estimator learns from its own
+    loss alone), so the action expert learns to act on where the target is; inference still
+    reads the estimate."""
     if teacher_noise is not None:
         if model.action.target_estimator is None:
-            raise ValueError("teacher_noise needs a model with the target token (aux_mode token)")
+            raise ValueError("teacher_noise needs a model with a target estimator")
         if not (teacher_noise >= 0):
             raise ValueError(f"teacher_noise must be a std >= 0, got {teacher_noise!r}")
     if stage not in (2, 3):
@@ -690,17 +508,15 @@ def train_policy(
         sl = local_slice(cfg.batch_size, rank, world)
         items = batcher.step_items(step * cfg.grad_accum + micro, cfg.batch_size, rank, world)
         x, fut, actions, mask = batcher.inputs(items, variant)
-        aux = batcher.aux_targets(items) if mcfg.aux_target_size else None
+        target = batcher.target_states(items) if mcfg.estimator is not None else None
         noise = tuple(
             n[sl] for n in draw_noise(mcfg, cfg.batch_size, step_generator(cfg.seed, step, micro))
         )
         lv = 0.0 if stage == 2 else lambda_v(step, lambda_anneal_steps)
-        token = own_velocity = None
+        token = None
         if teacher_noise is not None:  # the true target, noised, from its own stream
             g = step_generator(cfg.seed, step, micro, salt=1)
-            token = aux + teacher_noise * torch.randn(aux.shape, generator=g)
-            if teacher_blind_start:  # a window whose history is incomplete
-                own_velocity = ~x.interval_valid.all(dim=-1)
+            token = target + teacher_noise * torch.randn(target.shape, generator=g)
         out = model.loss(
             x,
             fut,
@@ -708,11 +524,9 @@ def train_policy(
             mask,
             lambda_v=lv,
             noise=noise,
-            aux_target=aux,
-            lambda_aux=lambda_aux,
+            target=target,
+            lambda_estimate=lambda_estimate,
             token_target=token,
-            own_velocity=own_velocity,
-            gripper_weight=gripper_weight,
         )
         out["lambda_v"] = torch.tensor(lv)
         return out
@@ -736,8 +550,6 @@ def train_policy(
             "history": trainer.history,
             "fingerprint": batcher.ds.fingerprint(),
             **({} if teacher_noise is None else {"teacher_noise": teacher_noise}),
-            **({"teacher_blind_start": True} if teacher_blind_start else {}),
-            **({} if gripper_weight == 1.0 else {"gripper_weight": gripper_weight}),
         },
     )
     return model
@@ -745,10 +557,8 @@ def train_policy(
 
 __all__ = [
     "TrainConfig",
-    "add_direct_path",
     "build_policy_model",
     "distill",
-    "fit_direct_path",
     "load_vae",
     "load_video_expert",
     "reconstruction_metrics",

@@ -277,11 +277,9 @@ def test_an_added_camera_joins_the_episodes_and_keeps_their_digests(dataset_dir,
         ep1.images["wrist"], rerender(ep0, "wrist", ep0.images["head"].shape[1:3])
     )
     assert not np.array_equal(ep1.images["wrist"][0], ep1.images["head"][0])
-    b = make_batch(both, [(1, 3), (0, 2)], BatchConfig(wrist=True))
-    np.testing.assert_array_equal(b["wrist"][0], ep1.images["wrist"][3])
-    assert "wrist" not in make_batch(both, [(1, 3)])
-    with pytest.raises(ValueError, match="no wrist camera frames.*add-camera wrist"):
-        make_batch(src, [(1, 3)], BatchConfig(wrist=True))
+    b = make_batch(both, [(1, 3), (0, 2)], BatchConfig(cameras=("head", "wrist")))
+    np.testing.assert_array_equal(b["images"][0, 1], ep1.images["wrist"][3])
+    assert make_batch(both, [(1, 3)])["images"].shape[1] == 1  # the head alone by default
     # resumed: nothing rendered again; a recorded camera is not added again
     assert add_cameras(dataset_dir, out, ("wrist",), progress=False)["rendered"] == 0
     with pytest.raises(ValueError, match="records the cameras"):

@@ -64,9 +64,9 @@ def test_cli_offers_exactly_the_registrys_experiments(capsys):
     """``experiment NAME`` offers ``dwamlib.choices.EXPERIMENT_NAMES``, the registry's names in
     its order (checked again when the registry is imported), and refuses another name."""
     from dwamlib.choices import EXPERIMENT_NAMES, check_names
-    from dwamlib.eval.experiments import EXPERIMENTS
+    from dwamlib.eval.experiments import DIAGNOSTICS, EXPERIMENTS
 
-    assert tuple(EXPERIMENTS) == EXPERIMENT_NAMES
+    assert (*EXPERIMENTS, *DIAGNOSTICS) == EXPERIMENT_NAMES
     for name in EXPERIMENT_NAMES:
         assert _parser().parse_args(["experiment", name, "--runs", "r", "--out", "o"]).name == name
     with pytest.raises(SystemExit):

@@ -68,10 +68,10 @@ def test_each_variant_reads_its_own_motion_channels_and_nothing_else():
         "static": ("none", 0),  # no motion input at all
         "rgb_history": ("rgb", 0),  # the control's channel is the raw past frames
     }
-    cfg = model_config(r, "full", 4)
-    assert not (cfg.aux_target_past or cfg.aux_target_latents or cfg.aux_target_state)
-    with pytest.raises(ValueError, match="aux_target_motion"):
-        replace(cfg, aux_target_past=True)
+    assert all(model_config(r, v, 4).estimator == "motion" for v in channels)
+    # the past-frame extension reads raw past head frames, the renderings' place
+    past = replace(model_config(r, "full", 4), estimator="past")
+    assert (past.estimator_history, past.estimator_kinematics) == ("rgb", 0)
 
 
 def test_the_kinematic_input_masks_as_the_kinematic_tokens_do():
@@ -130,7 +130,7 @@ def test_full_acts_on_past_frames_only_through_the_renderings_and_descriptors():
 
 
 def test_the_past_frame_extension_does_read_the_raw_frames():
-    policy = _live_policy(aux_target_motion=False, aux_target_past=True)
+    policy = _live_policy(estimator="past")
     frame, obs = _observation(policy)
     assert obs.past_rgb is not None
     chunk = _chunk(policy, frame, obs)
@@ -174,7 +174,7 @@ def test_the_quick_recipe_builds_every_step_and_a_second_run_redoes_none(tmp_pat
         sel = json.loads((out / v / "select" / "done.json").read_text())["result"]
         assert policy.inference == InferenceConfig(**sel["chosen"])  # acts as it was chosen
         assert policy.hold_start == 0.4 and sel["seeds"][0] == 11_000  # validation seeds
-        assert policy.cfg.aux_target_motion and policy.cfg.variant == v
+        assert policy.cfg.estimator == "motion" and policy.cfg.variant == v
         est = json.loads((out / v / "estimator" / "done.json").read_text())["result"]
         assert est["rounds"][0]["rollouts"]["seeds"] == 20_000
     # the estimator was fitted: its weights moved from the Stage-3 policy's

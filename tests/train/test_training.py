@@ -276,107 +276,11 @@ def test_bf16_autocast_trains(batcher, tmp_path):
     assert next(model.parameters()).dtype == torch.float32  # master weights stay float32
 
 
-def test_a_widened_action_ffn_acts_as_before_and_then_learns(batcher):
-    widen_action_ffn = stages.widen_action_ffn
-    torch.manual_seed(0)
-    base = DynamicWAM(batcher.cfg).eval()
-    torch.nn.init.normal_(base.action.head.weight, std=0.2)  # a head that is not silent
-    wide = widen_action_ffn(base, 4 * batcher.cfg.action_ffn).eval()
-    assert wide.cfg.action_ffn == 4 * batcher.cfg.action_ffn
-    assert wide.action.blocks[0].ffn[0].out_features == 4 * batcher.cfg.action_ffn
-    x, fut, act, mask = batcher.inputs([(0, 5), (1, 9)])
-    s = torch.full((2,), 0.5)
-    torch.testing.assert_close(wide(x, fut, s, act, s).u_action, base(x, fut, s, act, s).u_action)
-    torch.testing.assert_close(wide.video.state_dict(), base.video.state_dict())
-    # the new units start silent but not dead: one step of the action loss moves their outputs
-    wide.train()
-    out = wide.loss(x, fut, act, mask, lambda_v=0.0, generator=torch.Generator().manual_seed(0))
-    out["loss"].backward()
-    old = batcher.cfg.action_ffn
-    assert wide.action.blocks[0].ffn[2].weight.grad[:, old:].abs().sum() > 0
-    with pytest.raises(ValueError, match="narrower"):
-        widen_action_ffn(base, old // 2)
-
-
-def test_the_direct_path_fitted_alone_learns_the_chunks_and_nothing_else(batcher):
-    from dataclasses import replace
-
-    cfg = replace(batcher.cfg, aux_target_size=6, aux_target_mode="token")
-    torch.manual_seed(0)
-    model = stages.add_direct_path(DynamicWAM(cfg), 64)
-    before = {k: v.clone() for k, v in model.state_dict().items()}
-    rep = stages.fit_direct_path(model, batcher, steps=150, batch=32, lr=3e-3, progress=False)
-    assert rep["windows"] == batcher.stream.per_epoch
-    assert rep["train_mse"][1] < 0.5 * rep["train_mse"][0]  # from zero to the chunks
-    after = model.state_dict()
-    changed = {k for k in after if not torch.equal(after[k], before[k])}
-    assert changed and all(k.startswith("action.direct.") for k in changed)
-    with pytest.raises(ValueError, match="no direct path"):
-        stages.fit_direct_path(DynamicWAM(cfg), batcher, steps=1)
-
-
 def pixel_estimator_cfg(cfg):
-    """``cfg`` with L18's target estimator: a token from the pixels and the K past head frames."""
+    """``cfg`` with the past-frame extension's estimator: the frame and the K past head frames."""
     from dataclasses import replace
 
-    return replace(
-        cfg,
-        aux_target_size=6,
-        aux_target_mode="token",
-        aux_target_latents=False,
-        aux_target_pixels=True,
-        aux_target_past=True,
-    )
-
-
-def test_convert_variant_carries_the_trunk_and_drops_what_the_variant_lacks(batcher):
-    cfg = pixel_estimator_cfg(batcher.cfg)
-    torch.manual_seed(0)
-    full = DynamicWAM(cfg).eval()
-    torch.nn.init.normal_(full.action.target_estimator.pixel_mlp[-1].weight, std=0.2)
-    static = stages.convert_variant(full, "static").eval()
-    assert static.cfg.variant == "static" and not static.cfg.aux_target_past
-    assert static.action.kinematic is None
-    torch.testing.assert_close(static.video.state_dict(), full.video.state_dict())
-    # the static estimator on the current frame = the full one with grey (zero after centring)
-    # past frames: the past channels were cut, nothing else
-    fh, fw = cfg.frame_size
-    cur = torch.rand(2, 3, fh, fw)
-    past = torch.full((2, 3 * cfg.history_count, fh, fw), 0.5)
-    state = torch.randn(2, cfg.state_size)
-    lat = torch.zeros(2, cfg.latent_channels, 1, *cfg.latent_grid)
-    want = full.action.target_estimator(lat, None, state, torch.cat([cur, past], 1))
-    got = static.action.target_estimator(lat, None, state, cur)
-    assert want.abs().sum() > 0
-    torch.testing.assert_close(got, want)
-    # kinematic_only keeps every weight; a module the model lacks is refused
-    kin = stages.convert_variant(full, "kinematic_only")
-    torch.testing.assert_close(kin.state_dict(), full.state_dict())
-    # past=False: a variant with history whose estimator no longer reads the past frames
-    blind = stages.convert_variant(full, "full", past=False).eval()
-    assert blind.cfg.uses_flow and not blind.cfg.aux_target_past
-    assert blind.action.kinematic is not None
-    lat_h = torch.zeros(2, cfg.latent_channels, cfg.condition_latent_frames, *cfg.latent_grid)
-    torch.testing.assert_close(blind.action.target_estimator(lat_h, None, state, cur), want)
-    with pytest.raises(ValueError, match="past"):
-        stages.convert_variant(full, "static", past=True)
-    with pytest.raises(ValueError, match="kinematic"):
-        stages.convert_variant(static, "full")
-    # the latent branch fixes the number of condition latent frames: refused across history,
-    # but a model with no estimator at all converts whatever its aux_target_latents flag says
-    from dataclasses import replace
-
-    with pytest.raises(ValueError, match="latent branch"):
-        stages.convert_variant(DynamicWAM(replace(cfg, aux_target_latents=True)), "static")
-    bare = replace(
-        cfg,
-        aux_target_size=0,
-        aux_target_latents=True,
-        aux_target_pixels=False,
-        aux_target_past=False,
-    )
-    assert bare.aux_target_latents and not bare.estimator_reads_latents
-    assert stages.convert_variant(DynamicWAM(bare), "static").cfg.variant == "static"
+    return replace(cfg, estimator="past")
 
 
 def test_convert_history_keeps_the_newest_intervals_weights(batcher):
@@ -402,11 +306,9 @@ def test_convert_history_keeps_the_newest_intervals_weights(batcher):
     # show; K 2 reads the 2 newest as K 4 did with the 2 oldest grey (zero after centring)
     fh, fw = cfg.frame_size
     cur, past = torch.rand(2, 3, fh, fw), torch.rand(2, 3 * 4, fh, fw)
-    state = torch.randn(2, cfg.state_size)
-    lat = torch.zeros(2, cfg.latent_channels, 1, *cfg.latent_grid)
 
     def est(model, *frames):
-        return model.action.target_estimator(lat, None, state, torch.cat(frames, 1))
+        return model.action.target_estimator(torch.cat(frames, 1))
 
     want = est(four, cur, past)
     assert want.abs().sum() > 0
@@ -429,20 +331,27 @@ def test_convert_history_keeps_the_newest_intervals_weights(batcher):
     s = torch.full((b,), 0.5)
     assert torch.isfinite(eight(x8, fut, s, act, s).u_action).all()
     with pytest.raises(ValueError, match="no history"):
-        stages.convert_history(stages.convert_variant(four, "static"), 8)
-    with pytest.raises(ValueError, match="latent branch"):
-        stages.convert_history(DynamicWAM(replace(cfg, aux_target_latents=True)), 8)
+        stages.convert_history(DynamicWAM(replace(cfg, variant="static")), 8)
 
 
-def test_a_gripper_weight_travels_with_the_policy_and_a_bad_one_is_refused(batcher, tmp_path):
-    from dwamlib.policy import Policy
+def test_convert_history_keeps_the_descriptor_columns_of_the_newest_intervals(batcher):
+    """The full variant's estimator reads the K intervals' descriptors (oldest first) after its
+    pixels: K 8 reads the 4 newest as K 4 did whatever the 4 older ones say."""
+    from dataclasses import replace
 
-    def run(name, weight):
-        kw = dict(variant="full", stage=2, model=fresh_model(), gripper_weight=weight)
-        stages.train_policy(batcher, tmp_path / name, tc(2), **kw)
+    from dwamlib.model.dynamicwam import kinematic_input
 
-    with pytest.raises(ValueError, match="gripper_weight"):
-        run("bad", 0.0)
-    assert not (tmp_path / "bad").exists()  # refused before any work
-    run("g", 4.0)
-    assert Policy.load(tmp_path / "g" / "policy").meta["gripper_weight"] == 4.0
+    torch.manual_seed(0)
+    four = DynamicWAM(replace(batcher.cfg, estimator="motion")).eval()
+    torch.nn.init.normal_(four.action.target_estimator.pixel_mlp[-1].weight, std=0.2)
+    eight = stages.convert_history(four, 8).eval()
+    fh, fw = four.cfg.frame_size
+    cur, flow = torch.rand(2, 3, fh, fw), torch.rand(2, 3 * 4, fh, fw)
+    feats, valid = torch.randn(2, 4, 12), torch.ones(2, 4, dtype=torch.bool)
+    kin4 = kinematic_input(feats, valid, valid)
+    want = four.action.target_estimator(torch.cat([cur, flow], 1), kin4)
+    older = kinematic_input(torch.randn(2, 4, 12), valid, valid)
+    image8 = torch.cat([cur, torch.rand(2, 3 * 4, fh, fw), flow], 1)
+    got = eight.action.target_estimator(image8, torch.cat([older, kin4], 1))
+    assert want.abs().sum() > 0
+    torch.testing.assert_close(got, want)

@@ -17,7 +17,14 @@ Each experiment is a module with
     sweep       the full variant per motion setting (K, Delta, rendering scale)
     rgb         the RGB-history control against flow_only
 
-Adding an experiment is adding a module and a line to ``EXPERIMENTS``.
+``DIAGNOSTICS`` are experiments of the same form on the full policy that ``reproduce`` leaves
+out (the ``experiment`` command runs them; notebook 11 reads their results):
+
+    estimate    the target estimate's closed-loop error, and success with the truth instead
+    open_loop   the open-loop joint error on training and validation windows
+    grasp       when and how far from the target the gripper first shuts, beside the expert
+
+Adding an experiment is adding a module and a line to ``EXPERIMENTS`` (or ``DIAGNOSTICS``).
 """
 
 from __future__ import annotations
@@ -28,8 +35,11 @@ from types import ModuleType
 from dwamlib.choices import EXPERIMENT_NAMES, check_names
 from dwamlib.eval.experiments import (
     ablation,
+    estimate,
     execution,
+    grasp,
     latency,
+    open_loop,
     references,
     rgb,
     sweep,
@@ -98,13 +108,23 @@ EXPERIMENTS: dict[str, Experiment] = {
         Experiment("sweep", sweep, "motion-setting sweep", "sweep", "sweep_trials", "sweep_tasks"),
     )
 }
-check_names("eval.experiments.EXPERIMENTS", EXPERIMENTS, EXPERIMENT_NAMES)  # the CLI's choices
+DIAGNOSTICS: dict[str, Experiment] = {
+    e.name: e
+    for e in (
+        Experiment("estimate", estimate, "the target estimate and the truth instead", "estimate"),
+        Experiment("open_loop", open_loop, "open-loop error on demonstration windows", "open_loop"),
+        Experiment("grasp", grasp, "the first closing of the gripper", "grasp"),
+    )
+}
+# the CLI's choices
+check_names("eval.experiments.EXPERIMENTS", {**EXPERIMENTS, **DIAGNOSTICS}, EXPERIMENT_NAMES)
 
 
 def get_experiment(name: str) -> Experiment:
-    if name not in EXPERIMENTS:
-        raise KeyError(f"unknown experiment {name!r}; experiments: {list(EXPERIMENTS)}")
-    return EXPERIMENTS[name]
+    every = {**EXPERIMENTS, **DIAGNOSTICS}
+    if name not in every:
+        raise KeyError(f"unknown experiment {name!r}; experiments: {list(every)}")
+    return every[name]
 
 
-__all__ = ["EXPERIMENTS", "VARIANTS", "Experiment", "get_experiment"]
+__all__ = ["DIAGNOSTICS", "EXPERIMENTS", "VARIANTS", "Experiment", "get_experiment"]

@@ -1,7 +1,7 @@
 """Experiment ``references``: the reference policies on the ablation's protocol.
 
 ``oracle_state`` (the privileged-state ceiling of the demonstrations), its motion-blind twin
-``oracle_state_no_velocity``, ``oracle_token`` (what DynamicWAM's target-estimate token carries)
+``oracle_state_no_velocity``, ``oracle_token`` (what DynamicWAM's target estimate carries)
 and plain image behaviour cloning ``bc_image``
 (``dwamlib.baselines``), trained on the same demonstrations and evaluated on the same seeds,
 clock and execution as the four variants, so their rows stand above and below them.
