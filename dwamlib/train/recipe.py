@@ -15,6 +15,8 @@ resumes from its last checkpoint, an estimator round from its saved rollouts)::
                                of the policy's own rollouts (DAgger for the estimator alone)
     out/<variant>/select       the inference settings chosen on validation seeds
     out/<variant>/policy       the product: weights + the chosen ``InferenceConfig``
+    out/full_past/...          the past-frame extension: full's Stage-3 weights with an
+                               estimator of the raw past head frames, fitted and selected alike
     out/log.jsonl              one line per finished step with its wall time
 
 Motion reaches a variant only through its own channels (paper "History-Flow Conditioning" and
@@ -24,6 +26,11 @@ kinematic tokens, and the target estimator reads the same and nothing else
 control, whose channel they are. The target estimator and its token are a deviation from the
 paper (the lever study's; ``docs/levers.md``): the action expert reads where the estimator puts
 the target, trained with the true target in its token (teacher forcing).
+
+The extension ``full_past`` (``EXTENSIONS``) is the row that shows what motion from outside the
+paper's channels adds: the full variant's action and video experts as trained, their estimator
+replaced by one that reads the current frame and the K raw past head frames (the lever study's
+L18 estimator), fitted and selected as the variants' are.
 
 ``Recipe.quick()`` is the same code path at toy size (the tests run it end to end).
 """
@@ -45,6 +52,9 @@ from dwamlib.utils.io import atomic_write_json
 REPO = Path(__file__).resolve().parents[2]
 LEVEL1 = ("line_car", "line_tennis", "line_cube", "line_rat")  # the quick size's tasks
 SHIPPED_VAE, SHIPPED_TEACHER = REPO / "data" / "vae", REPO / "data" / "teacher"
+# the extensions beside the variants: name -> (the variant whose Stage-3 weights it starts from,
+# what its estimator reads, ``ModelConfig.estimator``)
+EXTENSIONS = {"full_past": ("full", "past")}
 
 
 def _train(steps: int, lr: float, batch: int = 16, ema: float = 0.0, **kw) -> TrainConfig:
@@ -174,6 +184,8 @@ class Recipe:
     selection: SelectionRecipe = SelectionRecipe()
     sweep: SweepRecipe = SweepRecipe()
     variants: tuple[str, ...] = ("full", "flow_only", "kinematic_only", "static")
+    # built where their base variant is (``EXTENSIONS``)
+    extensions: tuple[str, ...] = ("full_past",)
     preset: str = DEFAULT_PRESET
     workers: int | None = None  # collection and evaluation processes (None: all cores)
 
@@ -183,7 +195,9 @@ class Recipe:
         bad = [v for v in self.variants if v not in VARIANTS + ("rgb_history",)]
         if bad or not self.variants:
             raise ValueError(f"Recipe.variants: unknown or none {bad}; variants: {VARIANTS}")
-
+        bad = [e for e in self.extensions if e not in EXTENSIONS]
+        if bad:
+            raise ValueError(f"Recipe.extensions: unknown {bad}; extensions: {list(EXTENSIONS)}")
         if not (self.teacher_noise >= 0):
             raise ValueError(f"Recipe.teacher_noise must be a std >= 0, got {self.teacher_noise!r}")
 
@@ -395,6 +409,9 @@ def run_recipe(
     policies = {}
     for v in variants:
         policies[v] = str(_variant(recipe, steps, train, vae, video, v, tasks))
+    for name in recipe.extensions:
+        if EXTENSIONS[name][0] in variants:
+            policies[name] = str(_extension(recipe, steps, train, name, tasks))
     atomic_write_json(out / "policies.json", policies)
     return policies
 
@@ -477,6 +494,44 @@ def _variant(recipe: Recipe, steps: Steps, train, vae, video, variant: str, task
     steps.run(f"{variant}/estimator", lambda f: _estimator(recipe, f, train, tasks))
     steps.run(f"{variant}/select", lambda f: _select(recipe, f, variant, tasks))
     return out / variant / "policy"
+
+
+def _extension(recipe: Recipe, steps: Steps, train, name: str, tasks) -> Path:
+    """An extension (``EXTENSIONS``): its base variant's Stage-3 policy with another estimator,
+    zero-started, then the estimator's fit and the selection as a variant's; its policy
+    folder."""
+    base, reads = EXTENSIONS[name]
+    out = steps.out
+
+    def stage3(folder):
+        from dwamlib.policy import Policy
+
+        src = Policy.load(out / base / "stage3" / "policy")
+        swapped = swap_estimator(src, reads)
+        swapped.meta.update(extension=name, stage3_of=base)
+        swapped.save(folder / "policy")
+        return {"policy": str(folder / "policy"), "from": base, "estimator": reads}
+
+    steps.run(f"{name}/stage3", stage3)
+    steps.run(f"{name}/estimator", lambda f: _estimator(recipe, f, train, tasks))
+    steps.run(f"{name}/select", lambda f: _select(recipe, f, name, tasks))
+    return out / name / "policy"
+
+
+def swap_estimator(policy, reads: str):
+    """``policy`` with a new, zero-started target estimator that reads ``reads``
+    (``ModelConfig.estimator``), every other weight (the state token's input from it too)
+    as it was: it acts as ``policy`` would with an estimate of zero until the estimator is
+    fitted."""
+    from dwamlib.model.dynamicwam import DynamicWAM
+
+    model = DynamicWAM(replace(policy.cfg, estimator=reads))
+    prefix = "action.target_estimator."
+    own = model.state_dict()
+    kept = {k: v for k, v in policy.model.state_dict().items() if not k.startswith(prefix)}
+    own.update(kept)
+    model.load_state_dict(own, strict=True)
+    return policy.with_model(model)
 
 
 def _fixed_windows(recipe: Recipe, out: Path) -> dict:

@@ -269,7 +269,7 @@ def test_a_foreign_v3_dataset_imports_and_the_recipe_trains_on_it(demos, tmp_pat
     assert res.returncode == 0, res.stderr[-3000:]
     log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     assert log[0]["step"] == "demos" and log[0]["result"]["source"] == str(data.resolve())
-    assert [e["step"] for e in log][-1] == "full/select"
+    assert "full/select" in [e["step"] for e in log] and log[-1]["step"] == "full_past/select"
     history = json.loads((out / "full" / "stage2" / "history.json").read_text())
     losses = [h["loss"] for h in history if "loss" in h]
     assert losses and all(np.isfinite(losses))

@@ -167,7 +167,7 @@ def test_the_quick_recipe_builds_every_step_and_a_second_run_redoes_none(tmp_pat
     per_variant = ["latents", "stage2", "stage3", "estimator", "select"]
     assert steps == ["demos", "vae", "teacher", "distill"] + [
         f"{v}/{s}" for v in ("full", "static") for s in per_variant
-    ]
+    ] + [f"full_past/{s}" for s in ("stage3", "estimator", "select")]
     assert all(e["seconds"] >= 0 for e in log)
     for v in ("full", "static"):
         policy = Policy.load(out / v / "policy")
@@ -181,6 +181,14 @@ def test_the_quick_recipe_builds_every_step_and_a_second_run_redoes_none(tmp_pat
     s3 = Policy.load(out / "full" / "stage3" / "policy").model.action.target_estimator
     fin = Policy.load(out / "full" / "policy").model.action.target_estimator
     assert not torch.equal(s3.pixel_mlp[-1].weight, fin.pixel_mlp[-1].weight)
+    # the extension: full's experts as trained, its own estimator of the raw past frames
+    past = Policy.load(out / "full_past" / "policy")
+    assert past.cfg.estimator == "past" and past.cfg.variant == "full"
+    assert past.meta["stage3_of"] == "full" and past.inference.hold_start == 0.4
+    full3 = Policy.load(out / "full" / "stage3" / "policy").model.state_dict()
+    for k, v in Policy.load(out / "full_past" / "stage3" / "policy").model.state_dict().items():
+        if not k.startswith("action.target_estimator."):
+            assert torch.equal(v, full3[k]), k
     stamp = (out / "full" / "stage3" / "policy" / "weights.safetensors").stat().st_mtime_ns
     again = subprocess.run(_recipe_cmd(out), capture_output=True, text=True, timeout=900)
     assert again.returncode == 0, again.stderr[-3000:]

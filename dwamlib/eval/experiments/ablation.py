@@ -2,8 +2,10 @@
 
 static, flow_only, kinematic_only and full on the 12 tasks under the synchronous protocol (the
 world frozen while the policy infers, 16 actions per query); the paper: 22.7 / 27.2 / 30.5 /
-38.2 % on DOMINO, 25.0 / 36.25 / 40.0 / 46.67 % in the real world. ``run_sync`` is the protocol
-itself, shared by the RGB control and the motion sweep.
+38.2 % on DOMINO, 25.0 / 36.25 / 40.0 / 46.67 % in the real world. Where a recipe folder built
+them, its extension rows join the table (``full_past``: full with an estimator of the raw past
+frames, motion from outside the paper's channels), each with its sign test against full.
+``run_sync`` is the protocol itself, shared by the RGB control and the motion sweep.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from dwamlib.eval.protocol import Protocol
 from dwamlib.eval.rollout import EvalConfig, evaluate, summarise
 from dwamlib.eval.tables import Column, success_table
 from dwamlib.model.config import VARIANTS
+from dwamlib.train.recipe import EXTENSIONS
 from dwamlib.utils.stats import paired_outcomes
 
 PAPER = {  # SR %: (DOMINO, real world)
@@ -82,6 +85,10 @@ def inputs(runs: Path) -> dict:
     found = {v: p for v, p in policy_dirs(runs).items() if (p / "weights.safetensors").exists()}
     if not found:
         raise FileNotFoundError(f"no trained policies under {runs} (<variant>_s3/policy)")
+    for name in EXTENSIONS:  # a recipe's extension rows beside the variants, where built
+        p = Path(runs) / name / "policy"
+        if (p / "weights.safetensors").exists():
+            found[name] = p
     return {"policies": found}
 
 
@@ -128,7 +135,7 @@ def summary(result: dict) -> dict:
 def figure(result: dict):
     from matplotlib.figure import Figure
 
-    names = [v for v in VARIANTS if v in result] or list(result)
+    names = [v for v in VARIANTS if v in result] + [n for n in result if n not in VARIANTS]
     sr = [result[v]["sr"] for v in names]
     err = np.array(
         [
