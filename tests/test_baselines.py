@@ -167,7 +167,7 @@ def test_reference_open_loop_error_is_the_mean_joint_error_on_the_shared_windows
 
 
 def test_a_reference_past_the_start_hold_skips_its_steps_and_keeps_its_hold(demos, tmp_path):
-    from dwamlib.deploy.core import hold_ticks
+    from dwamlib.deploy.executor import hold_ticks
     from dwamlib.fr3 import CONTROL_DT
 
     steps = load_steps(demos)

@@ -46,9 +46,9 @@ def _policy():
 
 
 def _alone(policy, queries: int) -> float:
-    from dwamlib.deploy.core import _probe_observation
+    from dwamlib.deploy.executor import probe_observation
 
-    images, state, motion = _probe_observation(policy)
+    images, state, motion = probe_observation(policy)
     out = []
     for i in range(queries + 1):
         t0 = time.perf_counter()

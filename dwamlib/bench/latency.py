@@ -120,7 +120,7 @@ def run(
     print(f"  total per query                    {_summary(parts['total'])}")
     print(f"  denoising, uncached (full forward every step) {_summary(parts['uncached'])}")
     print(f"  uncached / cached = {ratio:.2f}x   (paper: 550 -> 173.7 ms, 3.2x)")
-    from dwamlib.deploy.core import measure_guided_cost
+    from dwamlib.deploy.executor import measure_guided_cost
     from dwamlib.rtc import RTCConfig
 
     res["guided_cost"] = measure_guided_cost(pol, repeats=3 if quick else 10)

@@ -28,7 +28,7 @@ from collections import deque
 import numpy as np
 import torch
 
-from dwamlib.deploy.core import hold_ticks
+from dwamlib.deploy.executor import hold_ticks
 from dwamlib.fr3 import ACTION_DIM, CONTROL_DT
 from dwamlib.rtc import RTCConfig, make_prefix
 

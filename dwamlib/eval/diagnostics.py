@@ -173,7 +173,7 @@ def _sync_episode(
     returns the result and the environment's ``close_events``."""
     import torch
 
-    from dwamlib.deploy.core import simulate_execution
+    from dwamlib.deploy.simulated import simulate_execution
     from dwamlib.sim import make_env
 
     env = make_env(

@@ -121,7 +121,7 @@ def _load(folder: str, num_steps: int | None = None):
 
 def run_trial(job: tuple) -> dict:
     """One episode: job = (name, policy folder, task, seed, EvalConfig as dict)."""
-    from dwamlib.deploy.core import simulate_execution
+    from dwamlib.deploy.simulated import simulate_execution
     from dwamlib.sim import make_env
 
     name, folder, task, seed, cfgd = job

@@ -4,7 +4,7 @@ the runtime hands the policy every view it reads, and the layout survives a chec
 import numpy as np
 import pytest
 
-from dwamlib.deploy.core import sim_observation, simulate_execution
+from dwamlib.deploy.simulated import sim_observation, simulate_execution
 from dwamlib.model import ModelConfig
 from dwamlib.policy import Policy
 from dwamlib.sim import make_env

@@ -730,7 +730,7 @@ def test_a_trial_file_line_that_is_not_a_trial_is_run_again(tmp_path):
 
 
 def test_a_chunk_of_the_wrong_shape_is_refused_on_delivery_and_never_queued():
-    from dwamlib.deploy.core import ChunkExecutor
+    from dwamlib.deploy.executor import ChunkExecutor
 
     ex = ChunkExecutor("rtc")
     assert ex.deliver(np.zeros((16, 7)), 0) is None  # one joint short

@@ -49,7 +49,7 @@ def guided_cost_of(
     instead of measuring again (a resumed evaluation keeps its configuration)."""
     import torch
 
-    from dwamlib.deploy.core import measure_guided_cost
+    from dwamlib.deploy.executor import measure_guided_cost
     from dwamlib.eval.rollout import load_any_policy
     from dwamlib.rtc import RTCConfig
 
