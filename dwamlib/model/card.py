@@ -25,8 +25,8 @@ from dwamlib.utils.io import atomic_write_json, atomic_write_text
 
 CONFIG, CARD = "config.json", "README.md"
 
-# what every dwamlib build replaces of the paper's system (the README's "what stands in for
-# what"), and the variant-specific deviations below
+# what every dwamlib build replaces of the paper's system (the README's "What stands in for the
+# paper's parts"), and the variant-specific deviations below
 SUBSTITUTIONS = (
     "The frozen video VAE is a small causal video VAE with Wan2.2's structure (2x2 patchify, "
     "causal 3D convolutions, 1 + 4k frames), pretrained on the simulator's video and frozen; "
