@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -19,10 +19,16 @@ import torch
 
 from dwamlib.fr3 import DEFAULT_IMAGE_SIZE, Q_MAX, Q_MIN
 from dwamlib.model.checkpoint import load_checkpoint, load_state_strict, save_checkpoint
-from dwamlib.model.config import RETIRED_FIELDS, ModelConfig
+from dwamlib.model.config import RETIRED_FIELDS, SAMPLER_FIELDS, ModelConfig
 from dwamlib.model.dynamicwam import DynamicWAM
 from dwamlib.model.inputs import Normalizer, ObservationEncoder
-from dwamlib.model.sampling import action_field, draw_action_noise, predict, sample
+from dwamlib.model.sampling import (
+    SamplerConfig,
+    action_field,
+    draw_action_noise,
+    predict,
+    sample,
+)
 from dwamlib.model.text import TextEncoder
 from dwamlib.model.vae import CausalVideoVAE
 from dwamlib.motion import DescriptorStats, MotionConfig, MotionHistory, MotionObservation
@@ -140,8 +146,8 @@ class StartHold:
 @dataclass(frozen=True)
 class InferenceConfig:
     """How a policy acts at run time, saved with its weights (``Policy.inference``): a shipped
-    policy acts as it was measured, with no flag and no second folder. The sampler fields are
-    the model's (``ModelConfig``), the start hold the policy's (``StartHold``)."""
+    policy acts as it was measured, with no flag and no second folder. The start hold is the
+    policy's (``StartHold``), the rest its sampler's (``SamplerConfig``, ``Policy.sampler``)."""
 
     # s the arm holds its start pose, watching the target, before the first query (the
     # demonstrations' own hold: a policy trained on them meets its first query there)
@@ -150,22 +156,31 @@ class InferenceConfig:
     cached_video_steps: int = 2  # full video forwards at steps {0, 1}, then cached (paper)
     # the chunk's Euler path starts from N(0, scale^2) instead of N(0, 1): colder sampling
     action_noise_scale: float = 1.0
-    shift: float = 5.0  # the sigma schedule's shift (the paper's 5)
+
+    def __post_init__(self):
+        _ = self.sampler  # its settings are validated by SamplerConfig
+
+    @property
+    def sampler(self) -> SamplerConfig:
+        return SamplerConfig(**{f: getattr(self, f) for f in self.sampler_fields()})
 
     @classmethod
     def sampler_fields(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in fields(cls) if f.name != "hold_start")
+        return tuple(f.name for f in fields(SamplerConfig))
 
     @classmethod
     def from_dict(cls, d: dict) -> InferenceConfig:
-        """The settings of ``d`` (a recipe's ``select`` result), a retired lever at its neutral
-        value dropped (``ModelConfig`` refuses one in use)."""
+        """The settings of ``d`` (a recipe's ``select`` result); one saved before the lever
+        study's retirement has its retired levers at their neutral value dropped, and the
+        schedule's shift, which is the model's now (``ModelConfig.shift``)."""
         d = dict(d)
         for field in set(d) & set(RETIRED_FIELDS):
             if d.pop(field) != RETIRED_FIELDS[field]:
                 raise ValueError(
                     f"the inference settings use the retired lever {field} (docs/levers.md)"
                 )
+        if "shift" in d and d.pop("shift") != ModelConfig.shift:
+            raise ValueError("the inference settings shift the schedule: that is ModelConfig.shift")
         return cls(**d)
 
 
@@ -182,6 +197,7 @@ class Policy(StartHold):
         text_encoder: TextEncoder | None = None,
         camera: str = "head",
         meta: dict | None = None,
+        sampler: SamplerConfig | None = None,
     ):
         self.model = model.eval()
         self.vae = vae.freeze()
@@ -208,6 +224,7 @@ class Policy(StartHold):
             self.cfg, self.vae, self.text, descriptor_stats, state_norm
         )
         self.timing = QueryTiming()
+        self.sampler = sampler or SamplerConfig()  # how its chunks are sampled
 
     @classmethod
     def untrained(cls, cfg: ModelConfig | None = None, seed: int = 0, action_std: float = 0.02):
@@ -274,17 +291,12 @@ class Policy(StartHold):
         """The cameras a query reads (``ModelConfig.views``, the head camera first)."""
         return self.cfg.views
 
-    # shift: the sigma schedule's (the paper's 5); at inference it spaces the Euler steps, but
-    # a policy trained on from here also draws its training sigmas with it
     SAMPLER_FIELDS = InferenceConfig.sampler_fields()
 
     @property
     def inference(self) -> InferenceConfig:
         """The run-time settings this policy acts with (saved with its weights)."""
-        return InferenceConfig(
-            hold_start=self.hold_start,
-            **{f: getattr(self.cfg, f) for f in InferenceConfig.sampler_fields()},
-        )
+        return InferenceConfig(hold_start=self.hold_start, **asdict(self.sampler))
 
     def with_inference(self, inference: InferenceConfig) -> Policy:
         """This policy acting with ``inference`` (its start hold and sampler); changes it in
@@ -297,17 +309,13 @@ class Policy(StartHold):
         )
 
     def with_sampler(self, **fields) -> Policy:
-        """This policy sampling its chunks otherwise (``SAMPLER_FIELDS`` of its ``ModelConfig``,
-        e.g. ``action_noise_scale=0.0``); the weights are untouched. Changes it in place and
-        returns it; a saved policy keeps the setting."""
+        """This policy sampling its chunks otherwise (``SAMPLER_FIELDS``, those of its
+        ``SamplerConfig``, e.g. ``action_noise_scale=0.0``); the weights are untouched. Changes
+        it in place and returns it; a saved policy keeps the setting."""
         bad = sorted(set(fields) - set(self.SAMPLER_FIELDS))
         if bad:
             raise ValueError(f"{bad} are not sampler settings; those are {self.SAMPLER_FIELDS}")
-        old, self.cfg = self.cfg, replace(self.cfg, **fields)  # validated by ModelConfig
-        self.encoder.cfg = self.cfg
-        for m in self.model.modules():  # one configuration for the model and its experts
-            if getattr(m, "cfg", None) is old:
-                m.cfg = self.cfg
+        self.sampler = replace(self.sampler, **fields)  # validated by SamplerConfig
         return self
 
     def with_model(self, model: DynamicWAM, motion_cfg: MotionConfig | None = None) -> Policy:
@@ -324,6 +332,7 @@ class Policy(StartHold):
             text_encoder=self.text,
             camera=self.camera,
             meta=dict(self.meta),
+            sampler=self.sampler,
         )
 
     @property
@@ -402,7 +411,7 @@ class Policy(StartHold):
         t0 = time.perf_counter() if _motion_start is None else _motion_start
         x, t = self._encode(images, state, motion, instruction, t0)
         if prefix is None:
-            a = predict(self.model, x, num_steps, cache, generator=generator)
+            a = predict(self.model, x, num_steps, cache, generator=generator, sampler=self.sampler)
         else:
             a = self._rtc_sample(x, prefix, num_steps, cache, generator)
         self._record_timing(t)
@@ -422,7 +431,7 @@ class Policy(StartHold):
         """A chunk (without real-time chunking) and the future frames the video expert imagined
         while sampling it, decoded with the frozen VAE."""
         x, t = self._encode(images, state, motion, instruction, time.perf_counter())
-        pred = sample(self.model, x, num_steps, generator=generator)
+        pred = sample(self.model, x, num_steps, generator=generator, sampler=self.sampler)
         self._record_timing(t)
         first = self.encoder.frame_latent(images)  # O_t alone (causal VAE)
         frames = self.vae.decode(torch.cat([first, pred.video], dim=2))[0, 1:].clamp(0, 1)
@@ -433,8 +442,12 @@ class Policy(StartHold):
 
     def _rtc_sample(self, x, prefix: RTCPrefix, num_steps, cache, generator) -> torch.Tensor:
         cfg = self.cfg
-        field = action_field(self.model, x, num_steps, cache, generator=generator)
-        noise = draw_action_noise(cfg, 1, generator).to(field.dtype)
+        field = action_field(
+            self.model, x, num_steps, cache, generator=generator, sampler=self.sampler
+        )
+        noise = draw_action_noise(cfg, 1, generator, self.sampler.action_noise_scale).to(
+            field.dtype
+        )
         y = np.zeros((cfg.chunk, cfg.action_size), dtype=np.float32)
         n = prefix.planned
         y[:n] = self.action_norm.normalise(prefix.actions[:n])
@@ -467,6 +480,7 @@ class Policy(StartHold):
             action_norm=self.action_norm.to_dict(),
             motion=self.motion_cfg.to_dict(),
             camera=self.camera,
+            sampler=asdict(self.sampler),
             **{**self.meta, **(extra_meta or {})},
         )
         return save_checkpoint(folder, tensors, meta)
@@ -479,6 +493,9 @@ class Policy(StartHold):
                 f"{folder} is not a dwamlib policy checkpoint (kind {meta.get('kind')!r})"
             )
         cfg = ModelConfig.from_dict(meta["model"])
+        # saved before the sampler had its own configuration: its settings in the model's
+        old = {k: meta["model"][k] for k in SAMPLER_FIELDS if k in meta["model"]}
+        sampler = SamplerConfig(**meta.get("sampler", old))
         model, vae = DynamicWAM(cfg), CausalVideoVAE(cfg.vae)
         load_state_strict(model, tensors, "model.", str(folder))
         load_state_strict(vae, tensors, "vae.", str(folder))
@@ -494,6 +511,7 @@ class Policy(StartHold):
                 "action_norm",
                 "motion",
                 "camera",
+                "sampler",
                 "weights_sha256",
             )
         }
@@ -509,6 +527,7 @@ class Policy(StartHold):
             text_encoder=text_encoder,
             camera=meta["camera"],
             meta=rest,
+            sampler=sampler,
         )
 
     # Hub-style folders ----------------------------------------------------------------------

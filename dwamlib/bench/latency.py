@@ -42,6 +42,7 @@ def paper_cpu_forwards() -> dict:
     """One full joint forward and one action-only (cached) forward of the paper configuration
     in float32 on the CPU, and the 10-step ratio they imply: 10 F / (2 F + 8 A)."""
     from dwamlib.model import DynamicWAM, ModelConfig
+    from dwamlib.model.sampling import SamplerConfig
 
     cfg = ModelConfig.paper()
     torch.manual_seed(0)
@@ -57,7 +58,7 @@ def paper_cpu_forwards() -> dict:
         t0 = time.perf_counter()
         model(x, None, None, a, s, cached_kv=out.video_kv, action_context=ctx)
         act = time.perf_counter() - t0
-    n, k = cfg.sampling_steps, cfg.cached_video_steps
+    n, k = SamplerConfig().sampling_steps, SamplerConfig().cached_video_steps  # the paper's
     ratio = n * full / (k * full + (n - k) * act)
     print(
         f"paper configuration, float32 on the CPU ({torch.get_num_threads()} threads): full "
@@ -99,10 +100,10 @@ def run(
     cached = []
     for _ in range(max(3, queries // 4)):
         t0 = time.perf_counter()
-        pol.model.predict(x, video_every_step=True)
+        pol.model.predict(x, video_every_step=True, sampler=pol.sampler)
         parts["uncached"].append(1e3 * (time.perf_counter() - t0))
         t0 = time.perf_counter()
-        pol.model.predict(x)
+        pol.model.predict(x, sampler=pol.sampler)
         cached.append(1e3 * (time.perf_counter() - t0))
     ratio = float(np.mean(parts["uncached"]) / np.mean(cached))
     res = {k: float(np.mean(v[1:] if k == "text" and len(v) > 1 else v)) for k, v in parts.items()}

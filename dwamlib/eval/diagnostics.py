@@ -140,7 +140,9 @@ def open_loop_error(
         x, _, actions, mask = batcher.inputs(items[i : i + batch])
         g = torch.Generator().manual_seed(seed * 7919 + i)
         given = batcher.target_states(items[i : i + batch]).to(x.state) if truth else None
-        a = predict(policy.model, x, None, True, generator=g, token_target=given)
+        a = predict(
+            policy.model, x, None, True, generator=g, token_target=given, sampler=policy.sampler
+        )
         pred = policy.action_norm.denormalise(a.numpy())
         true = policy.action_norm.denormalise(actions.numpy())
         m = mask.numpy()

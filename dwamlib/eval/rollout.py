@@ -113,7 +113,7 @@ def _load(folder: str, num_steps: int | None = None):
         if num_steps is not None:
             if not hasattr(policy, "with_sampler"):
                 raise ValueError(f"{folder} is a reference policy: it has no denoising steps")
-            cached = min(policy.cfg.cached_video_steps, num_steps)
+            cached = min(policy.sampler.cached_video_steps, num_steps)
             policy.with_sampler(sampling_steps=num_steps, cached_video_steps=cached)
         _POLICIES[key] = policy
     return _POLICIES[key]

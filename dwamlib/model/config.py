@@ -29,6 +29,8 @@ RETIRED_FIELDS = {
     "action_direct": 0,
 }
 LEVER_COMMIT = "1e3e048"
+# the sampler's settings, saved in model configurations before they became ``SamplerConfig``
+SAMPLER_FIELDS = ("sampling_steps", "cached_video_steps", "action_noise_scale")
 
 # views tiled below the head view, side by side at half its size (the release: two wrists)
 MAX_TILES = 2
@@ -91,14 +93,8 @@ class ModelConfig:
     descriptor_size: int = 12
     # flow matching
     train_timesteps: int = 1000
-    shift: float = 5.0
-    sampling_steps: int = 10
-    cached_video_steps: int = 2  # full video forwards at action steps {0, 1}
-    # the scale of the action noise a chunk is sampled from (1: the paper's N(0, I); 0: the
-    # flow's deterministic path from the origin, a sampling temperature; an inference-time
-    # setting the recipe chooses on validation seeds, not in the paper; training always draws
-    # N(0, I))
-    action_noise_scale: float = 1.0
+    shift: float = 5.0  # the sigma schedule's, training and sampling alike (the paper's 5)
+    # (the sampler's settings, steps and noise scale, are ``model.sampling.SamplerConfig``)
     variant: str = "full"
     # the camera layout of the observation (the release's multi-view composite): the first view is
     # the head camera, whose frames also feed the
@@ -139,18 +135,12 @@ class ModelConfig:
             "text_dim",
             "text_tokens",
             "train_timesteps",
-            "sampling_steps",
         ):
             need(
                 isinstance(getattr(self, f), int) and getattr(self, f) >= 1,
                 f,
                 "must be an integer >= 1",
             )
-        need(
-            isinstance(self.action_noise_scale, (int, float)) and self.action_noise_scale >= 0,
-            "action_noise_scale",
-            "must be a number >= 0",
-        )
         need(
             self.action_layers == self.video_layers,
             "action_layers",
@@ -180,11 +170,6 @@ class ModelConfig:
             f"must be one of {VARIANTS + CONTROL_VARIANTS}",
         )
         need(self.shift > 0, "shift", "must be > 0")
-        need(
-            0 <= self.cached_video_steps <= self.sampling_steps,
-            "cached_video_steps",
-            "must lie in [0, sampling_steps]",
-        )
         need(
             self.condition_latent_frames >= 1 and self.future_latent_frames >= 1,
             "future_latent_frames",
@@ -383,7 +368,8 @@ def _fit_condition(base: dict, overrides: dict) -> dict:
 def _migrate(d: dict) -> dict:
     """A configuration saved before the lever study's retirement, in today's fields: the
     estimator's ``aux_target_*`` switches become ``estimator``; a retired lever at its neutral
-    value is dropped; one in use is refused, naming the commit that still runs it."""
+    value is dropped; one in use is refused, naming the commit that still runs it; the
+    sampler's settings go (``SAMPLER_FIELDS``: a saved policy's are read by ``Policy.load``)."""
 
     def refuse(field, value):
         raise ValueError(
@@ -395,6 +381,8 @@ def _migrate(d: dict) -> dict:
         value = d.pop(field, neutral)
         if value != neutral:
             refuse(field, value)
+    for field in SAMPLER_FIELDS:  # the policy's ``sampler`` now (``Policy.load`` reads them)
+        d.pop(field, None)
     old = [k for k in d if k.startswith("aux_target_")]
     if not old:
         return d

@@ -1,5 +1,6 @@
 """Sampling an action chunk from the coupled model (paper "Inference").
 
+``SamplerConfig`` holds the settings (the policy's, ``Policy.sampler``, saved with its weights);
 10 Euler steps on the actions from sigma = 1 to 0 (the shifted schedule). The first
 ``cached_video_steps`` steps (paper: {0, 1}) run the full joint forward, denoising the future
 latents alongside; the last of them leaves the per-layer video keys and values in a cache, and
@@ -21,6 +22,33 @@ import torch
 
 from dwamlib.model.flow_matching import sigma_schedule
 from dwamlib.model.inputs import WAMInputs
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    """How a chunk is sampled: ``sampling_steps`` Euler steps (the paper's 10), the first
+    ``cached_video_steps`` of them with the full joint forward (the paper's {0, 1}) and the rest
+    on the cached video keys and values, from initial action noise N(0, ``action_noise_scale``^2)
+    (1: the paper's N(0, I); 0: the flow's deterministic path from the origin, a sampling
+    temperature the recipe chooses on validation seeds; training always draws N(0, I)). The
+    sigma schedule's shift is the model's (``ModelConfig.shift``), as in training."""
+
+    sampling_steps: int = 10
+    cached_video_steps: int = 2
+    action_noise_scale: float = 1.0
+
+    def __post_init__(self):
+        n = self.sampling_steps
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"SamplerConfig.sampling_steps must be an integer >= 1, got {n!r}")
+        k = self.cached_video_steps
+        if isinstance(k, bool) or not isinstance(k, int) or not 0 <= k <= n:
+            raise ValueError(
+                f"SamplerConfig.cached_video_steps must lie in [0, sampling_steps={n}], got {k!r}"
+            )
+        a = self.action_noise_scale
+        if isinstance(a, bool) or not isinstance(a, (int, float)) or not (a >= 0):
+            raise ValueError(f"SamplerConfig.action_noise_scale must be a number >= 0, got {a!r}")
 
 
 @dataclass
@@ -48,12 +76,13 @@ class ActionField:
         cache=True,
         video_every_step=False,
         token_target: torch.Tensor | None = None,
+        cached_video_steps: int = 2,
     ):
         cfg = model.cfg
         self.model, self.x, self.cache = model, x, cache
         self.num_steps = num_steps
         self.full_steps = (
-            num_steps if video_every_step else max(1, min(cfg.cached_video_steps, num_steps))
+            num_steps if video_every_step else max(1, min(cached_video_steps, num_steps))
         )
         self.device, self.dtype = x.cond_latents.device, x.cond_latents.dtype
         self.sigmas = sigma_schedule(num_steps, cfg.shift, cfg.train_timesteps).to(
@@ -101,11 +130,14 @@ class ActionField:
         return m(x, None, None, a, sb, cached_kv=kv, action_context=self._ctx).u_action
 
 
-def draw_action_noise(cfg, batch: int, generator: torch.Generator | None = None) -> torch.Tensor:
-    """Initial noise of an action chunk (B, H, A): N(0, I) scaled by ``cfg.action_noise_scale``
-    (the same draw from ``generator`` whatever the scale)."""
+def draw_action_noise(
+    cfg, batch: int, generator: torch.Generator | None = None, scale: float = 1.0
+) -> torch.Tensor:
+    """Initial noise of an action chunk (B, H, A): N(0, I) scaled by ``scale``
+    (``SamplerConfig.action_noise_scale``; the same draw from ``generator`` whatever the
+    scale)."""
     eps = torch.randn(batch, cfg.chunk, cfg.action_size, generator=generator)
-    return eps * cfg.action_noise_scale if cfg.action_noise_scale != 1.0 else eps
+    return eps * scale if scale != 1.0 else eps
 
 
 def draw_video_noise(cfg, batch: int, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -123,16 +155,19 @@ def action_field(
     generator: torch.Generator | None = None,
     video_every_step: bool = False,
     token_target: torch.Tensor | None = None,
+    sampler: SamplerConfig | None = None,
 ) -> ActionField:
     """The action velocity field of one query, ``field(a, sigma) -> u``, for a sampler
     (``predict``, or ``dwamlib.rtc.guided_denoise``) that walks ``field.sigmas``.
     ``token_target`` (B, 6, standardised): what the state token of a policy with an estimator
     reads instead of its estimate (``ActionExpert.context``; a diagnostic, e.g. the recorded
     true target)."""
-    cfg = model.cfg
+    cfg, sampler = model.cfg, sampler or SamplerConfig()
     z0 = video_noise if video_noise is not None else draw_video_noise(cfg, x.batch, generator)
-    steps = num_steps or cfg.sampling_steps
-    return ActionField(model, x, steps, z0, cache, video_every_step, token_target)
+    steps = num_steps or sampler.sampling_steps
+    return ActionField(
+        model, x, steps, z0, cache, video_every_step, token_target, sampler.cached_video_steps
+    )
 
 
 @torch.no_grad()
@@ -145,17 +180,19 @@ def sample(
     generator: torch.Generator | None = None,
     video_every_step: bool = False,
     token_target: torch.Tensor | None = None,
+    sampler: SamplerConfig | None = None,
 ) -> Prediction:
     """An action chunk and the imagined future latents: Euler steps along ``action_field``.
     ``noise`` = (video noise (B, C, Ff, h, w), action noise (B, H, A)); by default drawn from
-    ``generator``; ``token_target`` as for ``action_field``."""
-    cfg = model.cfg
+    ``generator``; ``token_target`` and ``sampler`` (default ``SamplerConfig()``) as for
+    ``action_field``."""
+    cfg, sampler = model.cfg, sampler or SamplerConfig()
     if noise is not None and noise[1].shape[0] != x.batch:
         raise ValueError(f"the action noise has {noise[1].shape[0]} rows, the queries {x.batch}")
     if noise is None:
         noise = (
             draw_video_noise(cfg, x.batch, generator),
-            draw_action_noise(cfg, x.batch, generator),
+            draw_action_noise(cfg, x.batch, generator, sampler.action_noise_scale),
         )
     field = action_field(
         model,
@@ -165,6 +202,7 @@ def sample(
         noise[0],
         video_every_step=video_every_step,
         token_target=token_target,
+        sampler=sampler,
     )
     a, sig = noise[1].to(field.device, field.dtype), field.sigmas  # a: (B, H, A)
     for i in range(field.num_steps):

@@ -577,9 +577,9 @@ def test_eval_num_steps_reaches_the_sampler(tmp_path):
     from dwamlib.policy import Policy
 
     folder = str(Policy.untrained(seed=0).save(tmp_path / "p"))
-    assert _load(folder).cfg.sampling_steps == 10  # the model's own
+    assert _load(folder).sampler.sampling_steps == 10  # the policy's own
     one = _load(folder, 1)  # what a trial under EvalConfig(num_steps=1) samples with
-    assert (one.cfg.sampling_steps, one.cfg.cached_video_steps) == (1, 1)
+    assert (one.sampler.sampling_steps, one.sampler.cached_video_steps) == (1, 1)
 
 
 def test_a_pretrained_name_is_never_a_path_and_a_hold_is_never_a_bool():

@@ -144,7 +144,7 @@ def test_inference_settings_travel_with_the_weights(tmp_path):
     policy.with_inference(settings).save(tmp_path / "p")
     loaded = Policy.load(tmp_path / "p")
     assert loaded.inference == settings
-    assert loaded.hold_start == 0.4 and loaded.cfg.action_noise_scale == 0.5
+    assert loaded.hold_start == 0.4 and loaded.sampler.action_noise_scale == 0.5
     with pytest.raises(TypeError, match="InferenceConfig"):
         policy.with_inference({"hold_start": 0.4})
     with pytest.raises(ValueError, match="sampling_steps|cached_video_steps"):
