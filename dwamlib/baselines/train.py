@@ -3,7 +3,7 @@
 The loss is the mean squared error of the normalised 16-step chunk over its valid steps (the
 same chunk, the same normalisation and the same data as DynamicWAM's action target); the
 trainer gives AdamW, warmup and cosine decay, checkpoints and exact resumption. The image
-reference augments with a random shift of up to ``shift`` pixels (DrQ), the same for both frames
+reference augments with a random shift of up to ``shift_px`` pixels (DrQ), the same for both frames
 of a sample. Every step of the demonstrations is a sample unless ``windows_per_episode`` limits
 them to the fixed windows a DynamicWAM policy trained with ``--fixed-windows`` sees
 (``fixed_window_steps``): the same data budget, to tell data from network.
@@ -60,7 +60,7 @@ def train_reference(
     run: str | Path,
     cfg: TrainConfig | None = None,
     *,
-    shift: int = 4,
+    shift_px: int = 4,
     quick: bool = False,
     resume: bool = True,
     windows_per_episode: int | None = None,
@@ -112,7 +112,9 @@ def train_reference(
             pair = np.stack(
                 [steps.images[steps.earlier(idx, rcfg.frame_gap)], steps.images[idx]], 1
             )
-            frames = random_shift(frames_tensor(pair), shift, g) if shift else frames_tensor(pair)
+            frames = (
+                random_shift(frames_tensor(pair), shift_px, g) if shift_px else frames_tensor(pair)
+            )
         chunk, mask = steps.chunks(idx, rcfg.chunk)
         target = torch.from_numpy(action_norm.normalise(chunk))
         m = torch.from_numpy(mask).float()

@@ -77,11 +77,11 @@ class EstimatorRecords:
             )
         return out
 
-    def pixels(self, shift: int = 0, generator: torch.Generator | None = None) -> torch.Tensor:
-        """The observation frames in [0, 1] as the estimator reads them; with ``shift``, each
+    def pixels(self, shift_px: int = 0, generator: torch.Generator | None = None) -> torch.Tensor:
+        """The observation frames in [0, 1] as the estimator reads them; with ``shift_px``, each
         shifted by up to that many pixels (``random_shift``, drawn from ``generator``) while
         still uint8: the same values, less to copy."""
-        img = random_shift(self.image, shift, generator) if shift else self.image
+        img = random_shift(self.image, shift_px, generator) if shift_px else self.image
         return img.float() / 255.0
 
     @classmethod
@@ -285,7 +285,7 @@ def record_errors(policy, recs: EstimatorRecords, batch: int = 256) -> dict:
 
 def fit(policy, records: EstimatorRecords, **kw) -> dict:
     """Train ``policy``'s estimator alone on ``records`` (``fit_target_estimator`` and its
-    keywords: ``steps``, ``batch``, ``lr``, ``held_out``, ``seed``, ``shift``, ``progress``);
+    keywords: ``steps``, ``batch``, ``lr``, ``held_out``, ``seed``, ``shift_px``, ``progress``);
     the policy is changed in place."""
     est = policy.model.action.target_estimator
     if est is None:
@@ -302,12 +302,12 @@ def fit_target_estimator(
     lr: float = 1e-3,
     held_out: float = 0.1,
     seed: int = 0,
-    shift: int = 4,
+    shift_px: int = 4,
     progress: bool = True,
 ) -> dict:
     """Train a ``TargetEstimator`` (a policy's, ``fit``) with AdamW on the MSE to the
     standardised truth of ``records``, keeping the episodes of a ``held_out`` share aside. The
-    frames are augmented by random shifts of up to ``shift`` pixels (the target and the grip
+    frames are augmented by random shifts of up to ``shift_px`` pixels (the target and the grip
     point move together in the frame). Returns {"train_mse": [before, after],
     "held_out_mse": [before, after], "losses"}."""
     from tqdm.auto import tqdm
@@ -326,7 +326,7 @@ def fit_target_estimator(
     for _ in tqdm(range(steps), desc="estimator", disable=not progress):
         idx = torch.randint(len(train), (min(batch, len(train)),), generator=g)
         r = records[train[idx]]
-        loss = (est(r.pixels(shift, g), r.kinematics) - r.truth).pow(2).mean()
+        loss = (est(r.pixels(shift_px, g), r.kinematics) - r.truth).pow(2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()

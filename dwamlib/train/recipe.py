@@ -105,7 +105,7 @@ class EstimatorRecipe:
     fit_steps: int = 3000
     batch: int = 64
     lr: float = 1e-3
-    shift: int = 4  # px of random shift while fitting
+    shift_px: int = 4  # the fit's random shift of the frames (DrQ), pixels
     max_seconds: float = 8.0  # rollout length
 
     def __post_init__(self):
@@ -609,7 +609,7 @@ def _estimator(
     report = {"demo_records": len(demo)}
     if not (prefit / "meta.json").exists():
         policy = Policy.load(src)
-        r = fit(policy, demo, steps=e.prefit_steps, batch=e.batch, lr=e.lr, shift=e.shift)
+        r = fit(policy, demo, steps=e.prefit_steps, batch=e.batch, lr=e.lr, shift_px=e.shift_px)
         policy.save(prefit, {"estimator_fit": _fit_report(r)})
     report["prefit"] = Policy.load(prefit).meta["estimator_fit"]
     current, rounds = prefit, []
@@ -632,7 +632,7 @@ def _estimator(
                    for j in range(i + 1)]  # fmt: skip
             records = EstimatorRecords.cat([r.for_estimator(policy.cfg) for r in (demo, *own)])
             torch.manual_seed(i)
-            r = fit(policy, records, steps=e.fit_steps, batch=e.batch, lr=e.lr, shift=e.shift)
+            r = fit(policy, records, steps=e.fit_steps, batch=e.batch, lr=e.lr, shift_px=e.shift_px)
             policy.save(
                 rdir / "policy", {"estimator_fit": _fit_report(r), "estimator_rollouts": stats}
             )
