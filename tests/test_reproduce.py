@@ -32,8 +32,10 @@ def test_reproduce_quick_writes_the_results_and_resumes(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     s = json.loads((results / "summary.json").read_text())
     N = len(LEVEL1)  # quick mode: one trial on each level-1 task
-    assert sorted(s["ablation"]) == sorted(VARIANTS)  # (JSON keys are written sorted)
-    for v in VARIANTS:
+    # the variants and the recipe's extension row (JSON keys are written sorted)
+    assert sorted(s["ablation"]) == sorted([*VARIANTS, "full_past"])
+    assert s["ablation_paired"]["full_past"]["pairs"] == N  # its sign test against full
+    for v in [*VARIANTS, "full_past"]:
         b = s["ablation"][v]
         assert set(b) == {"successes", "trials", "sr", "sr_ci95", "ms"}
         assert b["trials"] == N and 0 <= b["successes"] <= N
