@@ -19,7 +19,7 @@ import torch
 
 from dwamlib.fr3 import DEFAULT_IMAGE_SIZE, Q_MAX, Q_MIN
 from dwamlib.model.checkpoint import load_checkpoint, load_state_strict, save_checkpoint
-from dwamlib.model.config import RETIRED_FIELDS, SAMPLER_FIELDS, ModelConfig
+from dwamlib.model.config import MOVED_SAMPLER_FIELDS, ModelConfig, drop_retired
 from dwamlib.model.dynamicwam import DynamicWAM
 from dwamlib.model.inputs import Normalizer, ObservationEncoder
 from dwamlib.model.sampling import (
@@ -173,12 +173,7 @@ class InferenceConfig:
         """The settings of ``d`` (a recipe's ``select`` result); one saved before the lever
         study's retirement has its retired levers at their neutral value dropped, and the
         schedule's shift, which is the model's now (``ModelConfig.shift``)."""
-        d = dict(d)
-        for field in set(d) & set(RETIRED_FIELDS):
-            if d.pop(field) != RETIRED_FIELDS[field]:
-                raise ValueError(
-                    f"the inference settings use the retired lever {field} (docs/levers.md)"
-                )
+        d = drop_retired(dict(d), "the inference settings")
         if "shift" in d and d.pop("shift") != ModelConfig.shift:
             raise ValueError("the inference settings shift the schedule: that is ModelConfig.shift")
         return cls(**d)
@@ -494,7 +489,7 @@ class Policy(StartHold):
             )
         cfg = ModelConfig.from_dict(meta["model"])
         # saved before the sampler had its own configuration: its settings in the model's
-        old = {k: meta["model"][k] for k in SAMPLER_FIELDS if k in meta["model"]}
+        old = {k: meta["model"][k] for k in MOVED_SAMPLER_FIELDS if k in meta["model"]}
         sampler = SamplerConfig(**meta.get("sampler", old))
         model, vae = DynamicWAM(cfg), CausalVideoVAE(cfg.vae)
         load_state_strict(model, tensors, "model.", str(folder))

@@ -225,7 +225,10 @@ class ChunkExecutor:
         return a, cid, idx
 
 
-def _record(trace, ex, step, t, a, q, cid, idx, in_flight):
+def record(trace, ex, step, t, a, q, cid, idx, in_flight) -> None:
+    """Append tick ``step`` (at time ``t`` s) to ``trace``: the action ``a`` executed (None: the
+    robot held), the joint command ``q``, the chunk ``cid`` and index ``idx`` it came from
+    (``ChunkExecutor.pop``), the queue's length and whether a query was in flight."""
     trace.steps.append(step)
     trace.times.append(t)
     trace.executed.append(a is not None)

@@ -13,10 +13,10 @@ import numpy as np
 from dwamlib.deploy.executor import (
     ChunkExecutor,
     Trace,
-    _record,
     deliver,
     execution_metrics,
     hold_ticks,
+    record,
 )
 from dwamlib.deploy.inference import InferenceError, InferenceProcess
 from dwamlib.deploy.robot import Robot, SafetyLayer
@@ -252,7 +252,7 @@ class RealCore:
                 q_cmd = safe[0]
                 robot.command(q_cmd, safe[1])
             shown = q_cmd if q_cmd is not None else np.full(7, np.nan)
-            _record(tr, ex, k, now - t_start, a, shown, cid, idx, in_flight is not None)
+            record(tr, ex, k, now - t_start, a, shown, cid, idx, in_flight is not None)
             if self.on_tick is not None:
                 self.on_tick(k, ex, tr)
             k += 1

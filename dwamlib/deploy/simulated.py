@@ -13,11 +13,11 @@ import numpy as np
 from dwamlib.deploy.executor import (
     ChunkExecutor,
     Trace,
-    _record,
     deliver,
     execution_metrics,
     hold_ticks,
     measure_guided_cost,
+    record,
 )
 from dwamlib.deploy.robot import SafetyLayer
 from dwamlib.fr3 import CONTROL_DT
@@ -98,7 +98,7 @@ def simulate_execution(
         if k < hold:  # watching: the start pose held, the world moves on
             _, cid, idx = ex.pop()  # an idle tick: nothing is planned yet
             _, info = env.step(np.concatenate([q_cmd, [1.0]]))
-            _record(trace, ex, k, k * CONTROL_DT, None, q_cmd, cid, idx, False)
+            record(trace, ex, k, k * CONTROL_DT, None, q_cmd, cid, idx, False)
             if on_tick is not None:
                 on_tick(k, ex, trace)
             k += 1
@@ -136,7 +136,7 @@ def simulate_execution(
         else:
             q_cmd = safe[0]
             _, info = env.step(np.concatenate([q_cmd, [safe[1]]]))
-        _record(trace, ex, k, k * CONTROL_DT, a, q_cmd, cid, idx, pending is not None)
+        record(trace, ex, k, k * CONTROL_DT, a, q_cmd, cid, idx, pending is not None)
         if on_tick is not None:
             on_tick(k, ex, trace)
         k += 1

@@ -35,6 +35,10 @@ from dwamlib.eval.rollout import EVAL_SEED_OFFSET, EvalConfig, evaluate, summari
 from dwamlib.fr3 import CONTROL_DT
 from dwamlib.model.inputs import Normalizer
 
+# a diagnostic's episodes are cut at 8 s to keep it cheap (most grasps that succeed come within
+# it); the evaluation protocol runs the task's 30 s (``EvalConfig.max_seconds``)
+DIAGNOSTIC_SECONDS = 8.0
+
 
 def open_loop_items(
     lengths, windows: int, seed: int = 0, first_step: int = 0
@@ -294,7 +298,12 @@ def noise_sensitivity(
 
 
 def grasp_timing(
-    policy, tasks: list[str], seeds: int = 2, max_seconds: float = 8.0, *, truth: bool = False
+    policy,
+    tasks: list[str],
+    seeds: int = 2,
+    max_seconds: float = DIAGNOSTIC_SECONDS,
+    *,
+    truth: bool = False,
 ) -> dict:
     """Per trial (``seeds`` evaluation seeds per task, synchronous protocol, held-out
     instructions): success, the closest horizontal approach of the grip point to the target
@@ -647,7 +656,7 @@ def target_token_study(
     noises: tuple[float, ...] = (0.0,),
     *,
     target_norm: Normalizer | None = None,
-    max_seconds: float = 8.0,
+    max_seconds: float = DIAGNOSTIC_SECONDS,
     partial: bool = False,
     near: float | None = None,
     visual_shift: str | None = None,

@@ -30,7 +30,7 @@ RETIRED_FIELDS = {
 }
 LEVER_COMMIT = "1e3e048"
 # the sampler's settings, saved in model configurations before they became ``SamplerConfig``
-SAMPLER_FIELDS = ("sampling_steps", "cached_video_steps", "action_noise_scale")
+MOVED_SAMPLER_FIELDS = ("sampling_steps", "cached_video_steps", "action_noise_scale")
 
 # views tiled below the head view, side by side at half its size (the release: two wrists)
 MAX_TILES = 2
@@ -365,23 +365,31 @@ def _fit_condition(base: dict, overrides: dict) -> dict:
     return out
 
 
-def _migrate(d: dict) -> dict:
-    """A configuration saved before the lever study's retirement, in today's fields: the
-    estimator's ``aux_target_*`` switches become ``estimator``; a retired lever at its neutral
-    value is dropped; one in use is refused, naming the commit that still runs it; the
-    sampler's settings go (``SAMPLER_FIELDS``: a saved policy's are read by ``Policy.load``)."""
-
-    def refuse(field, value):
-        raise ValueError(
-            f"this checkpoint uses the retired lever {field}={value!r} (docs/levers.md); load "
-            f"it at commit {LEVER_COMMIT}"
-        )
-
+def drop_retired(d: dict, what: str = "this checkpoint") -> dict:
+    """``d`` without the retired levers (``RETIRED_FIELDS``), in place: one at its neutral value
+    is dropped, one in use is refused, naming ``what`` holds it and the commit that still runs
+    it (docs/levers.md)."""
     for field, neutral in RETIRED_FIELDS.items():
         value = d.pop(field, neutral)
         if value != neutral:
-            refuse(field, value)
-    for field in SAMPLER_FIELDS:  # the policy's ``sampler`` now (``Policy.load`` reads them)
+            _refuse(field, value, what)
+    return d
+
+
+def _refuse(field: str, value, what: str = "this checkpoint"):
+    raise ValueError(
+        f"{what}: the retired lever {field}={value!r} is in use (docs/levers.md); load it at "
+        f"commit {LEVER_COMMIT}"
+    )
+
+
+def _migrate(d: dict) -> dict:
+    """A configuration saved before the lever study's retirement, in today's fields: the
+    estimator's ``aux_target_*`` switches become ``estimator``; the retired levers go
+    (``drop_retired``); the sampler's settings go (``MOVED_SAMPLER_FIELDS``: a saved policy's
+    are read by ``Policy.load``)."""
+    drop_retired(d)
+    for field in MOVED_SAMPLER_FIELDS:  # the policy's ``sampler`` now (``Policy.load`` reads them)
         d.pop(field, None)
     old = [k for k in d if k.startswith("aux_target_")]
     if not old:
@@ -399,13 +407,13 @@ def _migrate(d: dict) -> dict:
     }
     for field, (value, default) in kept.items():
         if o.get(field, default) != value:
-            refuse(field, o.get(field, default))
+            _refuse(field, o.get(field, default))
     if o.get("aux_target_past"):
         d["estimator"] = "past"
     elif o.get("aux_target_motion"):
         d["estimator"] = "motion"
     else:
-        refuse("aux_target_motion", o.get("aux_target_motion", False))
+        _refuse("aux_target_motion", o.get("aux_target_motion", False))
     return d
 
 

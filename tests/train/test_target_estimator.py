@@ -11,6 +11,7 @@ import torch
 from dwamlib.model import DynamicWAM
 from dwamlib.model.config import ESTIMATE_FIELDS, LEVER_COMMIT, ModelConfig
 from dwamlib.model.dynamicwam import draw_noise
+from dwamlib.policy import InferenceConfig
 from dwamlib.train.data import LatentBatcher
 
 
@@ -118,6 +119,11 @@ def test_a_checkpoint_of_the_lever_study_loads_or_names_its_commit():
     ):
         with pytest.raises(ValueError, match=f"retired lever .*{LEVER_COMMIT}"):
             ModelConfig.from_dict({**old, **kept, "aux_target_motion": True, **retired})
+    # a selection's settings of that time: the same rule
+    chosen = {"hold_start": 0.4, "action_noise_scale": 0.5, "action_samples": 1, "shift": 5.0}
+    assert InferenceConfig.from_dict(chosen) == InferenceConfig(0.4, action_noise_scale=0.5)
+    with pytest.raises(ValueError, match=f"inference settings: the retired lever .*{LEVER_COMMIT}"):
+        InferenceConfig.from_dict({**chosen, "estimate_shifts": 3})
 
 
 def test_the_token_study_feeds_the_truth_and_measures_the_estimate(est_batcher, tmp_path):

@@ -31,14 +31,14 @@ def inputs(runs: Path) -> dict:
 
 
 def run(protocol: Protocol, policy: Path) -> dict:
-    from dwamlib.eval.diagnostics import target_token_study
+    from dwamlib.eval.diagnostics import DIAGNOSTIC_SECONDS, target_token_study
 
     out = target_token_study(
         policy,
         list(protocol.tasks),
         protocol.trials,
         NOISES,
-        max_seconds=protocol.max_seconds or 8.0,
+        max_seconds=protocol.max_seconds or DIAGNOSTIC_SECONDS,
         partial=True,
     )
     return {"policy": str(policy), "trials_per_task": protocol.trials, **out}

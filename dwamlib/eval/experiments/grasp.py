@@ -24,14 +24,16 @@ def inputs(runs: Path) -> dict:
 
 
 def run(protocol: Protocol, policy: Path) -> dict:
-    from dwamlib.eval.diagnostics import expert_approach, grasp_timing
+    from dwamlib.eval.diagnostics import DIAGNOSTIC_SECONDS, expert_approach, grasp_timing
     from dwamlib.eval.rollout import load_any_policy
 
     pol = load_any_policy(policy)
     tasks, seeds = list(protocol.tasks), protocol.trials
     return {
         "policy": str(policy),
-        "full": grasp_timing(pol, tasks, seeds=seeds, max_seconds=protocol.max_seconds or 8.0),
+        "full": grasp_timing(
+            pol, tasks, seeds=seeds, max_seconds=protocol.max_seconds or DIAGNOSTIC_SECONDS
+        ),
         "expert": expert_approach(tasks, seeds=seeds, hold_start=pol.hold_start),
     }
 
