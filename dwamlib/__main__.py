@@ -179,7 +179,7 @@ def _parser() -> argparse.ArgumentParser:
         choices=RECIPE_NAMES,
         default=None,
         help="build the policies from an empty checkout: demonstrations, every stage, the "
-        "estimator, the inference settings (dwamlib.train.recipe; --quick: toy size)",
+        "estimator, the inference settings (dwamlib.recipe; --quick: toy size)",
     )
     tr.add_argument(
         "--variants",
@@ -405,6 +405,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{s['episodes']} episodes ({s['frames']} frames, cameras {', '.join(s['cameras'])}; "
             f"history flow from {s['flow_camera']}) written as a dwamlib dataset in {s['out']}"
         )
+    elif args.command == "train" and args.recipe is not None:
+        from dwamlib.recipe import recipe_command
+
+        recipe_command(args)
     elif args.command == "train":
         from dwamlib.train.cli import train_command
 

@@ -52,7 +52,7 @@ GYM_IDS = {
 GYM_EPISODE_STEPS = 600  # sim.env.EPISODE_SECONDS (30 s) at 20 Hz
 
 
-# the training recipes (dwamlib.train.recipe.RECIPES)
+# the training recipes (dwamlib.recipe.RECIPES)
 RECIPE_NAMES = ("competent",)
 
 

@@ -8,7 +8,6 @@ import torch
 
 from dwamlib.baselines import REFERENCES, ReferencePolicy, train_reference
 from dwamlib.baselines.data import load_steps
-from dwamlib.baselines.policy import task_of_instruction
 from dwamlib.baselines.train import fixed_window_steps
 from dwamlib.dataset import CollectConfig, DemoDataset, collect
 from dwamlib.dataset.dataset import WindowSampler
@@ -16,6 +15,7 @@ from dwamlib.eval import EvalConfig, evaluate
 from dwamlib.eval.diagnostics import open_loop_items, reference_open_loop_error
 from dwamlib.fr3 import PRIVILEGED_FIELDS, relative_target
 from dwamlib.sim import make_env
+from dwamlib.sim.tasks import task_of_instruction
 from dwamlib.train.trainer import TrainConfig
 
 

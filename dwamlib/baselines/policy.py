@@ -25,7 +25,7 @@ from dwamlib.fr3 import DEFAULT_IMAGE_SIZE, PRIVILEGED_FIELDS
 from dwamlib.model.checkpoint import load_checkpoint, load_state_strict, save_checkpoint
 from dwamlib.model.inputs import Normalizer
 from dwamlib.policy import StartHold
-from dwamlib.sim.tasks import TASKS
+from dwamlib.sim.tasks import task_of_instruction
 
 KIND = "dwamlib-reference"
 VELOCITY_FIELDS = ("target_vx", "target_vy", "target_vz", "carrier_yaw_rate")
@@ -78,14 +78,6 @@ class ReferenceNet(torch.nn.Module):
         if self.encoder is not None:
             vector = torch.cat([vector, self.encoder(frames)], dim=1)
         return self.head(vector)
-
-
-def task_of_instruction(instruction: str) -> str:
-    """The task an instruction of the suite names (training or held-out paraphrase)."""
-    for name, spec in TASKS.items():
-        if instruction in spec.instructions or instruction in spec.held_out_instructions:
-            return name
-    raise ValueError(f"{instruction!r} is not an instruction of any task of dwamlib.sim.TASKS")
 
 
 def task_one_hot(task: np.ndarray) -> np.ndarray:

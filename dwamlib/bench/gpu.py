@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dwamlib.bench.latency import _random_inputs
+from dwamlib.model import DynamicWAM, ModelConfig, WAMInputs
 from dwamlib.utils.io import atomic_write_json
 
 
@@ -37,15 +37,36 @@ def _peak_gib(dev: torch.device) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
+def random_inputs(cfg, device, dtype):
+    """One query's model inputs of ``cfg``'s shapes, random (a latency measurement's)."""
+
+    b = 1
+    return WAMInputs(
+        torch.randn(
+            b,
+            cfg.latent_channels,
+            cfg.condition_latent_frames,
+            *cfg.latent_grid,
+            device=device,
+            dtype=dtype,
+        ),
+        torch.randn(b, cfg.text_tokens, cfg.text_dim, device=device, dtype=dtype),
+        torch.ones(b, cfg.text_tokens, dtype=torch.bool, device=device),
+        torch.randn(b, cfg.state_size, device=device, dtype=dtype),
+        torch.randn(b, cfg.history_count, 12, device=device, dtype=dtype),
+        torch.ones(b, cfg.history_count, dtype=torch.bool, device=device),
+        torch.ones(b, cfg.history_count, dtype=torch.bool, device=device),
+    )
+
+
 def query_latency(cfg, dev: torch.device, repeats: int) -> dict:
     """Cached and uncached bf16 predict (ms, mean after 2 warm-ups), ratio, peak memory."""
-    from dwamlib.model import DynamicWAM
 
     dtype = torch.bfloat16
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
     model = DynamicWAM(cfg).to(dev, dtype).eval()
-    x = _random_inputs(cfg, dev, dtype)
+    x = random_inputs(cfg, dev, dtype)
     out = {}
     with torch.no_grad():
         for name, kw in (("cached_ms", {}), ("uncached_ms", {"video_every_step": True})):
@@ -68,13 +89,12 @@ def query_latency(cfg, dev: torch.device, repeats: int) -> dict:
 
 def stage3_rate(dev: torch.device, steps: int, batch: int = 16) -> dict:
     """Steps/s of a Stage-3 training step of the tiny preset (loss, backward, AdamW)."""
-    from dwamlib.model import DynamicWAM, ModelConfig
 
     cfg = ModelConfig.tiny()
     torch.manual_seed(0)
     model = DynamicWAM(cfg).to(dev).train()
     opt = torch.optim.AdamW(model.parameters(), lr=3e-4)
-    x = _random_inputs(cfg, dev, torch.float32)
+    x = random_inputs(cfg, dev, torch.float32)
     x = type(x)(
         **{
             f.name: None if v is None else v.expand(batch, *v.shape[1:]).contiguous()
@@ -106,8 +126,6 @@ def stage3_rate(dev: torch.device, steps: int, batch: int = 16) -> dict:
 
 
 def run(out: str | Path | None = "results/gpu.json", quick: bool = False, device=None) -> dict:
-    from dwamlib.model import ModelConfig
-
     if device is None:
         if not torch.cuda.is_available():
             print(

@@ -15,13 +15,18 @@ import time
 import numpy as np
 import torch
 
+from dwamlib.bench.gpu import query_latency, random_inputs
+from dwamlib.deploy.executor import measure_guided_cost
+from dwamlib.model import CausalVideoVAE, DynamicWAM, ModelConfig
+from dwamlib.model.inputs import Normalizer
+from dwamlib.model.sampling import SamplerConfig
+from dwamlib.motion import DescriptorStats
+from dwamlib.motion.synthetic import constant_velocity
+from dwamlib.policy import Policy
+from dwamlib.rtc import RTCConfig
+
 
 def _tiny_policy():
-    from dwamlib.model import CausalVideoVAE, DynamicWAM, ModelConfig
-    from dwamlib.model.inputs import Normalizer
-    from dwamlib.motion import DescriptorStats
-    from dwamlib.policy import Policy
-
     cfg = ModelConfig.tiny()
     torch.manual_seed(0)
     return Policy(
@@ -41,13 +46,11 @@ def _summary(xs) -> str:
 def paper_cpu_forwards() -> dict:
     """One full joint forward and one action-only (cached) forward of the paper configuration
     in float32 on the CPU, and the 10-step ratio they imply: 10 F / (2 F + 8 A)."""
-    from dwamlib.model import DynamicWAM, ModelConfig
-    from dwamlib.model.sampling import SamplerConfig
 
     cfg = ModelConfig.paper()
     torch.manual_seed(0)
     model = DynamicWAM(cfg).eval()
-    x = _random_inputs(cfg, "cpu", torch.float32)
+    x = random_inputs(cfg, "cpu", torch.float32)
     z = torch.randn(1, cfg.latent_channels, cfg.future_latent_frames, *cfg.latent_grid)
     a, s = torch.randn(1, cfg.chunk, cfg.action_size), torch.full((1,), 0.5)
     with torch.no_grad():
@@ -71,8 +74,6 @@ def paper_cpu_forwards() -> dict:
 def run(
     queries: int = 200, quick: bool = False, threads: int | None = None, paper_cpu: bool = False
 ) -> dict:
-    from dwamlib.motion.synthetic import constant_velocity
-
     if quick:
         queries = 5
     if threads:
@@ -121,8 +122,6 @@ def run(
     print(f"  total per query                    {_summary(parts['total'])}")
     print(f"  denoising, uncached (full forward every step) {_summary(parts['uncached'])}")
     print(f"  uncached / cached = {ratio:.2f}x   (paper: 550 -> 173.7 ms, 3.2x)")
-    from dwamlib.deploy.executor import measure_guided_cost
-    from dwamlib.rtc import RTCConfig
 
     res["guided_cost"] = measure_guided_cost(pol, repeats=3 if quick else 10)
     sg = RTCConfig.for_execution("rtc_sg", horizon=pol.cfg.chunk)
@@ -141,8 +140,6 @@ def run(
 
 def _paper_gpu(quick: bool) -> dict:  # pragma: no cover - needs a GPU
     """The paper configuration's bf16 query on the GPU (``bench gpu``'s measurement)."""
-    from dwamlib.bench.gpu import query_latency
-    from dwamlib.model import ModelConfig
 
     out = query_latency(ModelConfig.paper(), torch.device("cuda"), repeats=3 if quick else 20)
     print(
@@ -151,25 +148,3 @@ def _paper_gpu(quick: bool) -> dict:  # pragma: no cover - needs a GPU
         f"({out['uncached_over_cached']:.2f}x), peak memory {out['peak_memory_gib']:.1f} GiB"
     )
     return out
-
-
-def _random_inputs(cfg, device, dtype):
-    from dwamlib.model import WAMInputs
-
-    b = 1
-    return WAMInputs(
-        torch.randn(
-            b,
-            cfg.latent_channels,
-            cfg.condition_latent_frames,
-            *cfg.latent_grid,
-            device=device,
-            dtype=dtype,
-        ),
-        torch.randn(b, cfg.text_tokens, cfg.text_dim, device=device, dtype=dtype),
-        torch.ones(b, cfg.text_tokens, dtype=torch.bool, device=device),
-        torch.randn(b, cfg.state_size, device=device, dtype=dtype),
-        torch.randn(b, cfg.history_count, 12, device=device, dtype=dtype),
-        torch.ones(b, cfg.history_count, dtype=torch.bool, device=device),
-        torch.ones(b, cfg.history_count, dtype=torch.bool, device=device),
-    )

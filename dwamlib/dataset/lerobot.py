@@ -692,8 +692,8 @@ def _foreign_meta(instruction: str, episode_index: int, steps: int) -> dict:
     """The metadata of an episode recorded elsewhere: its task is the suite's where the
     instruction is one of the suite's, else a name made from the instruction; its seed is the
     episode index (the split follows it as for collected episodes)."""
-    from dwamlib.baselines.policy import task_of_instruction
     from dwamlib.sim import TASKS
+    from dwamlib.sim.tasks import task_of_instruction
 
     try:
         task = task_of_instruction(instruction)

@@ -9,8 +9,8 @@ run under a ``Protocol``; ``dwamlib.eval.reproduce`` chains them.
 """
 
 from dwamlib.eval.protocol import PAPER_LATENCY, Protocol
-from dwamlib.eval.rollout import EVAL_SEED_OFFSET, EvalConfig, evaluate, run_trial, summarise
 from dwamlib.eval.tables import success_table
+from dwamlib.rollout import EVAL_SEED_OFFSET, EvalConfig, evaluate, run_trial, summarise
 
 __all__ = [
     "EVAL_SEED_OFFSET",

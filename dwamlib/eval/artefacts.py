@@ -44,7 +44,7 @@ def ship(
         if not sources[name].exists() and done.exists():
             shipped = Path(json.loads(done.read_text())["result"]["shipped"])
             if not shipped.exists():  # a checkout that moved: the one this package ships
-                from dwamlib.train.recipe import SHIPPED_TEACHER, SHIPPED_VAE
+                from dwamlib.recipe import SHIPPED_TEACHER, SHIPPED_VAE
 
                 shipped = SHIPPED_VAE if name == "vae" else SHIPPED_TEACHER
             sources[name] = shipped

@@ -30,14 +30,29 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from dwamlib.eval.rollout import EVAL_SEED_OFFSET, EvalConfig, evaluate, summarise
-from dwamlib.fr3 import CONTROL_DT
+from dwamlib.baselines.data import load_steps
+from dwamlib.baselines.policy import frames_tensor
+from dwamlib.dataset import DemoDataset
+from dwamlib.fr3 import CONTROL_DT, relative_target
 from dwamlib.model.inputs import Normalizer
-
-# a diagnostic's episodes are cut at 8 s to keep it cheap (most grasps that succeed come within
-# it); the evaluation protocol runs the task's 30 s (``EvalConfig.max_seconds``)
-DIAGNOSTIC_SECONDS = 8.0
+from dwamlib.model.sampling import predict
+from dwamlib.rollout import (
+    DIAGNOSTIC_SECONDS,
+    EVAL_SEED_OFFSET,
+    EstimateProbe,
+    EvalConfig,
+    evaluate,
+    load_any_policy,
+    run_episode,
+    run_with_probe,
+    summarise,
+)
+from dwamlib.sim import make_env
+from dwamlib.sim.expert import ScriptedExpert
+from dwamlib.train.data import LatentBatcher
+from dwamlib.train.estimator import target_norm_of
 
 
 def open_loop_items(
@@ -78,10 +93,6 @@ def reference_open_loop_error(
     """``open_loop_error`` of a reference policy (``dwamlib.baselines``) on the same windows:
     its chunk from each boundary's state, task and privileged target state (the images of the
     image reference) against the demonstrated chunk."""
-    import torch
-
-    from dwamlib.baselines.data import load_steps
-    from dwamlib.baselines.policy import frames_tensor
 
     steps = load_steps(data, split, policy.camera)
     starts, lengths = steps.episodes()
@@ -126,11 +137,6 @@ def open_loop_error(
     target (how precise is the action expert when its token is right? The privileged
     references reach about 0.01 rad). ``first_step`` draws the boundaries from that step of
     each episode on (past a start hold in which a policy that watches first never queries)."""
-    import torch
-
-    from dwamlib.dataset import DemoDataset
-    from dwamlib.model.sampling import predict
-    from dwamlib.train.data import LatentBatcher
 
     ds = DemoDataset(data, split)
     if len(ds) == 0:
@@ -164,51 +170,6 @@ def open_loop_error(
     return out
 
 
-def _sync_episode(
-    policy,
-    task: str,
-    seed: int,
-    max_seconds: float,
-    on_tick=None,
-    on_env=None,
-    visual_shift: str | None = None,
-) -> tuple[dict, list]:
-    """One trial of the synchronous protocol (frozen clock, no latency, held-out instructions,
-    the trial's seeded generator; the scene ``visual_shift`` changes, by default none) calling
-    ``on_env(env)`` once the environment exists and ``on_tick(k, env)`` after every tick;
-    returns the result and the environment's ``close_events``."""
-    import torch
-
-    from dwamlib.deploy.simulated import simulate_execution
-    from dwamlib.sim import make_env
-
-    env = make_env(
-        task,
-        seed=seed,
-        clock="frozen",
-        cameras=policy.cameras,
-        image_size=policy.image_size,
-        instructions="held_out",
-        visual_shift=visual_shift,
-    )
-    if on_env is not None:
-        on_env(env)
-    try:
-        res, _ = simulate_execution(
-            policy,
-            env,
-            execution="sync",
-            latency=0.0,
-            seed=seed,
-            max_seconds=max_seconds,
-            generator=torch.Generator().manual_seed(seed),
-            on_tick=None if on_tick is None else lambda k, ex, trace: on_tick(k, env),
-        )
-        return res, list(env.close_events)
-    finally:
-        env.close()
-
-
 def _episode_offsets(policy, task: str, seed: int, ticks: list[int]) -> dict[int, float]:
     out: dict[int, float] = {}
 
@@ -220,7 +181,9 @@ def _episode_offsets(policy, task: str, seed: int, ticks: list[int]) -> dict[int
                 off = env.ee_position() - env.target_position()
                 out[k + 1] = float(off[:2] @ (v[:2] / speed))
 
-    _sync_episode(policy, task, seed, (max(ticks) + 1) * CONTROL_DT, on_tick)
+    run_episode(
+        policy, task, seed, EvalConfig(max_seconds=(max(ticks) + 1) * CONTROL_DT), on_tick=on_tick
+    )
     return out
 
 
@@ -232,9 +195,6 @@ def along_track(
 ) -> dict:
     """{time (s): {"errors": [[e_2k, e_2k+1], ...] (m), "r": Pearson r, "opposite": share of
     pairs with opposite signs}} over ``pairs`` seed pairs per task (evaluation seeds)."""
-    import torch
-
-    from dwamlib.eval.rollout import load_any_policy
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the evaluator's trials: a small model beside the renderer
@@ -316,8 +276,6 @@ def grasp_timing(
     expert closes on a right token. Each trial also has ``approach_cm``: the grip point's distance
     to the target (3-D, cm) at ``APPROACH_TIMES`` s (None past the episode's end), with medians in
     ``median_approach_cm`` (``expert_approach`` gives the scripted expert's)."""
-    from dwamlib.eval.rollout import load_any_policy
-
     if isinstance(policy, (str, Path)):
         policy = load_any_policy(policy)
     probe = None
@@ -379,9 +337,6 @@ def expert_approach(tasks: list[str], seeds: int = 2, hold_start: float = 0.4) -
     start pose ``hold_start`` s first as hold200's demonstrations do): per trial the grip
     point's distance to the target at ``APPROACH_TIMES`` (cm) and the target's height relative
     to the grip point at its first closing (cm), with medians."""
-    from dwamlib.fr3 import relative_target
-    from dwamlib.sim import make_env
-    from dwamlib.sim.expert import ScriptedExpert
 
     hold, n = int(round(hold_start / CONTROL_DT)), int(round(max(APPROACH_TIMES) / CONTROL_DT))
     trials = []
@@ -423,8 +378,6 @@ def expert_approach(tasks: list[str], seeds: int = 2, hold_start: float = 0.4) -
 
 def _grasp_trial(policy, task: str, seed: int, max_seconds: float, probe=None) -> dict:
     """One trial of ``grasp_timing`` (``probe``, if any, is set to its environment)."""
-    from dwamlib.fr3 import relative_target
-
     dist: list[float] = []  # after every tick: horizontal, then 3-D
     dist3: list[float] = []
 
@@ -437,7 +390,8 @@ def _grasp_trial(policy, task: str, seed: int, max_seconds: float, probe=None) -
         if probe is not None:
             probe.env = env
 
-    res, events = _sync_episode(policy, task, seed, max_seconds, on_tick, on_env)
+    cfg = EvalConfig(max_seconds=max_seconds)
+    res, events = run_episode(policy, task, seed, cfg, on_env=on_env, on_tick=on_tick)
     first = (events or [None])[0]
     return {
         "task": task,
@@ -460,193 +414,6 @@ def _require_token(policy, what: str) -> None:
             f"{what} needs a policy with a target estimator (ModelConfig.estimator); this "
             "policy has none"
         )
-
-
-def target_norm_of(policy) -> Normalizer:
-    """The normaliser of a policy's target estimate (``meta["target_norm"]``)."""
-    d = policy.meta.get("target_norm")
-    if d is None:
-        raise ValueError(
-            "the policy does not record its target normaliser (meta['target_norm']): pass "
-            "target_norm= (e.g. LatentBatcher(...).target_norm after target_states())"
-        )
-    return Normalizer.from_dict(d)
-
-
-class EstimateProbe:
-    """Wraps a policy's ``TargetEstimator`` while it drives: at every query it records the
-    truth (the environment's target state relative to the grip point, standardised with ``norm``)
-    beside the estimate, with ``keep_inputs`` also the estimator's inputs (for
-    ``dwamlib.train.estimator``), and with ``oracle`` returns the truth plus N(0, noise^2) instead
-    of the estimate; with ``truth_fields`` (indices into ``ESTIMATE_FIELDS``) it returns the
-    estimate with those fields replaced by the truth (which of the estimate's errors cost the
-    grasps?), with ``truth_queries`` = n only at each episode's first n queries (is it the first
-    query's error?), and with ``truth_range`` = (lo, hi) m the truth in every field at the queries
-    whose target lies that far from the grip point alone (is it the estimate of the final approach,
-    where the arm hides the target from the head camera?). ``install()`` / ``remove()`` swap it in
-    and out; set ``env`` to the episode's environment before it runs."""
-
-    def __init__(
-        self,
-        policy,
-        norm: Normalizer,
-        *,
-        oracle: bool = False,
-        noise: float = 0.0,
-        seed: int = 0,
-        keep_inputs: bool = False,
-        truth_fields: tuple[int, ...] = (),
-        truth_queries: int = 0,
-        truth_range: tuple[float, float] | None = None,
-    ):
-        import torch
-
-        self.action = policy.model.action
-        if self.action.target_estimator is None:
-            raise ValueError("the policy has no target estimator (ModelConfig.estimator)")
-        self.estimator = self.action.target_estimator
-        self.norm, self.oracle, self.noise, self.keep_inputs = norm, oracle, noise, keep_inputs
-        self.truth_fields, self.truth_queries = list(truth_fields), int(truth_queries)
-        if oracle and self.truth_fields:
-            raise ValueError("an oracle probe returns the truth in every field: no truth_fields")
-        if self.truth_queries < 0:
-            raise ValueError(f"truth_queries must be >= 0 (0: every query), got {truth_queries!r}")
-        if truth_range is not None:
-            if oracle or self.truth_fields:
-                raise ValueError("truth_range replaces every field by range: no oracle or fields")
-            lo, hi = truth_range
-            if not 0 <= lo < hi:
-                raise ValueError(
-                    f"truth_range must be (lo, hi) m with 0 <= lo < hi, got {truth_range}"
-                )
-        self.truth_range = truth_range
-        self.rng = np.random.default_rng(seed)
-        self._env, self.episode_queries = None, 0
-        self.rows: list[tuple[float, np.ndarray, np.ndarray]] = []  # (time, truth, estimate)
-        # (image (3 (1 + K'), H, W) uint8, kinematics (K (12 + 2),) or None)
-        self.inputs: list[tuple] = []
-        self.module = torch.nn.Module()
-        self.module.forward = self.forward
-
-    @property
-    def env(self):
-        return self._env
-
-    @env.setter
-    def env(self, env) -> None:  # a new episode
-        self._env, self.episode_queries = env, 0
-
-    def install(self) -> EstimateProbe:
-        self.action.target_estimator = self.module
-        return self
-
-    def remove(self) -> None:
-        self.action.target_estimator = self.estimator
-
-    def forward(self, image, kinematics=None):
-        import torch
-
-        from dwamlib.fr3 import relative_target
-
-        rel = relative_target(self.env.privileged_state())
-        truth = self.norm.normalise(rel[None])
-        if self.oracle:
-            est = torch.as_tensor(
-                truth + self.noise * self.rng.standard_normal(truth.shape), dtype=torch.float32
-            ).to(image)
-        else:
-            est = self.estimator(image, kinematics)
-            n = self.truth_queries
-            if self.truth_fields and (not n or self.episode_queries < n):
-                est = est.detach().clone()
-                f = self.truth_fields
-                est[0, f] = torch.as_tensor(truth[0, f], dtype=est.dtype, device=est.device)
-            if self.truth_range is not None:
-                lo, hi = self.truth_range
-                if lo <= float(np.linalg.norm(rel[:3])) < hi:
-                    est = torch.as_tensor(truth, dtype=est.dtype).to(est.device)
-        self.episode_queries += 1
-        self.rows.append((self.env.time, truth[0], est[0].detach().cpu().numpy()))
-        if self.keep_inputs:
-            from dwamlib.train.estimator import frame_bytes  # the records' uint8 frames
-
-            self.inputs.append(
-                (
-                    frame_bytes(image[0]).cpu(),
-                    None if kinematics is None else kinematics[0].detach().cpu(),
-                )
-            )
-        return est
-
-    def errors(self) -> dict:
-        """The estimate's errors over the recorded queries: ``error_std`` (standardised RMS over
-        the fields), ``position_cm`` (median horizontal position error), and per query time (s)
-        ``position_cm_by_time`` (its median), ``velocity_cm_s_by_time`` (the median horizontal
-        velocity error) and ``along_cm_by_time`` (the mean position error along the target's
-        true direction of motion: negative when the estimate trails the target)."""
-        times = np.array([r[0] for r in self.rows])
-        truth = np.stack([r[1] for r in self.rows])
-        est = np.stack([r[2] for r in self.rows])
-        std, mean = np.asarray(self.norm.std), np.asarray(self.norm.mean)
-        err = (est - truth) * std
-        pos = 100 * np.linalg.norm(err[:, :2], axis=1)
-        vel = 100 * np.linalg.norm(err[:, 3:5], axis=1)
-        v = (truth * std + mean)[:, 3:5]
-        speed = np.linalg.norm(v, axis=1)
-        moving = speed > 1e-3
-        along = 100 * (err[:, :2] * v).sum(1) / np.where(moving, speed, 1.0)
-
-        def per_time(x, stat, mask=None):
-            m = np.ones(len(x), bool) if mask is None else mask
-            return {
-                f"{t:.2f}": float(stat(x[np.isclose(times, t) & m]))
-                for t in np.unique(times)
-                if (np.isclose(times, t) & m).any()
-            }
-
-        return {
-            "error_std": float(np.sqrt(((est - truth) ** 2).mean())),
-            "position_cm": float(np.median(pos)),
-            "position_cm_by_time": per_time(pos, np.median),
-            "velocity_cm_s_by_time": per_time(vel, np.median),
-            "along_cm_by_time": per_time(along, np.mean, moving),
-        }
-
-
-def run_with_probe(
-    policy,
-    probe: EstimateProbe,
-    tasks,
-    seeds,
-    max_seconds: float,
-    visual_shift: str | None = None,
-    desc: str | None = None,
-) -> tuple:
-    """Synchronous-protocol episodes of ``policy`` on ``tasks`` x ``seeds`` (in scenes changed
-    by ``visual_shift``) with ``probe`` installed: (successes, trials). With ``desc``, a
-    progress bar of that name shows the trials and the success rate so far."""
-    from tqdm.auto import tqdm
-
-    wins = trials = 0
-    episodes = [(task, seed) for task in tasks for seed in seeds]
-    bar = tqdm(episodes, desc=desc, unit="trial", disable=desc is None)
-    probe.install()
-    try:
-        for task, seed in bar:
-            res, _ = _sync_episode(
-                policy,
-                task,
-                seed,
-                max_seconds,
-                on_env=lambda e: setattr(probe, "env", e),
-                visual_shift=visual_shift,
-            )
-            wins += bool(res["success"])
-            trials += 1
-            bar.set_postfix(sr=f"{100 * wins / trials:.0f}%")
-    finally:
-        probe.remove()
-    return wins, trials
 
 
 def target_token_study(
@@ -677,8 +444,6 @@ def target_token_study(
     and the estimate's errors as ``EstimateProbe.errors`` gives them (``error_std``,
     ``position_cm``, and per query time ``position_cm_by_time``, ``velocity_cm_s_by_time``,
     ``along_cm_by_time``)."""
-    from dwamlib.eval.rollout import load_any_policy
-
     if isinstance(policy, (str, Path)):
         policy = load_any_policy(policy)
     _require_token(policy, "target_token_study")

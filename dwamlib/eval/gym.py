@@ -3,7 +3,7 @@
 A policy here is anything with LeRobot's ``reset()`` / ``select_action(observation)`` (an
 ``observation.images.<camera>`` / ``observation.state`` / ``task`` dict, one action (1, 8) or
 (8,) back): a LeRobot policy, or a dwamlib policy behind ``dwamlib.deploy.LeRobotInterface``.
-The trials are the evaluator's (``dwamlib.eval.rollout``): trial i of a task runs seed
+The trials are the evaluator's (``dwamlib.rollout``): trial i of a task runs seed
 ``seed_offset + i`` (the test seeds ``EVAL_SEED_OFFSET`` by default), to the episode's own end
 (30 s) unless ``max_seconds`` stops it sooner, and the rows summarise with
 ``rollout.summarise`` (Wilson intervals per task, level and overall).
@@ -18,12 +18,12 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from dwamlib.choices import GYM_IDS
-from dwamlib.eval.rollout import EVAL_SEED_OFFSET
 from dwamlib.fr3 import CONTROL_DT
+from dwamlib.rollout import EVAL_SEED_OFFSET
 from dwamlib.utils.checks import is_count
 
 
-def run_episode(agent, env, seed: int, max_seconds: float | None = None) -> dict:
+def run_gym_episode(agent, env, seed: int, max_seconds: float | None = None) -> dict:
     """One episode of ``agent`` in the gymnasium environment ``env`` of this suite. ``agent``
     is reset with the seed when its ``reset`` takes one (dwamlib's interface seeds its sampler
     with it, as the evaluator does), else plainly."""
@@ -87,7 +87,7 @@ def score_suite(
         env = gymnasium.make(GYM_IDS[task], **env_kwargs)
         try:
             for i in range(trials):
-                out = run_episode(agent, env, seed_offset + i, max_seconds)
+                out = run_gym_episode(agent, env, seed_offset + i, max_seconds)
                 out.pop("actions")
                 rows.append(
                     dict(out, name=name, task=task, level=TASKS[task].level, seed=seed_offset + i)

@@ -1,6 +1,6 @@
 """``python -m dwamlib reproduce`` and ``python -m dwamlib experiment NAME``.
 
-``reproduce`` chains the competent recipe (``dwamlib.train.recipe``: demonstrations, every stage
+``reproduce`` chains the competent recipe (``dwamlib.recipe``: demonstrations, every stage
 and variant, then the motion sweep), the references and every experiment of the registry
 (``dwamlib.eval.experiments.EXPERIMENTS``) under its ``Protocol`` from ``ReproduceConfig``, and
 writes ``results/summary.json``, a markdown table and a figure per experiment, and the shipped
@@ -100,12 +100,12 @@ def reproduce(
     quick: bool = False,
     workers: int | None = None,
 ) -> dict:
-    """Build the competent recipe's policies (``dwamlib.train.recipe``: every variant and the
+    """Build the competent recipe's policies (``dwamlib.recipe``: every variant and the
     RGB control, then the motion sweep), the references on its demonstrations, run every
     experiment, write ``results`` and ship the checkpoints (``data/``; with ``quick`` under
     ``work/data`` so that a quick run never replaces them)."""
     from dwamlib.eval.artefacts import ship
-    from dwamlib.train.recipe import get_recipe, reconstruction, run_recipe, run_sweep
+    from dwamlib.recipe import get_recipe, reconstruction, run_recipe, run_sweep
 
     cfg = ReproduceConfig.quick() if quick else ReproduceConfig()
     recipe = get_recipe("competent", quick=quick)

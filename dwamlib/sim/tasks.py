@@ -408,6 +408,14 @@ def get_task(name: str) -> TaskSpec:
     return TASKS[name]
 
 
+def task_of_instruction(instruction: str) -> str:
+    """The task an instruction of the suite names (training or held-out paraphrase)."""
+    for name, spec in TASKS.items():
+        if instruction in spec.instructions or instruction in spec.held_out_instructions:
+            return name
+    raise ValueError(f"{instruction!r} is not an instruction of any task of dwamlib.sim.TASKS")
+
+
 def sample_params(task: TaskSpec, seed: int, trajectory: str | None = None) -> TaskParams:
     """The episode parameters of ``seed``: seeds 2k and 2k + 1 differ only in the motion sign.
 
@@ -452,4 +460,12 @@ class _Spinning(Trajectory):
         return type(s)(s.pos, s.yaw, s.vel, s.yaw_rate, self.spin_rate * t, self.spin_rate)
 
 
-__all__ = ["TASKS", "TASK_LIST", "TaskParams", "TaskSpec", "get_task", "sample_params"]
+__all__ = [
+    "TASKS",
+    "TASK_LIST",
+    "TaskParams",
+    "TaskSpec",
+    "get_task",
+    "sample_params",
+    "task_of_instruction",
+]

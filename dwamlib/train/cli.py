@@ -1,4 +1,5 @@
-"""``python -m dwamlib train ...`` (also under ``torchrun --nproc-per-node N -m dwamlib train``).
+"""``python -m dwamlib train ...`` (also under ``torchrun --nproc-per-node N -m dwamlib train``);
+``train --recipe`` is the recipe's (``dwamlib.recipe.recipe_command``).
 
 ``--pipeline`` trains every stage and variant; ``--sweep`` (after the pipeline, same ``--out``)
 trains the full variant once per motion setting (K, Delta, rendering scale)."""
@@ -20,27 +21,6 @@ def _with(tcfg, args):
     return replace(tcfg, **changes) if changes else tcfg
 
 
-def recipe_command(args) -> None:
-    """``train --recipe NAME --out DIR [--variants ...] [--base ...] [--data DIR] [--quick]``;
-    ``--data``: the recipe's demonstrations from that dataset (e.g. an imported LeRobot one)."""
-    from dwamlib.train.recipe import get_recipe, run_recipe
-
-    if args.stage is not None or args.pipeline or args.sweep:
-        raise SystemExit("train --recipe runs every stage: drop --stage, --pipeline and --sweep")
-    recipe = get_recipe(args.recipe, quick=args.quick)
-    if args.data is not None:  # its demonstrations from this dataset instead of collecting
-        recipe = replace(recipe, demos=replace(recipe.demos, source=str(Path(args.data))))
-    if args.base is not None:
-        recipe = replace(recipe, base=args.base)
-    variants = None if args.variants is None else tuple(args.variants.split(","))
-    try:
-        policies = run_recipe(recipe, args.out, variants)
-    except ValueError as e:
-        raise SystemExit(f"train --recipe: {e}") from None
-    for v, p in policies.items():
-        print(f"{v:>15}: {p}")
-
-
 def train_command(args) -> None:
     from dwamlib.dataset import DemoDataset
     from dwamlib.train import stages
@@ -48,8 +28,6 @@ def train_command(args) -> None:
     from dwamlib.train.pipeline import PipelineConfig, run_pipeline, trainable_preset
     from dwamlib.train.trainer import init_distributed
 
-    if args.recipe is not None:
-        return recipe_command(args)
     if args.data is None:
         raise SystemExit("train: give --data (a dataset folder from `collect`) or --recipe")
     init_distributed()

@@ -6,11 +6,12 @@ relative to its grip point and how it moves from the current frame and its motio
 The estimate is accurate on the demonstrated states and drifts once the policy's own actions
 leave them. The standard remedy is DAgger, and for the estimator it is cheap: the simulator
 knows the true target state of every state the policy visits, and the policy computes the
-estimator's inputs at every query anyway. ``collect`` lets the policy drive (synchronous
-protocol, seeds of its own, not the evaluation's) and keeps each query's estimator inputs with
-the truth; ``fit`` trains the estimator alone on them, the rest of the policy untouched::
+estimator's inputs at every query anyway. ``dwamlib.rollout.estimator_rollouts`` lets the policy
+drive (synchronous protocol, seeds of its own, not the evaluation's) and keeps each query's
+estimator inputs with the truth; ``fit`` trains the estimator alone on them, the rest of the
+policy untouched::
 
-    recs, report = collect(policy, TASKS, seeds=range(20000, 20040))
+    recs, report = estimator_rollouts(policy, TASKS, seeds=range(20000, 20040))
     fit(policy, EstimatorRecords.cat([demo, recs]), steps=3000)
 """
 
@@ -22,11 +23,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors.torch import load, save
+from tqdm.auto import tqdm
 
+from dwamlib.dataset import make_batch
 from dwamlib.fr3 import CONTROL_DT
 from dwamlib.model.dynamicwam import kinematic_input
 from dwamlib.model.inputs import Normalizer
 from dwamlib.utils.augment import shift_crop
+from dwamlib.utils.io import atomic_write_bytes
 
 # seeds of estimator rollouts: apart from the demonstrations' (50000..), the evaluation's
 # (10000..) and the validation's (11000..)
@@ -109,10 +114,6 @@ class EstimatorRecords:
         return cls.join(renumbered)
 
     def save(self, path: str | Path) -> Path:
-        from safetensors.torch import save
-
-        from dwamlib.utils.io import atomic_write_bytes
-
         tensors = {k: v.contiguous() for k in self.FIELDS if (v := getattr(self, k)) is not None}
         return atomic_write_bytes(path, save(tensors))
 
@@ -120,7 +121,6 @@ class EstimatorRecords:
     def load(cls, path: str | Path) -> EstimatorRecords:
         """Records saved by ``save`` (files of older estimators carry inputs no longer read,
         which are left)."""
-        from safetensors.torch import load
 
         t = load(Path(path).read_bytes())
         missing = set(cls.FIELDS) - set(cls.OPTIONAL) - set(t)
@@ -141,9 +141,6 @@ def from_batcher(batcher, items=None, *, batch: int = 64, progress: bool = True)
     number of states is cheap (``items=batcher.stream.sampler.every_step(stride)``: every
     demonstrated state, not a few windows). The frames go into one preallocated uint8 tensor
     (tens of thousands of states fit in memory: each is (3 (1 + K), H, W) bytes)."""
-    from tqdm.auto import tqdm
-
-    from dwamlib.dataset import make_batch
 
     cfg, enc = batcher.cfg, batcher.encoder()
     if cfg.estimator is None:
@@ -183,46 +180,15 @@ def raw_kinematics(enc, features, interval_valid, acceleration_valid) -> torch.T
     )
 
 
-def collect(
-    policy,
-    tasks: Sequence[str],
-    seeds: Sequence[int],
-    *,
-    norm: Normalizer | None = None,
-    max_seconds: float = 8.0,
-    visual_shift: str | None = None,
-    progress: bool = True,
-) -> tuple[EstimatorRecords, dict]:
-    """Let ``policy`` (with a target estimator) drive ``tasks`` x ``seeds`` (synchronous
-    protocol, held-out instructions) and keep every query's estimator inputs with the true
-    target state (standardised with ``norm``, by default the policy's ``meta["target_norm"]``):
-    (the records,
-    {"successes", "trials" and the estimate's errors as ``target_token_study`` reports them}).
-    ``visual_shift="randomised"`` drives in randomised scenes (``dwamlib.sim.scene
-    .random_style``): records that teach the estimator to ignore colours and lights."""
-    from tqdm.auto import tqdm
-
-    from dwamlib.eval.diagnostics import EstimateProbe, run_with_probe, target_norm_of
-
-    norm = norm or target_norm_of(policy)
-    probe = EstimateProbe(policy, norm, keep_inputs=True)
-    wins = trials = 0
-    episode: list[int] = []
-    jobs = [(t, s) for t in tasks for s in seeds]
-    for i, (task, seed) in enumerate(tqdm(jobs, desc="estimator rollouts", disable=not progress)):
-        before = len(probe.rows)
-        w, n = run_with_probe(policy, probe, [task], [seed], max_seconds, visual_shift)
-        wins, trials = wins + w, trials + n
-        episode += [i] * (len(probe.rows) - before)
-    kins = [i[1] for i in probe.inputs]
-    recs = EstimatorRecords(
-        torch.from_numpy(np.stack([r[1] for r in probe.rows])).float(),
-        torch.tensor([r[0] for r in probe.rows], dtype=torch.float32),
-        torch.tensor(episode, dtype=torch.long),
-        torch.stack([i[0] for i in probe.inputs]),
-        None if kins[0] is None else torch.stack(kins),
-    )
-    return recs, {"successes": wins, "trials": trials, **probe.errors()}
+def target_norm_of(policy) -> Normalizer:
+    """The normaliser of a policy's target estimate (``meta["target_norm"]``)."""
+    d = policy.meta.get("target_norm")
+    if d is None:
+        raise ValueError(
+            "the policy does not record its target normaliser (meta['target_norm']): pass "
+            "target_norm= (e.g. LatentBatcher(...).target_norm after target_states())"
+        )
+    return Normalizer.from_dict(d)
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
@@ -262,8 +228,6 @@ def record_errors(policy, recs: EstimatorRecords, batch: int = 256) -> dict:
     reads them, ``for_estimator``), in physical units: the mean distance of the position (cm)
     and of the velocity (cm/s), and each velocity axis's root mean square (cm/s), the
     standardisation undone with the policy's ``meta["target_norm"]``."""
-    from dwamlib.eval.diagnostics import target_norm_of
-
     est = policy.model.action.target_estimator
     if est is None:
         raise ValueError("the policy has no target estimator (ModelConfig.estimator)")
@@ -310,7 +274,6 @@ def fit_target_estimator(
     frames are augmented by random shifts of up to ``shift_px`` pixels (the target and the grip
     point move together in the frame). Returns {"train_mse": [before, after],
     "held_out_mse": [before, after], "losses"}."""
-    from tqdm.auto import tqdm
 
     if not len(records):
         raise ValueError("no records to fit the estimator on")

@@ -463,8 +463,8 @@ def test_an_edited_meta_or_a_missing_hash_is_refused(tmp_path):
 
 
 def test_trials_of_another_policy_under_the_same_name_are_not_reused(tmp_path):
-    from dwamlib.eval.rollout import EvalConfig, evaluate
     from dwamlib.policy import Policy
+    from dwamlib.rollout import EvalConfig, evaluate
 
     a = Policy.untrained(seed=0).save(tmp_path / "a")
     b = Policy.untrained(seed=1).save(tmp_path / "b")
@@ -573,8 +573,8 @@ def test_protocol_settings_are_checked_where_they_are_made(tmp_path, changes, ma
 
 
 def test_eval_num_steps_reaches_the_sampler(tmp_path):
-    from dwamlib.eval.rollout import _load
     from dwamlib.policy import Policy
+    from dwamlib.rollout import _load
 
     folder = str(Policy.untrained(seed=0).save(tmp_path / "p"))
     assert _load(folder).sampler.sampling_steps == 10  # the policy's own
@@ -721,7 +721,7 @@ def test_an_episode_meta_that_is_not_a_dict_is_refused_before_it_is_written(tmp_
 
 
 def test_a_trial_file_line_that_is_not_a_trial_is_run_again(tmp_path):
-    from dwamlib.eval.rollout import _read_rows
+    from dwamlib.rollout import _read_rows
 
     path = tmp_path / "trials.jsonl"
     good = {"name": "p", "task": "line_cube", "seed": 10000, "success": True, "config": "{}"}

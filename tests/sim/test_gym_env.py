@@ -10,10 +10,10 @@ from gymnasium.utils.env_checker import check_env
 import dwamlib
 from dwamlib.choices import GYM_IDS
 from dwamlib.deploy import LeRobotInterface, simulate_execution
-from dwamlib.eval.gym import run_episode, score_suite
-from dwamlib.eval.rollout import load_any_policy, summarise
+from dwamlib.eval.gym import run_gym_episode, score_suite
 from dwamlib.fr3 import HOME_Q, PRIVILEGED_FIELDS, Q_MAX, Q_MIN, clip_command
 from dwamlib.policy import Policy
+from dwamlib.rollout import load_any_policy, summarise
 from dwamlib.sim import TASKS, make_env
 
 HOLD = np.r_[HOME_Q, 1.0]
@@ -73,7 +73,7 @@ def _gym(policy, task, seed, seconds, obs_type):
         cameras=policy.cameras or ("head",),
         image_size=policy.image_size,
     )
-    out = run_episode(LeRobotInterface(policy), env, seed, max_seconds=seconds)
+    out = run_gym_episode(LeRobotInterface(policy), env, seed, max_seconds=seconds)
     # the commands the simulator executed: the actions through the FR3 limits per period
     env.reset(seed=seed)
     executed, last = [], np.asarray(env.unwrapped.sim.state()[:7], np.float64)

@@ -12,8 +12,9 @@ from dwamlib.fr3 import CONTROL_DT, relative_target
 from dwamlib.model.config import ESTIMATE_FIELDS, ModelConfig
 from dwamlib.model.inputs import Normalizer
 from dwamlib.policy import Policy
+from dwamlib.rollout import estimator_rollouts
 from dwamlib.sim import make_env
-from dwamlib.train.estimator import EstimatorRecords, collect, fit, random_shift
+from dwamlib.train.estimator import EstimatorRecords, fit, random_shift
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +29,9 @@ def estimator_policy():
 @pytest.fixture(scope="module")
 def records(estimator_policy):
     policy, _ = estimator_policy
-    return collect(policy, ["line_cube"], [20000, 20001], max_seconds=1.0, progress=False)
+    return estimator_rollouts(
+        policy, ["line_cube"], [20000, 20001], max_seconds=1.0, progress=False
+    )
 
 
 def test_records_carry_the_truth_and_the_estimators_inputs_of_each_query(estimator_policy, records):
@@ -92,11 +95,11 @@ def test_records_of_an_older_estimator_load_with_the_inputs_it_read(records, tmp
 
 
 def test_rollouts_in_randomised_scenes_see_the_scene_and_keep_the_truth(estimator_policy):
-    """collect(visual_shift="randomised"): the records' frames are the randomised scene's, the
-    truth is the clean scene's (colours and lights change no physics)."""
+    """estimator_rollouts(visual_shift="randomised"): the records' frames are the randomised
+    scene's, the truth is the clean scene's (colours and lights change no physics)."""
     policy, _ = estimator_policy
-    clean, _ = collect(policy, ["line_cube"], [20003], max_seconds=0.1, progress=False)
-    rnd, _ = collect(
+    clean, _ = estimator_rollouts(policy, ["line_cube"], [20003], max_seconds=0.1, progress=False)
+    rnd, _ = estimator_rollouts(
         policy, ["line_cube"], [20003], max_seconds=0.1, visual_shift="randomised", progress=False
     )
     torch.testing.assert_close(rnd.truth, clean.truth)
@@ -142,7 +145,7 @@ def test_the_demonstrations_records_are_the_training_batches_without_the_vae(
 
     kin = kinematic_input(x.features, x.interval_valid, x.acceleration_valid)
     torch.testing.assert_close(recs.kinematics[:3], kin)
-    rollout, _ = collect(policy, ["line_cube"], [20004], max_seconds=0.1, progress=False)
+    rollout, _ = estimator_rollouts(policy, ["line_cube"], [20004], max_seconds=0.1, progress=False)
     pool = EstimatorRecords.cat([rollout, recs])
     assert len(pool) == len(rollout) + len(recs)
     report = fit(policy, pool, steps=2, held_out=0.25, progress=False)

@@ -15,7 +15,7 @@ from dwamlib.model.dynamicwam import kinematic_input
 from dwamlib.motion import MotionConfig
 from dwamlib.motion.synthetic import translating_object
 from dwamlib.policy import InferenceConfig, Policy
-from dwamlib.train.recipe import (
+from dwamlib.recipe import (
     RECIPES,
     DemoRecipe,
     EstimatorRecipe,

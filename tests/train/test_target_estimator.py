@@ -156,7 +156,8 @@ def test_the_token_study_feeds_the_truth_and_measures_the_estimate(est_batcher, 
     within, beyond = out["near"]["within"], out["near"]["beyond"]
     assert within["position_cm"] < 1e-4 and max(within["velocity_cm_s_by_time"].values()) < 1e-4
     assert beyond["position_cm_by_time"] == pytest.approx(learned["position_cm_by_time"])
-    from dwamlib.eval.diagnostics import EstimateProbe, target_norm_of
+    from dwamlib.rollout import EstimateProbe
+    from dwamlib.train.estimator import target_norm_of
 
     for bad in (dict(truth_range=(0.1, 0.05)), dict(truth_range=(0, 1), oracle=True)):
         with pytest.raises(ValueError, match="truth_range"):

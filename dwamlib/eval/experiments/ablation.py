@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from dwamlib.eval.protocol import Protocol
-from dwamlib.eval.rollout import EvalConfig, evaluate, summarise
 from dwamlib.eval.tables import Column, success_table
 from dwamlib.model.config import VARIANTS
-from dwamlib.train.recipe import EXTENSIONS
+from dwamlib.recipe import EXTENSIONS
+from dwamlib.rollout import EvalConfig, evaluate, summarise
 from dwamlib.utils.stats import paired_outcomes
 
 PAPER = {  # SR %: (DOMINO, real world)

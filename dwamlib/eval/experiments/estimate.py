@@ -31,7 +31,8 @@ def inputs(runs: Path) -> dict:
 
 
 def run(protocol: Protocol, policy: Path) -> dict:
-    from dwamlib.eval.diagnostics import DIAGNOSTIC_SECONDS, target_token_study
+    from dwamlib.eval.diagnostics import target_token_study
+    from dwamlib.rollout import DIAGNOSTIC_SECONDS
 
     out = target_token_study(
         policy,

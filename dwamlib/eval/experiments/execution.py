@@ -17,9 +17,9 @@ import json
 from pathlib import Path
 
 from dwamlib.eval.protocol import Protocol
-from dwamlib.eval.rollout import EvalConfig, evaluate, summarise
 from dwamlib.eval.tables import MS, SR, TRIALS, Column, name, number, paper
 from dwamlib.eval.tables import table as _table
+from dwamlib.rollout import EvalConfig, evaluate, summarise
 from dwamlib.rtc import EXECUTIONS, JOINS
 from dwamlib.utils.io import atomic_write_json
 
@@ -50,7 +50,7 @@ def guided_cost_of(
     import torch
 
     from dwamlib.deploy.executor import measure_guided_cost
-    from dwamlib.eval.rollout import load_any_policy
+    from dwamlib.rollout import load_any_policy
     from dwamlib.rtc import RTCConfig
 
     path = None if keep is None else Path(keep)

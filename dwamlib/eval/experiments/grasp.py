@@ -24,8 +24,8 @@ def inputs(runs: Path) -> dict:
 
 
 def run(protocol: Protocol, policy: Path) -> dict:
-    from dwamlib.eval.diagnostics import DIAGNOSTIC_SECONDS, expert_approach, grasp_timing
-    from dwamlib.eval.rollout import load_any_policy
+    from dwamlib.eval.diagnostics import expert_approach, grasp_timing
+    from dwamlib.rollout import DIAGNOSTIC_SECONDS, load_any_policy
 
     pol = load_any_policy(policy)
     tasks, seeds = list(protocol.tasks), protocol.trials

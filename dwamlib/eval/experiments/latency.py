@@ -14,9 +14,9 @@ import numpy as np
 from dwamlib.eval.experiments.ablation import static_and_full, strip
 from dwamlib.eval.experiments.execution import guided_cost_of
 from dwamlib.eval.protocol import Protocol
-from dwamlib.eval.rollout import EvalConfig, evaluate, is_reference, summarise
 from dwamlib.eval.tables import SR, TRIALS, name
 from dwamlib.eval.tables import table as _table
+from dwamlib.rollout import EvalConfig, evaluate, is_reference, summarise
 
 EXECUTIONS = ("sync", "rtc")
 

@@ -28,7 +28,7 @@ def inputs(runs: Path) -> dict:
 
 def run(protocol: Protocol, policy: Path, data: Path) -> dict:
     from dwamlib.eval.diagnostics import open_loop_error
-    from dwamlib.eval.rollout import load_any_policy
+    from dwamlib.rollout import load_any_policy
 
     pol = load_any_policy(policy)
     windows = WINDOWS_PER_TRIAL * protocol.trials

@@ -16,8 +16,8 @@ def measure(policy: Path, queries: int) -> dict:
     after 3 warm-up queries)."""
     import torch
 
-    from dwamlib.eval.rollout import EVAL_SEED_OFFSET
     from dwamlib.policy import Policy
+    from dwamlib.rollout import EVAL_SEED_OFFSET
     from dwamlib.sim import make_env
 
     torch.set_num_threads(2)

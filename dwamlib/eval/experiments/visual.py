@@ -13,9 +13,9 @@ import numpy as np
 
 from dwamlib.eval.experiments.ablation import static_and_full, strip
 from dwamlib.eval.protocol import Protocol
-from dwamlib.eval.rollout import EvalConfig, evaluate, summarise
 from dwamlib.eval.tables import Column, name, number
 from dwamlib.eval.tables import table as _table
+from dwamlib.rollout import EvalConfig, evaluate, summarise
 from dwamlib.sim.scene import SHIFT_NAMES
 from dwamlib.sim.tasks import TASKS
 

@@ -43,13 +43,30 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import torch
+
 from dwamlib.choices import RECIPE_NAMES, check_names
+from dwamlib.dataset import CollectConfig, DemoDataset, collect, derive_motion
+from dwamlib.dataset.collect import link_dataset
 from dwamlib.model.config import DEFAULT_PRESET, VARIANTS
-from dwamlib.policy import InferenceConfig
+from dwamlib.model.dynamicwam import DynamicWAM
+from dwamlib.motion import MotionConfig
+from dwamlib.policy import InferenceConfig, Policy
+from dwamlib.rollout import VALIDATION_SEED_OFFSET, EvalConfig, estimator_rollouts, evaluate
+from dwamlib.sim import TASKS
+from dwamlib.train import stages
+from dwamlib.train.data import LatentBatcher
+from dwamlib.train.estimator import (
+    ESTIMATOR_SEED_OFFSET,
+    EstimatorRecords,
+    fit,
+    from_batcher,
+)
+from dwamlib.train.pipeline import default_fixed_scale, sweep_settings, trainable_preset
 from dwamlib.train.trainer import TrainConfig
 from dwamlib.utils.io import atomic_write_json
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[1]
 LEVEL1 = ("line_car", "line_tennis", "line_cube", "line_rat")  # the quick size's tasks
 SHIPPED_VAE, SHIPPED_TEACHER = REPO / "data" / "vae", REPO / "data" / "teacher"
 # the extensions beside the variants: name -> (the variant whose Stage-3 weights it starts from,
@@ -237,8 +254,6 @@ class Recipe:
         )
 
     def tasks(self) -> list[str]:
-        from dwamlib.sim import TASKS
-
         if self.demos.tasks:
             return list(self.demos.tasks)
         if self.demos.source is None:
@@ -317,7 +332,6 @@ def model_config(recipe: Recipe, variant: str, history_count: int):
     """A variant's model: the preset with the target estimator, on the pixels of the
     current frame and the variant's own motion channels (no latents' branch, no robot state:
     on demonstrations the arm chases the target, a shortcut that fails once the policy drives)."""
-    from dwamlib.train.pipeline import trainable_preset
 
     return trainable_preset(recipe.preset).config(
         history_count=history_count,
@@ -370,9 +384,6 @@ def run_recipe(
 ) -> dict[str, str]:
     """Carry ``recipe`` out into ``out`` (resumable; see the module docstring) for ``variants``
     (default: the recipe's); returns {variant: its policy folder}."""
-    from dwamlib.dataset import CollectConfig, DemoDataset, collect
-    from dwamlib.dataset.collect import link_dataset
-    from dwamlib.motion import MotionConfig
 
     variants = tuple(variants or recipe.variants)
     bad = [v for v in variants if v not in VARIANTS + ("rgb_history",)]
@@ -418,9 +429,6 @@ def run_recipe(
 
 def _base(recipe: Recipe, steps: Steps, train, out: Path) -> dict:
     """The frozen VAE, the teacher (trained or shipped) and the distilled video expert."""
-    from dwamlib.train import stages
-    from dwamlib.train.data import LatentBatcher
-    from dwamlib.train.pipeline import trainable_preset
 
     preset = trainable_preset(recipe.preset)
     k = train.motion_cfg.history_count
@@ -466,9 +474,6 @@ def _final(_, folder: Path) -> dict:
 
 def _variant(recipe: Recipe, steps: Steps, train, vae, video, variant: str, tasks) -> Path:
     """Stages 2 and 3, the estimator and the selection of one variant; its policy folder."""
-    from dwamlib.policy import Policy
-    from dwamlib.train import stages
-    from dwamlib.train.data import LatentBatcher
 
     out = steps.out
     cfg = model_config(recipe, variant, train.motion_cfg.history_count)
@@ -504,8 +509,6 @@ def _extension(recipe: Recipe, steps: Steps, train, name: str, tasks) -> Path:
     out = steps.out
 
     def stage3(folder):
-        from dwamlib.policy import Policy
-
         src = Policy.load(out / base / "stage3" / "policy")
         swapped = swap_estimator(src, reads)
         swapped.meta.update(extension=name, stage3_of=base)
@@ -523,7 +526,6 @@ def swap_estimator(policy, reads: str):
     (``ModelConfig.estimator``), every other weight (the state token's input from it too)
     as it was: it acts as ``policy`` would with an estimate of zero until the estimator is
     fitted."""
-    from dwamlib.model.dynamicwam import DynamicWAM
 
     model = DynamicWAM(replace(policy.cfg, estimator=reads))
     prefix = "action.target_estimator."
@@ -548,8 +550,6 @@ def _fixed_windows(recipe: Recipe, out: Path) -> dict:
 def _train_stage(recipe: Recipe, batcher, folder: Path, n: int, tcfg, model, variant: str):
     """Stage ``n`` of ``model`` into ``folder`` (its policy holding the demonstrations' start
     pose first); the batcher's new latents go to its cache."""
-    from dwamlib.policy import Policy
-    from dwamlib.train import stages
 
     cached = len(batcher.latents)
     stages.train_policy(
@@ -578,17 +578,6 @@ def _estimator(
 ) -> dict:
     """Fit the estimator on the demonstrations' windows, then on rounds of own rollouts (the
     recipe's numbers unless ``prefit_steps`` or ``rounds`` say otherwise)."""
-    import torch
-
-    from dwamlib.policy import Policy
-    from dwamlib.train.data import LatentBatcher
-    from dwamlib.train.estimator import (
-        ESTIMATOR_SEED_OFFSET,
-        EstimatorRecords,
-        collect,
-        fit,
-        from_batcher,
-    )
 
     e = recipe.estimator
     e = replace(
@@ -622,7 +611,7 @@ def _estimator(
                 stats = json.loads((rdir / "rollouts.json").read_text())
             else:
                 first = ESTIMATOR_SEED_OFFSET + i * e.seeds
-                recs, stats = collect(
+                recs, stats = estimator_rollouts(
                     policy, tasks, range(first, first + e.seeds), max_seconds=e.max_seconds
                 )
                 recs.save(recs_path)
@@ -664,8 +653,6 @@ def _fit_report(r: dict) -> dict:
 
 def _select(recipe: Recipe, folder: Path, variant: str, tasks) -> dict:
     """Each candidate noise scale on the validation seeds; the best one saved as the policy."""
-    from dwamlib.eval.rollout import VALIDATION_SEED_OFFSET, EvalConfig, evaluate
-    from dwamlib.policy import Policy
 
     s = recipe.selection
     src = _fitted(folder.parent / "estimator")
@@ -708,10 +695,6 @@ def reconstruction(recipe: Recipe, out: str | Path, windows: int = 32) -> dict:
     """Stage 1's reconstruction metrics (latent RMSE, pixel RMSE, PSNR, 10 sampling steps) of a
     recipe folder's distilled video expert on held-out windows of its demonstrations,
     computed once into ``out/distill/reconstruction.json``."""
-    from dwamlib.dataset import DemoDataset
-    from dwamlib.train import stages
-    from dwamlib.train.data import LatentBatcher
-    from dwamlib.train.pipeline import trainable_preset
 
     out = Path(out)
     path = out / "distill" / "reconstruction.json"
@@ -732,7 +715,6 @@ def reconstruction(recipe: Recipe, out: str | Path, windows: int = 32) -> dict:
 
 def _derive(recipe: Recipe, out: Path, root: Path, mcfg) -> dict:
     """The demonstrations linked into ``root/demos`` with their history under ``mcfg``."""
-    from dwamlib.dataset import derive_motion
 
     summary = derive_motion(out / "demos", root / "demos", mcfg, workers=recipe.workers)
     return {"demos": str(root / "demos"), **_scalars(summary)}
@@ -750,11 +732,6 @@ def run_sweep(
     ``out/sweep/<setting>/demos`` (the episodes linked, the history recomputed), ``stage3``,
     ``estimator`` and ``policy``; the base setting is the full variant itself. Writes
     ``out/sweep/settings.json`` (``pipeline.load_sweep``); returns {setting: policy folder}."""
-    from dwamlib.dataset import DemoDataset
-    from dwamlib.policy import Policy
-    from dwamlib.train import stages
-    from dwamlib.train.data import LatentBatcher
-    from dwamlib.train.pipeline import default_fixed_scale, sweep_settings
 
     out = Path(out)
     full = out / "full"
@@ -826,3 +803,22 @@ __all__ = [
     "reconstruction",
     "run_sweep",
 ]
+
+
+def recipe_command(args) -> None:
+    """``train --recipe NAME --out DIR [--variants ...] [--base ...] [--data DIR] [--quick]``;
+    ``--data``: the recipe's demonstrations from that dataset (e.g. an imported LeRobot one)."""
+    if args.stage is not None or args.pipeline or args.sweep:
+        raise SystemExit("train --recipe runs every stage: drop --stage, --pipeline and --sweep")
+    recipe = get_recipe(args.recipe, quick=args.quick)
+    if args.data is not None:  # its demonstrations from this dataset instead of collecting
+        recipe = replace(recipe, demos=replace(recipe.demos, source=str(Path(args.data))))
+    if args.base is not None:
+        recipe = replace(recipe, base=args.base)
+    variants = None if args.variants is None else tuple(args.variants.split(","))
+    try:
+        policies = run_recipe(recipe, args.out, variants)
+    except ValueError as e:
+        raise SystemExit(f"train --recipe: {e}") from None
+    for v, p in policies.items():
+        print(f"{v:>15}: {p}")
