@@ -16,6 +16,7 @@ import numpy as np
 from dwamlib.motion import MotionConfig, masked_flow, motion_observation, render_flow
 from dwamlib.motion.synthetic import constant_velocity
 from dwamlib.utils.io import atomic_write_json
+from dwamlib.viz.motion import plot_flow_history
 
 
 def _interior(mask: np.ndarray, margin: int = 4) -> np.ndarray:
@@ -26,8 +27,6 @@ def _interior(mask: np.ndarray, margin: int = 4) -> np.ndarray:
 
 def run(out: str | Path = "results/demo", speeds: tuple[float, float] = (0.25, 0.5)) -> dict:
     from matplotlib.figure import Figure  # no pyplot: the caller's backend stays as it is
-
-    from dwamlib.viz.motion import plot_flow_history
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

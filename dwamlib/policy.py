@@ -9,7 +9,10 @@ condition video, encodes it, and samples a 16-step chunk with cached inference.
 
 from __future__ import annotations
 
+import math
 import os
+import re
+import tempfile
 import time
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
@@ -17,9 +20,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dwamlib.fr3 import DEFAULT_IMAGE_SIZE, Q_MAX, Q_MIN
+from dwamlib.fr3 import DEFAULT_IMAGE_SIZE, HOME_Q, Q_MAX, Q_MIN
+from dwamlib.model.card import check_hub_config, write_hub_files
 from dwamlib.model.checkpoint import load_checkpoint, load_state_strict, save_checkpoint
-from dwamlib.model.config import MOVED_SAMPLER_FIELDS, ModelConfig, drop_retired
+from dwamlib.model.config import (
+    CONTROL_VARIANTS,
+    MOVED_SAMPLER_FIELDS,
+    VARIANTS,
+    ModelConfig,
+    drop_retired,
+)
 from dwamlib.model.dynamicwam import DynamicWAM
 from dwamlib.model.inputs import Normalizer, ObservationEncoder
 from dwamlib.model.sampling import (
@@ -130,7 +140,6 @@ class StartHold:
     def with_hold_start(self, seconds: float):
         """This policy holding its start pose for ``seconds`` first (see ``hold_start``);
         changes it in place and returns it; a saved policy keeps the setting."""
-        import math
 
         if isinstance(seconds, bool) or not (
             isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds >= 0
@@ -226,7 +235,6 @@ class Policy(StartHold):
         """A randomly initialised policy whose actions stay near the FR3's home pose (its action
         normalisation is centred there). It exercises the runtime, the queue and the viewer
         before a trained checkpoint exists; it has no skill."""
-        from dwamlib.fr3 import HOME_Q
 
         torch.manual_seed(seed)
         cfg = cfg or ModelConfig.tiny(variant="full")
@@ -252,7 +260,6 @@ class Policy(StartHold):
         under the current folder, its parent (notebooks run in ``notebooks/``) and the repository.
         With none found, an untrained policy (``source`` None, ``meta["untrained"]``) or, with
         ``untrained_fallback=False``, FileNotFoundError naming the places looked at."""
-        from dwamlib.model.config import CONTROL_VARIANTS, VARIANTS
 
         if variant not in VARIANTS + CONTROL_VARIANTS:  # a name, never a path
             raise ValueError(
@@ -538,7 +545,6 @@ class Policy(StartHold):
         (``README.md``) with the Hub's YAML metadata, ``recipe`` (``Recipe.to_dict``) and the
         measured ``results`` ({"protocol": str, "summary": a ``rollout.summarise`` block})
         (``dwamlib.model.card``)."""
-        from dwamlib.model.card import write_hub_files
 
         folder = self.save(folder)
         write_hub_files(folder, self, recipe, results)
@@ -552,7 +558,6 @@ class Policy(StartHold):
         verified; a ``config.json`` that describes another checkpoint is refused. A name
         ``owner/repo`` that is no folder here is downloaded from the Hugging Face Hub (online
         only, with ``huggingface_hub``)."""
-        from dwamlib.model.card import check_hub_config
 
         folder = Path(name_or_folder)
         if not folder.exists():
@@ -565,7 +570,6 @@ class Policy(StartHold):
     def push_to_hub(self, repo_id: str, *, private: bool = True, **save_kwargs) -> str:
         """Upload ``save_pretrained``'s folder to the Hub as ``repo_id`` (the user's choice;
         needs a network and a token, ``huggingface-cli login``). Returns the commit URL."""
-        import tempfile
 
         from huggingface_hub import HfApi
 
@@ -579,7 +583,6 @@ class Policy(StartHold):
 
 def _hub_snapshot(name: str, revision: str | None) -> Path:
     """The local copy of Hub repository ``name`` (``owner/repo``)."""
-    import re
 
     if not re.fullmatch(r"[\w.-]+/[\w.-]+", name):
         raise FileNotFoundError(

@@ -20,6 +20,7 @@ from dwamlib.baselines.data import StepArrays, load_steps
 from dwamlib.baselines.nets import random_shift
 from dwamlib.baselines.policy import ReferenceNet, ReferencePolicy, frames_tensor
 from dwamlib.baselines.registry import get_reference
+from dwamlib.dataset.dataset import WindowSampler
 from dwamlib.model.dynamicwam import masked_chunk_mean
 from dwamlib.model.inputs import Normalizer
 from dwamlib.train.trainer import TrainConfig, Trainer
@@ -41,7 +42,6 @@ def fixed_window_steps(
     """The flat step indices of the windows that ``WindowSampler(..., resample=False)`` draws
     for the same episodes (what a policy trained with ``--fixed-windows --windows k``,
     ``--first-step`` and ``seed`` sees), sorted."""
-    from dwamlib.dataset.dataset import WindowSampler
 
     if windows_per_episode < 1:
         raise ValueError(f"windows_per_episode must be at least 1, got {windows_per_episode}")

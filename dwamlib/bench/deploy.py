@@ -22,6 +22,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dwamlib.deploy import RealCore, measure_guided_cost, simulate_execution
+from dwamlib.deploy.executor import probe_observation
+from dwamlib.deploy.inference import default_threads
+from dwamlib.policy import Policy
+from dwamlib.rtc import RTCConfig
+from dwamlib.sim import MujocoRobot, make_env
+
 PAPER_LATENCY = 0.1737
 # (label, execution, RTCConfig overrides, pay the guided cost): the rows, then two diagnostics
 ROWS = (
@@ -37,8 +44,6 @@ ROWS = (
 
 
 def _policy():
-    from dwamlib.policy import Policy
-
     shipped = Path(__file__).resolve().parents[2] / "data" / "policies" / "full"
     if (shipped / "weights.safetensors").exists():
         return Policy.load(shipped), str(shipped)
@@ -46,8 +51,6 @@ def _policy():
 
 
 def _alone(policy, queries: int) -> float:
-    from dwamlib.deploy.executor import probe_observation
-
     images, state, motion = probe_observation(policy)
     out = []
     for i in range(queries + 1):
@@ -59,11 +62,6 @@ def _alone(policy, queries: int) -> float:
 
 
 def run(quick: bool = False, tasks: tuple[str, ...] | None = None, seeds: int = 2) -> dict:
-    from dwamlib.deploy import RealCore, measure_guided_cost, simulate_execution
-    from dwamlib.deploy.inference import default_threads
-    from dwamlib.rtc import RTCConfig
-    from dwamlib.sim import MujocoRobot, make_env
-
     tasks = tasks or (("line_cube",) if quick else ("line_cube", "tt_cube", "complex_cube_a"))
     seeds = 1 if quick else seeds
     seconds = 3.0 if quick else 6.0

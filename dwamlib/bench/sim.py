@@ -11,15 +11,16 @@ import multiprocessing as mp
 import time
 
 import numpy as np
+from tqdm.auto import tqdm
 
+from dwamlib.sim import TASKS, make_env
+from dwamlib.sim.expert import ScriptedExpert
+from dwamlib.sim.robot import HOME_Q
 from dwamlib.utils.stats import wilson_interval
 
 
 def speed(task: str = "tt_cube", steps: int = 200, image_size=(64, 64)) -> dict:
     import mujoco
-
-    from dwamlib.sim import make_env
-    from dwamlib.sim.robot import HOME_Q
 
     action = np.r_[HOME_Q, 1.0]
     env = make_env(task, cameras=(), image_size=image_size)
@@ -55,8 +56,6 @@ def speed(task: str = "tt_cube", steps: int = 200, image_size=(64, 64)) -> dict:
 
 def _expert_job(job) -> tuple[str, int, bool, str | None, float, float]:
     task, seed = job
-    from dwamlib.sim import make_env
-    from dwamlib.sim.expert import ScriptedExpert
 
     env = _ENVS.get(task)
     if env is None:
@@ -80,10 +79,6 @@ def expert_table(
     seed_offset: int = 0,
     progress: bool = True,
 ) -> dict:
-    from tqdm.auto import tqdm
-
-    from dwamlib.sim import TASKS
-
     tasks = tasks or list(TASKS)
     jobs = [(t, s) for t in tasks for s in range(seed_offset, seed_offset + seeds)]
     results = []
@@ -118,8 +113,6 @@ def expert_table(
 
 
 def run(seeds: int = 50, quick: bool = False) -> dict:
-    from dwamlib.sim import TASKS
-
     if quick:
         seeds = 2
     s = speed(steps=40 if quick else 200)

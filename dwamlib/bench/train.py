@@ -14,7 +14,15 @@ import tempfile
 import time
 
 import torch
+import torch.distributed as dist
 import torch.multiprocessing as mp
+
+from dwamlib.model import DynamicWAM, ModelConfig
+from dwamlib.model.dynamicwam import VideoExpert
+from dwamlib.train import stages
+from dwamlib.train.data import LatentBatcher
+from dwamlib.train.trainer import TrainConfig
+from dwamlib.train.workbench import small_setup
 
 
 def _peak_mib() -> float:
@@ -28,8 +36,6 @@ def _time_stage(fn, steps: int, batch: int) -> float:
 
 
 def _cfg(steps, batch, lr=1e-3):
-    from dwamlib.train.trainer import TrainConfig
-
     return TrainConfig(
         steps=steps,
         batch_size=batch,
@@ -42,12 +48,6 @@ def _cfg(steps, batch, lr=1e-3):
 
 
 def _stage3_worker(rank, world, port, root, steps, batch, out):
-    import torch.distributed as dist
-
-    from dwamlib.model import ModelConfig
-    from dwamlib.train import stages
-    from dwamlib.train.workbench import small_setup
-
     torch.set_num_threads(1)
     dist.init_process_group(
         "gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world
@@ -71,18 +71,11 @@ def _stage3_worker(rank, world, port, root, steps, batch, out):
 
 
 def _video_state():
-    from dwamlib.model import DynamicWAM, ModelConfig
-
     torch.manual_seed(0)
     return DynamicWAM(ModelConfig.tiny()).video.state_dict()
 
 
 def _measure(root: str, steps: int, batch: int, quick: bool) -> dict:
-    from dwamlib.model import ModelConfig
-    from dwamlib.model.dynamicwam import VideoExpert
-    from dwamlib.train import stages
-    from dwamlib.train.workbench import small_setup
-
     ds, vae, batcher = small_setup(root, quick=True)
     res = {}
 
@@ -122,7 +115,6 @@ def _measure(root: str, steps: int, batch: int, quick: bool) -> dict:
         res[name] = {"samples_per_s": _time_stage(fn, steps, batch), "peak_mib": _peak_mib()}
     # Stage 3 on the recipe's fixed windows: a cold cache (the frozen VAE encodes each step's
     # new windows, batched) and a warm one (every window's latents precomputed)
-    from dwamlib.train.data import LatentBatcher
 
     fixed = dict(windows_per_episode=2, resample_windows=False)
     for name, warm in (("stage3_cold_cache", False), ("stage3_warm_cache", True)):

@@ -18,7 +18,9 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
+from dwamlib.dataset.dataset import DemoDataset
 from dwamlib.dataset.format import (
     Episode,
     episode_name,
@@ -27,8 +29,10 @@ from dwamlib.dataset.format import (
     save_episode,
     split_of,
 )
-from dwamlib.fr3 import DEFAULT_IMAGE_SIZE
+from dwamlib.fr3 import CONTROL_DT, DEFAULT_IMAGE_SIZE, HOME_Q
 from dwamlib.motion import DescriptorStats, EpisodeMotion, MotionConfig, precompute_episode
+from dwamlib.sim import TASKS, make_env
+from dwamlib.sim.expert import ScriptedExpert
 from dwamlib.utils.checks import check_name
 from dwamlib.utils.io import atomic_write_json
 
@@ -108,7 +112,6 @@ def start_pose(seed: int, jitter: float) -> np.ndarray | None:
         raise ValueError(f"start_jitter must be a finite std >= 0 (rad), got {jitter!r}")
     if jitter == 0:
         return None
-    from dwamlib.fr3 import HOME_Q
 
     return HOME_Q + np.random.default_rng([int(seed), 4242]).normal(0.0, jitter, 7)
 
@@ -119,8 +122,6 @@ class EpisodeRecorder:
     stored for it (``record_episode``: what the expert did)."""
 
     def __init__(self, task: str, seed: int, cfg: CollectConfig):
-        from dwamlib.sim import make_env
-
         self.task, self.seed, self.cfg = task, int(seed), cfg
         self.env = make_env(
             task,
@@ -186,8 +187,6 @@ class EpisodeRecorder:
 
 def record_episode(task: str, seed: int, cfg: CollectConfig = CollectConfig()) -> Episode:
     """Run the scripted expert on (task, seed) and return the recorded episode."""
-    from dwamlib.fr3 import CONTROL_DT
-    from dwamlib.sim.expert import ScriptedExpert
 
     if not (np.isfinite(cfg.hold_start) and cfg.hold_start >= 0):
         raise ValueError(f"hold_start must be a finite time >= 0 s, got {cfg.hold_start!r}")
@@ -263,9 +262,6 @@ def collect(
     ``base``: a dataset whose episodes and flow are linked in first (recorded with the same
     settings but for ``miss_first`` and ``start_jitter``), e.g. the demonstrations that
     recovery demonstrations, or demonstrations from varied start poses, join."""
-    from tqdm.auto import tqdm
-
-    from dwamlib.sim import TASKS
 
     for t in tasks:
         if t not in TASKS:
@@ -327,7 +323,6 @@ def link_dataset(src: str | os.PathLike, out: str | os.PathLike) -> dict:
     """The dataset ``src`` in ``out`` without copying: its episodes and flow linked, its
     manifest and descriptor statistics copied (a recipe's demonstrations from an imported
     dataset). ``src`` must be a loadable dataset with training episodes."""
-    from dwamlib.dataset.dataset import DemoDataset
 
     src, out = Path(src).resolve(), Path(out)
     train = DemoDataset(src, "train")  # names what is wrong with src
@@ -460,7 +455,6 @@ def compute_motion(
 ) -> int:
     """History flow beside every episode of ``out`` (``out/motion``), skipping files already
     computed with ``motion_cfg``. Returns the number of episodes computed."""
-    from tqdm.auto import tqdm
 
     out = Path(out)
     (out / "motion").mkdir(parents=True, exist_ok=True)

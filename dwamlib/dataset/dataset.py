@@ -10,6 +10,7 @@ the future frames that the video expert predicts.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections import OrderedDict
@@ -147,8 +148,6 @@ class DemoDataset:
         return list(self._episode_digests)
 
     def _digest(self) -> None:
-        import hashlib
-
         setting = json.dumps([self.manifest["motion"], self.flow_camera]).encode()
         h = hashlib.sha256()
         h.update(setting)

@@ -40,7 +40,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm.auto import tqdm
 
+from dwamlib.dataset.collect import compute_motion, fit_descriptor_stats
 from dwamlib.dataset.format import (
     VIEWS_DIR,
     Episode,
@@ -51,6 +53,9 @@ from dwamlib.dataset.format import (
     split_of,
 )
 from dwamlib.fr3 import CONTROL_HZ, PRIVILEGED_FIELDS
+from dwamlib.motion import MotionConfig
+from dwamlib.sim import TASKS
+from dwamlib.sim.tasks import task_of_instruction
 from dwamlib.utils.checks import check_name
 from dwamlib.utils.io import atomic_write_json
 
@@ -153,7 +158,6 @@ def export_lerobot(
     """Write the dwamlib dataset ``data`` as a LeRobotDataset v3.0 in ``out`` (see the module
     docstring); ``video=True`` stores the cameras as AV1 video (lossy) instead of exact PNG
     frames. ``out`` must not exist yet. Returns a summary."""
-    from tqdm.auto import tqdm
 
     pa, pq = _pa()
     data, out = Path(data), Path(out)
@@ -541,8 +545,6 @@ def import_lerobot(
     multi-view ones ``side`` too: ``{"front": "head"}``); ``camera``: the (renamed) camera whose
     motion history the policy reads (``head`` where there is one, else the first); every camera
     is kept. Returns a summary."""
-    from dwamlib.dataset.collect import compute_motion, fit_descriptor_stats
-    from dwamlib.motion import MotionConfig
 
     pa, pq = _pa()
     out = Path(out)
@@ -692,8 +694,6 @@ def _foreign_meta(instruction: str, episode_index: int, steps: int) -> dict:
     """The metadata of an episode recorded elsewhere: its task is the suite's where the
     instruction is one of the suite's, else a name made from the instruction; its seed is the
     episode index (the split follows it as for collected episodes)."""
-    from dwamlib.sim import TASKS
-    from dwamlib.sim.tasks import task_of_instruction
 
     try:
         task = task_of_instruction(instruction)

@@ -27,8 +27,11 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
+from dwamlib.dataset.collect import _pool_context
 from dwamlib.dataset.format import VIEWS_DIR, Episode, load_episode, save_episode, save_views
+from dwamlib.sim import make_env
 from dwamlib.utils.checks import check_name
 from dwamlib.utils.io import atomic_write_json
 
@@ -42,8 +45,6 @@ def rerender(
     """(len(steps), H, W, 3) uint8: the episode's ``camera`` at ``size`` = (H, W) at ``steps``
     (default every step), rendered from its recorded ``qpos`` in its own scene."""
     import mujoco
-
-    from dwamlib.sim import make_env
 
     meta = episode.meta
     for key in ("task", "seed"):
@@ -82,9 +83,6 @@ def rerender(
 
 def _run_jobs(work, jobs: list, workers: int | None, desc: str, progress: bool) -> None:
     """``work`` on every job, in ``workers`` processes (default: all cores), with a bar."""
-    from tqdm.auto import tqdm
-
-    from dwamlib.dataset.collect import _pool_context
 
     n = workers or os.cpu_count() or 1
     with tqdm(total=len(jobs), desc=desc, disable=not progress) as bar:

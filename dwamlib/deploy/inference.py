@@ -27,6 +27,9 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 
 import numpy as np
+import torch
+
+from dwamlib.policy import Policy
 
 _CHILD = "import sys; from dwamlib.deploy.inference import main; sys.exit(main(sys.argv[1:]))"
 
@@ -249,14 +252,10 @@ class InferenceProcess:
 
 
 def _serve(conn_in: Connection, conn_out: Connection, threads: int, seed: int | None) -> None:
-    import torch
-
     torch.set_num_threads(threads)
     try:
         policy = pickle.loads(conn_in.recv_bytes())
         if isinstance(policy, str):
-            from dwamlib.policy import Policy
-
             policy = Policy.load(Path(policy))
         generator = None if seed is None else torch.Generator().manual_seed(seed)
     except Exception as e:

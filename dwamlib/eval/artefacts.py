@@ -20,7 +20,10 @@ import json
 import time
 from pathlib import Path
 
+from dwamlib.model.card import write_hub_files
 from dwamlib.model.checkpoint import convert_checkpoint, load_checkpoint
+from dwamlib.policy import Policy
+from dwamlib.recipe import SHIPPED_TEACHER, SHIPPED_VAE
 from dwamlib.train.pipeline import policy_dirs
 from dwamlib.utils.io import atomic_write_json
 
@@ -44,8 +47,6 @@ def ship(
         if not sources[name].exists() and done.exists():
             shipped = Path(json.loads(done.read_text())["result"]["shipped"])
             if not shipped.exists():  # a checkout that moved: the one this package ships
-                from dwamlib.recipe import SHIPPED_TEACHER, SHIPPED_VAE
-
                 shipped = SHIPPED_VAE if name == "vae" else SHIPPED_TEACHER
             sources[name] = shipped
     sources |= {f"policies/{v}": p for v, p in policy_dirs(runs).items()}
@@ -89,8 +90,6 @@ def card_results(summary: dict, variant: str) -> dict | None:
 def write_cards(data: str | Path, summary: dict, recipe: dict | None = None) -> None:
     """``config.json`` and ``README.md`` (``dwamlib.model.card``) beside every policy in
     ``data/policies``, with the numbers ``summary`` holds for it."""
-    from dwamlib.model.card import write_hub_files
-    from dwamlib.policy import Policy
 
     for folder in sorted((Path(data) / "policies").glob("*")):
         if (folder / "weights.safetensors").exists():

@@ -19,7 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
+from dwamlib.deploy import RealCore, simulate_execution
+from dwamlib.policy import Policy
+from dwamlib.rtc import RTCConfig, check_execution
+from dwamlib.sim import MujocoRobot, make_env
 from dwamlib.utils.io import atomic_write_json
+from dwamlib.viz.viewer import SimViewer
 
 
 def _status(k: int, ex, dt: float, latency_ms: float | None, chunks: int) -> str:
@@ -45,11 +50,6 @@ def deploy(
     out: str | Path | None = None,
     live: bool = True,
 ) -> dict:
-    from dwamlib.deploy import RealCore, simulate_execution
-    from dwamlib.policy import Policy
-    from dwamlib.rtc import RTCConfig, check_execution
-    from dwamlib.sim import MujocoRobot, make_env
-
     check_execution(execution)
     if clock not in ("wall", "sim"):
         raise ValueError(f"clock must be 'wall' or 'sim', got {clock!r}")
@@ -78,8 +78,6 @@ def deploy(
     rtc = RTCConfig.for_execution(execution, horizon=policy.cfg.chunk, **kw)
     view = None
     if viewer:
-        from dwamlib.viz.viewer import SimViewer
-
         env.reset(seed)
         view = SimViewer(env.model, port=port)
         print(f"viewer at {view.url}", file=sys.stderr)

@@ -17,9 +17,12 @@ import math
 import numpy as np
 from tqdm.auto import tqdm
 
+import dwamlib  # noqa: F401  (registers the environments)
 from dwamlib.choices import GYM_IDS
 from dwamlib.fr3 import CONTROL_DT
 from dwamlib.rollout import EVAL_SEED_OFFSET
+from dwamlib.sim import TASKS
+from dwamlib.sim.gym_env import lerobot_observation
 from dwamlib.utils.checks import is_count
 
 
@@ -27,7 +30,6 @@ def run_gym_episode(agent, env, seed: int, max_seconds: float | None = None) -> 
     """One episode of ``agent`` in the gymnasium environment ``env`` of this suite. ``agent``
     is reset with the seed when its ``reset`` takes one (dwamlib's interface seeds its sampler
     with it, as the evaluator does), else plainly."""
-    from dwamlib.sim.gym_env import lerobot_observation
 
     if "seed" in inspect.signature(agent.reset).parameters:
         agent.reset(seed=seed)
@@ -71,9 +73,6 @@ def score_suite(
     evaluator's row format. ``env_kwargs`` go to ``gymnasium.make`` (``obs_type``,
     ``cameras``, ``image_size``, ``clock``, ``visual_shift``, ...)."""
     import gymnasium
-
-    import dwamlib  # noqa: F401  (registers the environments)
-    from dwamlib.sim import TASKS
 
     tasks = list(GYM_IDS) if tasks is None else list(tasks)
     unknown = [t for t in tasks if t not in GYM_IDS]

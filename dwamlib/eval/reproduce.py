@@ -13,10 +13,14 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from dwamlib.baselines import REFERENCES, train_reference
+from dwamlib.eval.artefacts import ship
 from dwamlib.eval.experiments import EXPERIMENTS, get_experiment, query_latency
 from dwamlib.eval.experiments import ablation as _ablation
+from dwamlib.eval.experiments.references import reference_dirs
 from dwamlib.eval.experiments.visual import LEVEL1
 from dwamlib.eval.protocol import LATENCIES, PAPER_LATENCY, Protocol
+from dwamlib.recipe import get_recipe, reconstruction, run_recipe, run_sweep
 from dwamlib.sim.tasks import TASKS
 from dwamlib.utils.io import atomic_write_json, atomic_write_text
 
@@ -73,8 +77,6 @@ class ReproduceConfig:
 def train_references(data: Path, runs: Path, quick: bool = False) -> dict[str, Path]:
     """Every reference of ``dwamlib.baselines`` on ``data`` into ``runs/references/<name>``
     (skipped where its policy exists: resumable)."""
-    from dwamlib.baselines import REFERENCES, train_reference
-    from dwamlib.eval.experiments.references import reference_dirs
 
     out = reference_dirs(runs)
     for name in REFERENCES:
@@ -104,8 +106,6 @@ def reproduce(
     RGB control, then the motion sweep), the references on its demonstrations, run every
     experiment, write ``results`` and ship the checkpoints (``data/``; with ``quick`` under
     ``work/data`` so that a quick run never replaces them)."""
-    from dwamlib.eval.artefacts import ship
-    from dwamlib.recipe import get_recipe, reconstruction, run_recipe, run_sweep
 
     cfg = ReproduceConfig.quick() if quick else ReproduceConfig()
     recipe = get_recipe("competent", quick=quick)

@@ -17,6 +17,7 @@ The card's metadata follows the Hub's model card specification
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 from dwamlib.model.checkpoint import CheckpointError, checkpoint_id
@@ -168,7 +169,6 @@ def _channels(cfg: ModelConfig) -> str:
 def hub_config(policy) -> dict:
     """``config.json``: the architecture and inference settings, readable without dwamlib,
     and the identity of the checkpoint they describe."""
-    from dataclasses import asdict
 
     return {
         "library_name": "dwamlib",

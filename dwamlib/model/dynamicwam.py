@@ -27,6 +27,7 @@ from dwamlib.model.config import ESTIMATE_FIELDS, ModelConfig, pixel_fold
 from dwamlib.model.flow_matching import add_noise, sample_sigmas, velocity_target
 from dwamlib.model.inputs import WAMInputs
 from dwamlib.model.rope import rope_angles
+from dwamlib.model.sampling import action_field, predict
 from dwamlib.motion.descriptors import ACCELERATION_DIMS
 
 
@@ -469,13 +470,11 @@ class DynamicWAM(nn.Module):
     # sampling lives in dwamlib.model.sampling; these are its entry points
     def action_field(self, x: WAMInputs, num_steps: int | None = None, cache: bool = True, **kw):
         """The action velocity field of one query (``dwamlib.model.sampling.ActionField``)."""
-        from dwamlib.model.sampling import action_field
 
         return action_field(self, x, num_steps, cache, **kw)
 
     def predict(self, x: WAMInputs, num_steps: int | None = None, cache: bool = True, **kw):
         """An action chunk (B, H, A) (``dwamlib.model.sampling.predict``)."""
-        from dwamlib.model.sampling import predict
 
         return predict(self, x, num_steps, cache, **kw)
 

@@ -10,6 +10,7 @@ instruction, so a running policy pays the encoder once per instruction.
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 import warnings
 from pathlib import Path
@@ -90,7 +91,6 @@ class TextEncoder:
             with torch.no_grad():
                 out = self._load().encode([text], output_value="token_embeddings")[0]
             emb = out.cpu().numpy().astype(np.float32)
-            import io
 
             buf = io.BytesIO()
             np.save(buf, emb)

@@ -19,12 +19,15 @@ import io
 import json
 import math
 import os
+import zipfile
+import zlib
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from dwamlib.motion.config import MotionConfig
 from dwamlib.motion.descriptors import kinematic_descriptors
@@ -275,8 +278,6 @@ class EpisodeMotion:
     def load(cls, path: str | os.PathLike, cfg: MotionConfig | None = None) -> EpisodeMotion:
         """Load tables written by ``save``; with ``cfg`` given, check it matches the file's. A
         truncated or foreign file raises ``ValueError`` naming it."""
-        import zipfile
-        import zlib
 
         try:
             with np.load(path, allow_pickle=False) as z:
@@ -325,8 +326,6 @@ def precompute_episode(
     fraction = np.zeros(n, np.float32)
     ends = range(d, n)
     if progress:
-        from tqdm.auto import tqdm
-
         ends = tqdm(ends, desc="history flow", unit="interval", leave=False)
     for e in ends:
         r = IntervalResult.from_masked(masked_flow_gray(gray[e - d], gray[e], cfg), cfg)

@@ -15,7 +15,8 @@ import math
 
 import numpy as np
 
-from dwamlib.sim.env import CONTROL_DT, MovingTargetEnv, Observation
+from dwamlib.motion import MotionHistory
+from dwamlib.sim.env import CONTROL_DT, MovingTargetEnv, Observation, make_env
 from dwamlib.sim.ik import DampedLeastSquaresIK, down_rotation
 
 HOVER = 0.09  # m above the grasp point before descending
@@ -191,8 +192,6 @@ def expert_history(
     frame pushed into ``history`` (a ``dwamlib.motion.MotionHistory``; default a fresh one):
     the state a policy would query from mid-episode. Returns (the last observation, the
     history), the last frame pushed too. ``env_kw`` go to ``make_env``."""
-    from dwamlib.motion import MotionHistory
-    from dwamlib.sim.env import make_env
 
     history = history if history is not None else MotionHistory()
     env = make_env(task, seed=seed, cameras=(camera,), **env_kw)

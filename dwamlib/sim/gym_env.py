@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import gymnasium
 import numpy as np
+import torch
 from gymnasium import spaces
 
 from dwamlib.choices import GYM_EPISODE_STEPS
@@ -188,7 +189,6 @@ def lerobot_observation(obs: dict, info: dict) -> dict:
     policy (``lerobot.envs.utils.preprocess_observation``): ``observation.images.<camera>``
     (1, 3, H, W) float32 in [0, 1], ``observation.state`` (1, 8), ``observation.environment_state``
     (1, 12) where observed, and ``task``: the episode's instruction, from ``info``."""
-    import torch
 
     out: dict = {}
     for camera, frame in obs.get("pixels", {}).items():

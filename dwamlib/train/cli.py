@@ -9,6 +9,17 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
+from dwamlib.dataset import DemoDataset
+from dwamlib.train import stages
+from dwamlib.train.data import LatentBatcher
+from dwamlib.train.pipeline import (
+    PipelineConfig,
+    _load_model,
+    run_motion_sweep,
+    run_pipeline,
+    trainable_preset,
+)
+from dwamlib.train.trainer import init_distributed
 from dwamlib.utils.io import atomic_write_json
 
 
@@ -22,12 +33,6 @@ def _with(tcfg, args):
 
 
 def train_command(args) -> None:
-    from dwamlib.dataset import DemoDataset
-    from dwamlib.train import stages
-    from dwamlib.train.data import LatentBatcher
-    from dwamlib.train.pipeline import PipelineConfig, run_pipeline, trainable_preset
-    from dwamlib.train.trainer import init_distributed
-
     if args.data is None:
         raise SystemExit("train: give --data (a dataset folder from `collect`) or --recipe")
     init_distributed()
@@ -44,8 +49,6 @@ def train_command(args) -> None:
         print("Stage-1 reconstruction:", summary["reconstruction"])
         return
     if args.sweep:
-        from dwamlib.train.pipeline import run_motion_sweep
-
         for name, p in run_motion_sweep(args.data, args.out, pcfg).items():
             print(f"{name:>6}: {p}")
         return
@@ -85,8 +88,6 @@ def train_command(args) -> None:
             batcher, out, _with(pcfg.stage2, args), variant=args.variant, stage=2, model=model
         )
     elif args.stage == "3":
-        from dwamlib.train.pipeline import _load_model
-
         model = _load_model(Path(need("init", "the Stage-2 run folder")) / "policy")
         stages.train_policy(
             batcher,

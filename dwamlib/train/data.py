@@ -14,6 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import safe_open
+from safetensors.torch import save
+from tqdm.auto import tqdm
 
 from dwamlib.dataset import BatchConfig, DemoDataset, WindowSampler, make_batch
 from dwamlib.fr3 import relative_target
@@ -108,7 +111,6 @@ class LatentStore:
     def save(self, path: str | Path, meta: dict | None = None) -> Path:
         """Every stored latent in one safetensors file (written atomically), its keys and
         ``meta`` in the header."""
-        from safetensors.torch import save
 
         tensors, index = {}, []
         for g, (shape, blocks) in enumerate(self._blocks.items()):
@@ -131,7 +133,6 @@ class LatentStore:
         """Add the latents of the file ``save`` wrote to this store; returns its ``meta``.
         ``rename(key)``: the key to store a latent under, or None to leave it out (default:
         every latent under its own key; keys already stored are left as they are)."""
-        from safetensors import safe_open
 
         try:
             f = safe_open(str(path), framework="pt")
@@ -154,7 +155,6 @@ class LatentStore:
     @staticmethod
     def read_meta(path: str | Path) -> dict | None:
         """The ``meta`` of a file ``save`` wrote, without its latents (None: not a cache)."""
-        from safetensors import safe_open
 
         try:
             with safe_open(str(path), framework="pt") as f:
@@ -438,7 +438,6 @@ class LatentBatcher:
         """Encode the latents of every window of the stream's first epoch that the cache lacks
         (with fixed windows: every window training will read), ``batch`` windows per VAE call,
         and save the cache where there is one. Returns how many windows were encoded."""
-        from tqdm.auto import tqdm
 
         kind = self.encoder(variant).cfg.history_kind
         items = self.stream.global_items(0, self.stream.per_epoch)

@@ -22,11 +22,12 @@ history flow recomputed for each setting (``dwamlib.dataset.derive_motion``):
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from dwamlib.dataset import DemoDataset, derive_motion
-from dwamlib.model.checkpoint import load_checkpoint
+from dwamlib.model.checkpoint import load_checkpoint, load_state_strict
 from dwamlib.model.config import (
     DEFAULT_PRESET,
     VARIANTS,
@@ -311,14 +312,10 @@ def load_sweep(out: str | Path) -> tuple[dict[str, Path], dict[str, Path]]:
 
 
 def _read_json(path: Path) -> dict:
-    import json
-
     return json.loads(path.read_text())
 
 
 def _load_model(policy_dir: Path) -> DynamicWAM:
-    from dwamlib.model.checkpoint import load_state_strict
-
     tensors, meta = load_checkpoint(policy_dir)
     model = DynamicWAM(ModelConfig.from_dict(meta["model"]))
     load_state_strict(model, tensors, "model.", str(policy_dir))

@@ -18,6 +18,7 @@ deviation = width, truncated to (0, 1)) for the sampler.
 from __future__ import annotations
 
 import math
+from math import erf, sqrt
 
 import numpy as np
 import torch
@@ -64,8 +65,6 @@ def mixture_density(s: np.ndarray) -> np.ndarray:
         if c is None:
             dens += w / total
         else:
-            from math import erf, sqrt
-
             z = 0.5 * (
                 erf((1 - c) / (MIXTURE_WIDTH * sqrt(2))) - erf(-c / (MIXTURE_WIDTH * sqrt(2)))
             )

@@ -9,6 +9,7 @@ name is published in ``<run>/checkpoints/latest`` last, and only the newest ``ke
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -103,7 +104,6 @@ class CheckpointMismatch(CheckpointError):
 def state_digest(module: torch.nn.Module) -> str:
     """A short hash of a module's parameters and buffers (names, shapes, dtypes, values): the
     identity of a frozen input such as the VAE, stored with checkpoints and checked on resume."""
-    import hashlib
 
     h = hashlib.sha256()
     for k, v in sorted(module.state_dict().items()):

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import torch
 import torch.distributed as dist
+from tqdm.auto import tqdm
 
 from dwamlib.model.checkpoint import CheckpointError
 from dwamlib.train.schedules import lr_factor
@@ -263,7 +264,6 @@ class Trainer:
 
     def fit(self, resume: bool = True) -> list[dict]:
         """Train until ``cfg.steps``; returns the history of logged losses."""
-        from tqdm.auto import tqdm
 
         cfg = self.cfg
         if resume:

@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import time
 
+from dwamlib.dataset import load_episode
+from dwamlib.sim import make_env
+from dwamlib.sim.expert import ScriptedExpert
+from dwamlib.viz.viewer import SimViewer
+
 
 def serve(
     task: str,
@@ -13,11 +18,6 @@ def serve(
     port: int = 8080,
     seconds: float | None = None,
 ) -> None:
-    from dwamlib.dataset import load_episode
-    from dwamlib.sim import make_env
-    from dwamlib.sim.expert import ScriptedExpert
-    from dwamlib.viz.viewer import SimViewer
-
     if episode is not None:
         ep = load_episode(episode)
         task = ep.task

@@ -17,6 +17,8 @@ import time
 import mujoco
 import numpy as np
 
+from dwamlib.sim.robot import GRIP_SITE, joint_ids
+
 _PRIMITIVES = {
     int(t)
     for t in (
@@ -154,7 +156,6 @@ class SimViewer:
     def chunk_path(self, qpos: np.ndarray, q_chunk: np.ndarray) -> np.ndarray:
         """Grip-site positions (H, 3) reached by the joint targets of a chunk (H, >= 7), by
         forward kinematics from the simulator state ``qpos``."""
-        from dwamlib.sim.robot import GRIP_SITE, joint_ids
 
         if not hasattr(self, "_fk"):
             self._fk = mujoco.MjData(self.model)

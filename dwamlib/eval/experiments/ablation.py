@@ -19,6 +19,7 @@ from dwamlib.eval.tables import Column, success_table
 from dwamlib.model.config import VARIANTS
 from dwamlib.recipe import EXTENSIONS
 from dwamlib.rollout import EvalConfig, evaluate, summarise
+from dwamlib.train.pipeline import policy_dirs
 from dwamlib.utils.stats import paired_outcomes
 
 PAPER = {  # SR %: (DOMINO, real world)
@@ -80,8 +81,6 @@ def with_paired(blocks: dict, rows: list[dict], reference: str = "full") -> dict
 
 
 def inputs(runs: Path) -> dict:
-    from dwamlib.train.pipeline import policy_dirs
-
     found = {v: p for v, p in policy_dirs(runs).items() if (p / "weights.safetensors").exists()}
     if not found:
         raise FileNotFoundError(f"no trained policies under {runs} (<variant>_s3/policy)")
@@ -94,7 +93,6 @@ def inputs(runs: Path) -> dict:
 
 def static_and_full(runs: Path) -> dict:
     """The inputs of the experiments that compare the static and the full variant."""
-    from dwamlib.train.pipeline import policy_dirs
 
     pol = policy_dirs(runs)
     return {"policies": {"static": pol["static"], "full": pol["full"]}}

@@ -13,17 +13,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from dwamlib.eval.diagnostics import target_token_study
 from dwamlib.eval.protocol import Protocol
 from dwamlib.eval.tables import Column, number
 from dwamlib.eval.tables import table as make_table
+from dwamlib.rollout import DIAGNOSTIC_SECONDS
+from dwamlib.train.pipeline import policy_dir
 from dwamlib.utils.stats import wilson_interval
 
 NOISES = (0.0, 0.25, 0.5, 1.0)  # standardised std of the truth's noise: the noise curve
 
 
 def inputs(runs: Path) -> dict:
-    from dwamlib.train.pipeline import policy_dir
-
     folder = policy_dir(runs, "full")
     if not (folder / "weights.safetensors").exists():
         raise FileNotFoundError(f"no trained full policy under {runs}")
@@ -31,9 +32,6 @@ def inputs(runs: Path) -> dict:
 
 
 def run(protocol: Protocol, policy: Path) -> dict:
-    from dwamlib.eval.diagnostics import target_token_study
-    from dwamlib.rollout import DIAGNOSTIC_SECONDS
-
     out = target_token_study(
         policy,
         list(protocol.tasks),

@@ -16,11 +16,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import torch
+
+from dwamlib.deploy.executor import measure_guided_cost
+from dwamlib.eval.experiments.ablation import strip
 from dwamlib.eval.protocol import Protocol
 from dwamlib.eval.tables import MS, SR, TRIALS, Column, name, number, paper
 from dwamlib.eval.tables import table as _table
-from dwamlib.rollout import EvalConfig, evaluate, summarise
-from dwamlib.rtc import EXECUTIONS, JOINS
+from dwamlib.rollout import EvalConfig, evaluate, load_any_policy, summarise
+from dwamlib.rtc import EXECUTIONS, JOINS, RTCConfig
+from dwamlib.train.pipeline import policy_dirs
 from dwamlib.utils.io import atomic_write_json
 
 METRICS = (
@@ -47,11 +52,6 @@ def guided_cost_of(
     PyTorch thread (the trials' setting), for the ``guidance`` mode (``vjp`` or the
     stop-gradient ``identity``); ``keep`` (.json) stores it, and a later call reads it back
     instead of measuring again (a resumed evaluation keeps its configuration)."""
-    import torch
-
-    from dwamlib.deploy.executor import measure_guided_cost
-    from dwamlib.rollout import load_any_policy
-    from dwamlib.rtc import RTCConfig
 
     path = None if keep is None else Path(keep)
     saved = json.loads(path.read_text()) if path is not None and path.exists() else {}
@@ -88,7 +88,6 @@ def execution_ablation(
     query's measured wall time instead). ``guided_cost``: a guided query's latency relative to an
     unguided one (None: measured once per guidance mode, kept beside the trials).
     """
-    from dwamlib.rtc import RTCConfig
 
     latency = None if measured_latency else protocol.latency
     rows_file = protocol.out / file
@@ -137,8 +136,6 @@ def execution_ablation(
 
 
 def inputs(runs: Path) -> dict:
-    from dwamlib.train.pipeline import policy_dirs
-
     return {"policies": {"full": policy_dirs(runs)["full"]}}
 
 
@@ -169,8 +166,6 @@ SUMMARY_EXTRA = ("idle_ticks", "boundary_jerk", "jerk", "switch_gap", "guided_co
 
 
 def summary(result: dict) -> dict:
-    from dwamlib.eval.experiments.ablation import strip
-
     return {
         "execution": {
             e: {

@@ -10,23 +10,21 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from dwamlib.eval.diagnostics import expert_approach, grasp_timing
+from dwamlib.eval.experiments.estimate import inputs as full
 from dwamlib.eval.protocol import Protocol
 from dwamlib.eval.tables import Column, number
 from dwamlib.eval.tables import table as make_table
+from dwamlib.rollout import DIAGNOSTIC_SECONDS, load_any_policy
 
 MEDIANS = ("median_close_s", "median_close_cm", "median_closest_cm", "median_close_height_cm")
 
 
 def inputs(runs: Path) -> dict:
-    from dwamlib.eval.experiments.estimate import inputs as full
-
     return full(runs)
 
 
 def run(protocol: Protocol, policy: Path) -> dict:
-    from dwamlib.eval.diagnostics import expert_approach, grasp_timing
-    from dwamlib.rollout import DIAGNOSTIC_SECONDS, load_any_policy
-
     pol = load_any_policy(policy)
     tasks, seeds = list(protocol.tasks), protocol.trials
     return {

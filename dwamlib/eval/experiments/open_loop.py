@@ -11,25 +11,23 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from dwamlib.eval.diagnostics import open_loop_error
+from dwamlib.eval.experiments.estimate import inputs as full
 from dwamlib.eval.protocol import Protocol
 from dwamlib.eval.tables import Column, number
 from dwamlib.eval.tables import table as make_table
 from dwamlib.fr3 import CONTROL_DT
+from dwamlib.rollout import load_any_policy
 
 WINDOWS_PER_TRIAL = 8  # windows per split for each of the protocol's trials per task
 SPLITS = ("train", "validation")
 
 
 def inputs(runs: Path) -> dict:
-    from dwamlib.eval.experiments.estimate import inputs as full
-
     return {**full(runs), "data": Path(runs) / "demos"}
 
 
 def run(protocol: Protocol, policy: Path, data: Path) -> dict:
-    from dwamlib.eval.diagnostics import open_loop_error
-    from dwamlib.rollout import load_any_policy
-
     pol = load_any_policy(policy)
     windows = WINDOWS_PER_TRIAL * protocol.trials
     first = int(round(pol.hold_start / CONTROL_DT))  # past the start hold, where it queries

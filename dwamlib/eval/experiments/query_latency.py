@@ -9,16 +9,16 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import torch
+
+from dwamlib.policy import Policy
+from dwamlib.rollout import EVAL_SEED_OFFSET
+from dwamlib.sim import make_env
 
 
 def measure(policy: Path, queries: int) -> dict:
     """ms per query by part over ``queries`` queries, a query every 4 control steps (2 threads,
     after 3 warm-up queries)."""
-    import torch
-
-    from dwamlib.policy import Policy
-    from dwamlib.rollout import EVAL_SEED_OFFSET
-    from dwamlib.sim import make_env
 
     torch.set_num_threads(2)
     pol = Policy.load(policy)

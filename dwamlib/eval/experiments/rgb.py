@@ -12,13 +12,12 @@ from pathlib import Path
 from dwamlib.eval.experiments.ablation import run_sync, strip
 from dwamlib.eval.protocol import Protocol
 from dwamlib.eval.tables import success_table
+from dwamlib.train.pipeline import policy_dirs
 
 PAIR = ("flow_only", "rgb_history")  # what the control replaces, and the control
 
 
 def inputs(runs: Path) -> dict:
-    from dwamlib.train.pipeline import policy_dirs
-
     return {"policies": policy_dirs(runs, PAIR)}
 
 

@@ -10,10 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
+from dwamlib.dataset import DemoDataset
 from dwamlib.eval.experiments.ablation import run_sync, strip
 from dwamlib.eval.protocol import Protocol
 from dwamlib.eval.tables import MS, SR, TRIALS, Column
 from dwamlib.eval.tables import table as _table
+from dwamlib.train.pipeline import load_sweep
 
 GROUPS = {  # rows of the sensitivity table, each through the base setting
     "history length K": ("K2", "base", "K8"),
@@ -27,7 +29,6 @@ def data_facts(data: Path) -> dict:
     history intervals that are valid over the training windows (short episodes and long
     histories leave the first ones before the episode's start), from the descriptor statistics'
     count of valid intervals (fitted on exactly those windows)."""
-    from dwamlib.dataset import DemoDataset
 
     ds = DemoDataset(data, "train")
     m = ds.motion_cfg
@@ -41,7 +42,6 @@ def data_facts(data: Path) -> dict:
 
 def inputs(runs: Path) -> dict:
     """{"policies": {setting: policy folder}, "data": {setting: its dataset}}."""
-    from dwamlib.train.pipeline import load_sweep
 
     policies, data = load_sweep(runs)
     return {"policies": policies, "data": data}
