@@ -648,7 +648,10 @@ def _fit_report(r: dict) -> dict:
     def finite(xs):
         return [x if math.isfinite(x) else None for x in xs]
 
-    return {"train_mse": finite(r["train_mse"]), "held_out_mse": finite(r["held_out_mse"])}
+    out = {"train_mse": finite(r["train_mse"]), "held_out_mse": finite(r["held_out_mse"])}
+    if r.get("glitches"):  # records of a flung target, left out (GLITCH_STD)
+        out["glitches"] = r["glitches"]
+    return out
 
 
 def _select(recipe: Recipe, folder: Path, variant: str, tasks) -> dict:

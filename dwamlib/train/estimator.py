@@ -33,6 +33,12 @@ from dwamlib.model.inputs import Normalizer
 from dwamlib.utils.augment import shift_crop
 from dwamlib.utils.io import atomic_write_bytes
 
+# a record whose truth lies this many standard deviations out in any field is a physics glitch,
+# not a state to learn: a target flung by a contact (one rollout of the flow_only recipe threw its
+# target at 7 m/s, 265 standard deviations; the largest of full's 3,050 rollout records is 17).
+# One such record squared dominates every batch it is drawn into and wrecked that round's fit
+# (held-out MSE 0.32 -> 1.11); the fit leaves such records out and counts them
+GLITCH_STD = 50.0
 # seeds of estimator rollouts: apart from the demonstrations' (50000..), the evaluation's
 # (10000..) and the validation's (11000..)
 ESTIMATOR_SEED_OFFSET = 20000
@@ -272,15 +278,23 @@ def fit_target_estimator(
     """Train a ``TargetEstimator`` (a policy's, ``fit``) with AdamW on the MSE to the
     standardised truth of ``records``, keeping the episodes of a ``held_out`` share aside. The
     frames are augmented by random shifts of up to ``shift_px`` pixels (the target and the grip
-    point move together in the frame). Returns {"train_mse": [before, after],
-    "held_out_mse": [before, after], "losses"}."""
-
+    point move together in the frame). Records whose truth lies beyond ``GLITCH_STD`` in any
+    field (a flung target) are left out of the fit and of its errors. Returns
+    {"train_mse": [before, after], "held_out_mse": [before, after], "glitches": records left out,
+    "losses"}."""
     if not len(records):
         raise ValueError("no records to fit the estimator on")
     params = list(est.parameters())
     g = torch.Generator().manual_seed(seed)
     val_mask = held_out_episodes(records.episode, held_out, g)
-    train, val = torch.nonzero(~val_mask)[:, 0], torch.nonzero(val_mask)[:, 0]
+    glitch = records.truth.abs().amax(1) > GLITCH_STD
+    train = torch.nonzero(~val_mask & ~glitch)[:, 0]
+    val = torch.nonzero(val_mask & ~glitch)[:, 0]
+    if not len(train):
+        raise ValueError(
+            f"no records to fit the estimator on: all {len(records)} training records lie beyond "
+            f"GLITCH_STD = {GLITCH_STD} standard deviations"
+        )
     before = (_mse(est, records, train), _mse(est, records, val))
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
@@ -299,5 +313,6 @@ def fit_target_estimator(
     return {
         "train_mse": [before[0], _mse(est, records, train)],
         "held_out_mse": [before[1], _mse(est, records, val)],
+        "glitches": int(glitch.sum()),
         "losses": losses,
     }

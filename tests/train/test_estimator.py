@@ -1,6 +1,7 @@
 """On-policy data for a policy's target estimator: the records carry the simulator's truth at
 each query and the estimator's own inputs, and fitting on them lowers the estimator's error."""
 
+import copy
 from dataclasses import replace
 
 import numpy as np
@@ -78,6 +79,29 @@ def test_fitting_on_the_records_lowers_the_estimators_error(estimator_policy, re
     (tmp_path / "bad.safetensors").write_bytes(save({"x": torch.zeros(1)}))
     with pytest.raises(ValueError, match="estimator records"):
         EstimatorRecords.load(tmp_path / "bad.safetensors")
+
+
+def test_a_flung_targets_record_is_left_out_of_the_fit(estimator_policy, records):
+    """A record whose truth lies beyond GLITCH_STD (a target flung by a contact) changes
+    nothing: the fit with it added to an episode equals the fit without it, bit for bit, and
+    reports it."""
+    policy, _ = estimator_policy
+    recs, _ = records
+    flung = recs[:1]
+    flung = replace(flung, truth=flung.truth.clone())
+    flung.truth[0, 4] = 265.0  # the flow_only recipe's rollout: 7 m/s across the table
+    est = policy.model.action.target_estimator
+    start = copy.deepcopy(est.state_dict())
+    clean = fit(policy, recs, steps=5, held_out=0.5, progress=False)
+    weights = copy.deepcopy(est.state_dict())
+    est.load_state_dict(start)
+    both = fit(policy, EstimatorRecords.join([recs, flung]), steps=5, held_out=0.5, progress=False)
+    assert both["glitches"] == 1 and clean["glitches"] == 0
+    assert both["losses"] == clean["losses"]
+    assert all(torch.equal(weights[k], v) for k, v in est.state_dict().items())
+    est.load_state_dict(start)
+    with pytest.raises(ValueError, match="GLITCH_STD"):
+        fit(policy, flung, steps=1, held_out=0.0, progress=False)
 
 
 def test_records_of_an_older_estimator_load_with_the_inputs_it_read(records, tmp_path):
