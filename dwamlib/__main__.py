@@ -81,23 +81,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     col.add_argument("--seed-offset", type=COUNT, default=0, help="first seed")
     col.add_argument(
-        "--start-jitter",
-        type=NON_NEGATIVE,
-        default=0.0,
-        help="std (rad) of the arm's start pose around home, per joint (default 0: home)",
-    )
-    col.add_argument(
         "--hold-start",
         type=NON_NEGATIVE,
         default=0.0,
         help="s the expert first holds its start pose, watching the target (default 0)",
-    )
-    col.add_argument(
-        "--miss-first",
-        type=NON_NEGATIVE,
-        default=0.0,
-        help="m the expert's first attempt aims off the target, so that it misses and recovers "
-        "(recovery demonstrations; windows start at the missed lift; default 0)",
     )
     col.add_argument(
         "--base",
@@ -338,10 +325,8 @@ def main(argv: list[str] | None = None) -> int:
             image_size=(args.image_size, args.image_size),
             cameras=tuple(args.cameras.split(",")),
             trajectory=args.trajectory,
-            start_jitter=args.start_jitter,
             hold_start=args.hold_start,
             visual_shift=args.visual_shift,
-            miss_first=args.miss_first,
         )
         summary = collect(
             tasks,

@@ -134,7 +134,7 @@ class StartHold:
         """Seconds the policy first holds its start pose, watching the target move, before its
         first query (``meta["hold_start"]``, 0 by default): its motion history then exists at
         the first query, so the first chunk need not guess the target's velocity. Every
-        executor honours it (``simulate_execution``, ``RealCore``, on-policy relabelling)."""
+        executor honours it (``simulate_execution``, ``RealCore``)."""
         return float(self.meta.get("hold_start", 0.0))
 
     def with_hold_start(self, seconds: float):

@@ -6,6 +6,10 @@ Details").
 estimator's rounds on the policy's own rollouts (``estimator_rollouts``) all run through it,
 observing an episode through its hooks (``on_env``, ``on_tick``) and a query's target estimate
 through ``EstimateProbe`` (a forward hook of the estimator), never by patching the policy.
+Two loops stay apart by design: the scripted expert's collection (``dataset.collect
+.record_episode``) acts every tick from the simulator's privileged state, not in chunks from
+observations, and ``eval.gym.run_gym_episode`` is gymnasium's agent loop for policies from
+outside the package (a test checks it reproduces this runner's episodes).
 
 A trial is one episode of a saved policy on one task and seed under an ``EvalConfig``: the clock
 (``frozen``: the world frozen while the policy infers, 16 actions executed per query, DOMINO's
@@ -521,7 +525,7 @@ def estimator_rollouts(
     protocol, held-out instructions) and keep every query's estimator inputs with the true
     target state (standardised with ``norm``, by default the policy's ``meta["target_norm"]``):
     (the records,
-    {"successes", "trials" and the estimate's errors as ``target_token_study`` reports them}).
+    {"successes", "trials" and the estimate's errors as ``estimate_study`` reports them}).
     ``visual_shift="randomised"`` drives in randomised scenes (``dwamlib.sim.scene
     .random_style``): records that teach the estimator to ignore colours and lights."""
     norm = norm or target_norm_of(policy)

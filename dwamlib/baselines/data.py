@@ -30,9 +30,6 @@ class StepArrays:
     episode_end: np.ndarray  # (N,) int64: index one past the episode's last step
     step: np.ndarray  # (N,) int64: the step within its episode
     images: np.ndarray | None  # (N, H, W, 3) uint8, the (first) camera's frames
-    # (N,) int64: the first step of its episode a sample may be drawn from (a recovery
-    # demonstration's ``train_from``; 0 elsewhere)
-    train_from: np.ndarray
     views: dict[str, np.ndarray] = field(default_factory=dict)  # every loaded camera's frames
 
     def __len__(self) -> int:
@@ -63,7 +60,7 @@ def load_steps(root, split: str = "train", camera: str | Sequence[str] | None = 
     ds = DemoDataset(root, split)
     if len(ds) == 0:
         raise ValueError(f"{root} has no successful {split} episodes")
-    parts = {k: [] for k in ("state", "privileged", "task", "action", "end", "step", "from")}
+    parts = {k: [] for k in ("state", "privileged", "task", "action", "end", "step")}
     frames = {c: [] for c in cams}
     n = 0
     for e in ds.entries:
@@ -80,7 +77,6 @@ def load_steps(root, split: str = "train", camera: str | Sequence[str] | None = 
         parts["action"].append(ep.action.astype(np.float32))
         parts["end"].append(np.full(t, n + t))
         parts["step"].append(np.arange(t))
-        parts["from"].append(np.full(t, e.get("train_from", 0)))
         for c in cams:
             if c not in ep.images:
                 raise ValueError(f"{e['name']} has no {c!r} images ({list(ep.images)})")
@@ -96,6 +92,5 @@ def load_steps(root, split: str = "train", camera: str | Sequence[str] | None = 
         cat["end"].astype(np.int64),
         cat["step"].astype(np.int64),
         views[cams[0]] if cams else None,
-        cat["from"].astype(np.int64),
         views,
     )

@@ -6,8 +6,6 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from dwamlib.utils.augment import shift_crop
-
 
 class ChunkMLP(nn.Module):
     """(B, D) -> (B, H, A): a chunk of normalised actions from a feature vector."""
@@ -64,12 +62,3 @@ class KeypointEncoder(nn.Module):
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         b, f, c, h, w = frames.shape
         return self.softmax(self.conv(frames.reshape(b, f * c, h, w) * 2 - 1))
-
-
-def random_shift(frames: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
-    """DrQ-style augmentation: pad by replication and crop back at a random offset per sample
-    (the same offset for every frame of a sample; ``shift_crop``)."""
-    b = frames.shape[0]
-    dx = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
-    dy = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
-    return shift_crop(frames, dy, dx, pad)

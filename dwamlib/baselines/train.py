@@ -17,13 +17,13 @@ import numpy as np
 import torch
 
 from dwamlib.baselines.data import StepArrays, load_steps
-from dwamlib.baselines.nets import random_shift
 from dwamlib.baselines.policy import ReferenceNet, ReferencePolicy, frames_tensor
 from dwamlib.baselines.registry import get_reference
 from dwamlib.dataset.dataset import WindowSampler
 from dwamlib.model.dynamicwam import masked_chunk_mean
 from dwamlib.model.inputs import Normalizer
 from dwamlib.train.trainer import TrainConfig, Trainer
+from dwamlib.utils.augment import random_shift
 
 
 def default_train_config(name: str, quick: bool = False) -> TrainConfig:
@@ -46,8 +46,6 @@ def fixed_window_steps(
     if windows_per_episode < 1:
         raise ValueError(f"windows_per_episode must be at least 1, got {windows_per_episode}")
     starts, lengths = steps.episodes()
-    # a recovery demonstration's windows start past its miss
-    first_step = np.maximum(first_step, steps.train_from[starts])
     sampler = WindowSampler(
         lengths, windows_per_episode, seed=seed, resample=False, first_step=first_step
     )
@@ -71,9 +69,8 @@ def train_reference(
     ``run/policy`` (the evaluator's input). Resumes from ``run``'s last checkpoint. With
     ``windows_per_episode`` only the fixed windows of ``fixed_window_steps`` are samples; with
     ``first_step`` only the steps from that one of each episode on (past the start hold of
-    ``collect --hold-start``, where a policy that watches first never queries); a recovery
-    demonstration's samples start at its ``train_from`` in either case, as a policy's windows
-    do. The normalisation still comes from every step, as a policy's does."""
+    ``collect --hold-start``, where a policy that watches first never queries). The
+    normalisation still comes from every step, as a policy's does."""
     rcfg = get_reference(name)
     cfg = cfg or default_train_config(name, quick)
     run = Path(run)
@@ -91,12 +88,10 @@ def train_reference(
     pool = None
     if windows_per_episode is not None:
         pool = fixed_window_steps(steps, windows_per_episode, window_seed, first_step)
-    elif first_step or steps.train_from.any():
-        # every step from first_step (and each episode's train_from) on (an episode's last
-        # where it is shorter)
+    elif first_step:
+        # every step from first_step on (an episode's last where it is shorter)
         last = steps.episode_end - 1 - (np.arange(len(steps)) - steps.step)
-        first = np.maximum(first_step, steps.train_from)
-        pool = np.flatnonzero(steps.step >= np.minimum(first, last))
+        pool = np.flatnonzero(steps.step >= np.minimum(first_step, last))
     n = len(steps) if pool is None else len(pool)
 
     def loss_fn(step, micro, rank, world):

@@ -14,7 +14,7 @@ import json
 import multiprocessing as mp
 import os
 import shutil
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +29,8 @@ from dwamlib.dataset.format import (
     save_episode,
     split_of,
 )
-from dwamlib.fr3 import CONTROL_DT, DEFAULT_IMAGE_SIZE, HOME_Q
+from dwamlib.fr3 import CONTROL_DT, DEFAULT_IMAGE_SIZE
+from dwamlib.model.config import drop_retired
 from dwamlib.motion import DescriptorStats, EpisodeMotion, MotionConfig, precompute_episode
 from dwamlib.sim import TASKS, make_env
 from dwamlib.sim.expert import ScriptedExpert
@@ -44,20 +45,10 @@ class CollectConfig:
     trajectory: str | None = None  # None: each task's own carrier path; "domino-1|2|3"
     visual_shift: str | None = None
     flow_camera: str = "head"
-    # the arm starts at HOME_Q + N(0, start_jitter) rad per joint (0: always at home); seeded by
-    # the episode's seed, so a rerun records the same start
-    start_jitter: float = 0.0
     # the expert first holds its start pose for this many s (gripper open) while the target
     # moves on, then intercepts: demonstrations of a policy that watches before it acts
     # (``Policy.hold_start``); 0: it moves from the first step
     hold_start: float = 0.0
-    # recovery demonstrations: the expert's first attempt aims this far (m, horizontally, in a
-    # direction drawn from the episode's seed) off the target, misses, and the expert recovers
-    # (lifts, opens, climbs, approaches again). The episode's ``train_from`` is the step at which
-    # the missed attempt starts lifting: the labels before it are the deliberate miss's, not a
-    # demonstration, and training windows start there (an episode whose first attempt grasped
-    # all the same has no window). 0: no miss
-    miss_first: float = 0.0
 
     def __post_init__(self):
         """Every setting checked before a run records it (a typo must not poison ``--out``)."""
@@ -83,37 +74,18 @@ class CollectConfig:
             raise ValueError(
                 f"CollectConfig.trajectory must be None, 'task' or 'domino-1|2|3', got {t!r}"
             )
-        for name in ("start_jitter", "hold_start", "miss_first"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not (
-                isinstance(v, (int, float)) and np.isfinite(v) and v >= 0
-            ):
-                raise ValueError(f"CollectConfig.{name} must be a finite number >= 0, got {v!r}")
+        v = self.hold_start
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+            raise ValueError(f"CollectConfig.hold_start must be a finite number >= 0, got {v!r}")
 
+
+# the collection levers of the competent-policy study that the recipe does not keep
+# (docs/levers.md): start poses jittered around home, recovery demonstrations (a deliberately
+# missed first attempt); a manifest records them only when in use
+RETIRED_COLLECT = {"start_jitter": 0.0, "miss_first": 0.0}
 
 # the cameras a dataset can record (dwamlib.sim.scene.CAMERAS and the hand's wrist camera)
 RECORDABLE_CAMERAS = ("head", "side", "wrist")
-
-
-def miss_offset(seed: int, distance: float) -> np.ndarray | None:
-    """The first attempt's aim offset of a recovery demonstration: ``distance`` m horizontally,
-    in a direction drawn from ``seed`` (None at 0)."""
-    if distance < 0 or not np.isfinite(distance):
-        raise ValueError(f"miss_first must be a finite distance >= 0 (m), got {distance!r}")
-    if distance == 0:
-        return None
-    angle = np.random.default_rng([int(seed), 4343]).uniform(0.0, 2 * np.pi)
-    return distance * np.array([np.cos(angle), np.sin(angle), 0.0])
-
-
-def start_pose(seed: int, jitter: float) -> np.ndarray | None:
-    """The arm's start of episode ``seed``: HOME_Q + N(0, jitter) per joint (None at 0)."""
-    if jitter < 0 or not np.isfinite(jitter):
-        raise ValueError(f"start_jitter must be a finite std >= 0 (rad), got {jitter!r}")
-    if jitter == 0:
-        return None
-
-    return HOME_Q + np.random.default_rng([int(seed), 4242]).normal(0.0, jitter, 7)
 
 
 class EpisodeRecorder:
@@ -130,14 +102,13 @@ class EpisodeRecorder:
             trajectory=cfg.trajectory,
             visual_shift=cfg.visual_shift,
         )
-        self.start_q = start_pose(seed, cfg.start_jitter)
         self.steps: dict[str, list] = {
             k: [] for k in ("state", "action", "time", "qpos", "privileged")
         }
         self.images: dict[str, list] = {c: [] for c in cfg.cameras}
 
     def reset(self):
-        return self.env.reset(self.seed, self.start_q)
+        return self.env.reset(self.seed)
 
     def record(self, obs, action: np.ndarray) -> None:
         env = self.env
@@ -169,7 +140,6 @@ class EpisodeRecorder:
             split=split_of(self.seed),
             params=_jsonable(env.params.description),
             motion=self.cfg.trajectory,  # the on-disk key of the trajectory
-            start_q=None if self.start_q is None else self.start_q.tolist(),
             visual_shift=self.cfg.visual_shift,
             **meta,
         )
@@ -191,25 +161,19 @@ def record_episode(task: str, seed: int, cfg: CollectConfig = CollectConfig()) -
     if not (np.isfinite(cfg.hold_start) and cfg.hold_start >= 0):
         raise ValueError(f"hold_start must be a finite time >= 0 s, got {cfg.hold_start!r}")
     rec = EpisodeRecorder(task, seed, cfg)
-    expert = ScriptedExpert(rec.env, miss_offset=miss_offset(seed, cfg.miss_first))
+    expert = ScriptedExpert(rec.env)
     obs = rec.reset()
     expert.reset()
     hold, k = int(round(cfg.hold_start / CONTROL_DT)), 0
     start = np.r_[obs.state[:7], 1.0].astype(np.float64)
-    lift = None  # the step at which the first attempt starts lifting
     while True:
-        if k >= hold and lift is None and expert.phase == "lift":
-            lift = k
         a = start.copy() if k < hold else expert.act(obs)  # the expert re-plans from now
         k += 1
         rec.record(obs, a)
         obs, info = rec.env.step(a)
         if info.done:
             break
-    if not cfg.miss_first:
-        return rec.episode(obs, info)
-    missed = expert.attempts > 0  # it retreated: the first attempt lifted nothing
-    return rec.episode(obs, info, train_from=lift if missed else k)
+    return rec.episode(obs, info)
 
 
 def _jsonable(d: dict) -> dict:
@@ -259,9 +223,8 @@ def collect(
     base: str | os.PathLike | None = None,
 ) -> dict:
     """Collect ``episodes`` expert episodes per task into ``out`` (resumable). Returns a summary.
-    ``base``: a dataset whose episodes and flow are linked in first (recorded with the same
-    settings but for ``miss_first`` and ``start_jitter``), e.g. the demonstrations that
-    recovery demonstrations, or demonstrations from varied start poses, join."""
+    ``base``: a dataset recorded with the same settings whose episodes and flow are linked in
+    first (more episodes join it without recording it again)."""
 
     for t in tasks:
         if t not in TASKS:
@@ -340,17 +303,15 @@ def link_dataset(src: str | os.PathLike, out: str | os.PathLike) -> dict:
 def link_base(
     base: str | os.PathLike, out: Path, cfg: CollectConfig, motion_cfg: MotionConfig
 ) -> None:
-    """``collect(base=...)``: refuse a base recorded otherwise (but for ``miss_first`` and
-    ``start_jitter``, the settings that vary the expert's episodes, not the scene, cameras or
-    motion), then link its episodes in."""
+    """``collect(base=...)``: refuse a base recorded otherwise, then link its episodes in."""
     path = Path(base) / "manifest.json"
     if not path.exists():
         raise FileNotFoundError(f"{path} not found: the base must be a collected dataset")
     m = _read_json(path)
-    episode_level = dict(miss_first=0.0, start_jitter=0.0)
-    had = replace(collect_config_of(m), **episode_level)
-    have = json.loads(json.dumps(_settings(had, MotionConfig.from_dict(m["motion"]))))
-    want = json.loads(json.dumps(_settings(replace(cfg, **episode_level), motion_cfg)))
+    have = json.loads(
+        json.dumps(_settings(collect_config_of(m), MotionConfig.from_dict(m["motion"])))
+    )
+    want = json.loads(json.dumps(_settings(cfg, motion_cfg)))
     diff = _settings_diff(have, want, union=True)
     if diff:
         raise ValueError(
@@ -371,24 +332,22 @@ def _settings_diff(have: dict, want: dict, *, union: bool) -> list[str]:
 
 def _settings(cfg: CollectConfig, motion_cfg: MotionConfig) -> dict:
     """What a dataset's episodes and motion depend on, as the manifest records it."""
-    return (
-        dict(
-            cameras=list(cfg.cameras),
-            image_size=list(cfg.image_size),
-            flow_camera=cfg.flow_camera,
-            task_motion=cfg.trajectory,  # the on-disk key of the trajectory
-            visual_shift=cfg.visual_shift,
-            motion=motion_cfg.to_dict(),
-        )
-        | ({"start_jitter": cfg.start_jitter} if cfg.start_jitter else {})
-        | ({"hold_start": cfg.hold_start} if cfg.hold_start else {})
-        | ({"miss_first": cfg.miss_first} if cfg.miss_first else {})
-    )
+    return dict(
+        cameras=list(cfg.cameras),
+        image_size=list(cfg.image_size),
+        flow_camera=cfg.flow_camera,
+        task_motion=cfg.trajectory,  # the on-disk key of the trajectory
+        visual_shift=cfg.visual_shift,
+        motion=motion_cfg.to_dict(),
+    ) | ({"hold_start": cfg.hold_start} if cfg.hold_start else {})
 
 
 def collect_config_of(manifest: dict) -> CollectConfig:
     """The ``CollectConfig`` a dataset was recorded with, from its manifest (``_settings``'s
-    keys; the settings a manifest predates take their defaults)."""
+    keys; the settings a manifest predates take their defaults). A dataset recorded with a
+    retired lever of the competent-policy study (``RETIRED_COLLECT``) is refused, naming the
+    commit that still reads it."""
+    drop_retired(dict(manifest), "this dataset", RETIRED_COLLECT)
     d = CollectConfig()
     return CollectConfig(
         image_size=tuple(manifest.get("image_size", d.image_size)),
@@ -396,9 +355,7 @@ def collect_config_of(manifest: dict) -> CollectConfig:
         trajectory=manifest.get("task_motion", d.trajectory),
         visual_shift=manifest.get("visual_shift", d.visual_shift),
         flow_camera=manifest.get("flow_camera", d.flow_camera),
-        start_jitter=float(manifest.get("start_jitter", d.start_jitter)),
         hold_start=float(manifest.get("hold_start", d.hold_start)),
-        miss_first=float(manifest.get("miss_first", d.miss_first)),
     )
 
 
@@ -521,11 +478,11 @@ def derive_motion(
 def fit_descriptor_stats(
     out: Path, entries: list[dict], motion_cfg: MotionConfig
 ) -> DescriptorStats | None:
-    """Standardisation statistics over the successful (or relabelled) training episodes, saved
+    """Standardisation statistics over the successful training episodes, saved
     beside them."""
     feats, ivs, avs = [], [], []
     for e in entries:
-        if e["split"] == "train" and (e["success"] or e.get("relabelled")):
+        if e["split"] == "train" and e["success"]:
             em = EpisodeMotion.load(Path(out) / "motion" / f"{e['name']}.npz", motion_cfg)
             f, iv, av = em.descriptors()
             feats.append(f)
@@ -585,9 +542,7 @@ def write_manifest(out: Path, cfg: CollectConfig, motion_cfg: MotionConfig) -> d
                 steps=m["steps"],
                 instruction=m["instruction"],
                 failure_reason=m["failure_reason"],
-                relabelled=bool(m.get("relabelled", False)),
             )
-            | ({"train_from": int(m["train_from"])} if m.get("train_from") else {})
         )
     stats = fit_descriptor_stats(out, entries, motion_cfg)
     manifest = dict(format_version=1, control_hz=20, **_settings(cfg, motion_cfg), episodes=entries)

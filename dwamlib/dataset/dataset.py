@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from dwamlib.dataset.format import VIEWS_DIR, Episode, load_episode, load_views
+from dwamlib.model.config import LEVER_COMMIT
 from dwamlib.motion import DescriptorStats, EpisodeMotion, MotionConfig, past_frames
 from dwamlib.utils.checks import check_name
 
@@ -86,13 +87,18 @@ class DemoDataset:
                     "the dataset"
                 )
             check_name(e["name"], f"{mpath}: episode entry {i}'s name")
+            if e.get("relabelled") or e.get("train_from"):  # the lever study's DAgger, recovery
+                raise ValueError(
+                    f"{mpath}: episode {e['name']} is a relabelled rollout or a recovery "
+                    f"demonstration, retired levers (docs/levers.md): read it at commit "
+                    f"{LEVER_COMMIT}"
+                )
         self.entries = [
             e
             for e in entries
             if (split == "all" or e["split"] == split)
-            and (e["success"] or e.get("relabelled", False) or not successes_only)
+            and (e["success"] or not successes_only)
             and (tasks is None or e["task"] in tasks)
-            and e.get("train_from", 0) < e["steps"]  # a recovery run's first attempt grasped
         ]
         stats_path = self.root / "descriptor_stats.json"
         self.descriptor_stats = DescriptorStats.load(stats_path) if stats_path.exists() else None
@@ -122,12 +128,6 @@ class DemoDataset:
     def lengths(self) -> np.ndarray:
         return np.array([e["steps"] for e in self.entries])
 
-    def train_from(self) -> np.ndarray:
-        """Per episode, the first step a training window may start at: 0, or in a recovery
-        demonstration (``CollectConfig.miss_first``) the step at which its deliberately missed
-        first attempt starts lifting (the labels before it are the miss's, not the expert's)."""
-        return np.array([e.get("train_from", 0) for e in self.entries], int)
-
     def fingerprint(self) -> str:
         """A short hash of what training reads (stored with checkpoints, checked on resume): the
         motion configuration, the flow camera and the content of every episode and motion file
@@ -141,7 +141,7 @@ class DemoDataset:
         """Per episode, a short hash of what training reads of it (its name, length and
         outcome, its episode and motion files, the motion configuration and the flow camera):
         the same digest in two datasets is the same episode, e.g. a demonstration that a merged
-        or relabelled dataset links in, so latents encoded for one serve the other
+        dataset links in, so latents encoded for one serve the other
         (``LatentBatcher(cache_dir=...)``). Computed once per instance, with ``fingerprint``."""
         if getattr(self, "_episode_digests", None) is None:
             self._digest()
@@ -174,9 +174,7 @@ class WindowSampler:
     each episode in all, so a cache of their latents stays bounded (and, after the first epoch,
     complete) however long the run is. ``first_step`` > 0 draws the boundaries from that step
     of each episode on (the last step where an episode is shorter), e.g. past a start hold in
-    which a policy that watches first never queries; an array gives each episode its own
-    (``DemoDataset.train_from``: a recovery demonstration's windows start after its deliberate
-    miss).
+    which a policy that watches first never queries; an array gives each episode its own.
     """
 
     def __init__(

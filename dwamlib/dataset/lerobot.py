@@ -654,7 +654,6 @@ def import_lerobot(
                     steps=t,
                     instruction=meta["instruction"],
                     failure_reason=meta.get("failure_reason"),
-                    relabelled=bool(meta.get("relabelled", False)),
                 )
             )
         if not entries:

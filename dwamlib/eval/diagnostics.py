@@ -19,7 +19,7 @@ not); lower on training windows means it overfits.
 (synchronous protocol): a policy that closes at the demonstrations' time whatever the distance
 replays their schedule instead of looking.
 
-``target_token_study``: for a policy with a target estimator (``ModelConfig.estimator``), how
+``estimate_study``: for a policy with a target estimator (``ModelConfig.estimator``), how
 far its estimate of the target lies from the truth in closed loop, and what the
 same weights achieve when the estimate is replaced by the true relative target state (plus
 N(0, sigma) in standardised units): the success a better estimator could buy.
@@ -145,7 +145,7 @@ def open_loop_error(
     items = open_loop_items(ds.lengths(), windows, seed, first_step)
     err_all, err_first, n_all, n_first = 0.0, 0.0, 0, 0
     if truth:
-        _require_token(policy, "open_loop_error(truth=True)")
+        _require_estimator(policy, "open_loop_error(truth=True)")
     for i in range(0, len(items), batch):
         x, _, actions, mask = batcher.inputs(items[i : i + batch])
         g = torch.Generator().manual_seed(seed * 7919 + i)
@@ -280,7 +280,7 @@ def grasp_timing(
         policy = load_any_policy(policy)
     probe = None
     if truth:
-        _require_token(policy, "grasp_timing(truth=True)")
+        _require_estimator(policy, "grasp_timing(truth=True)")
         probe = EstimateProbe(policy, target_norm_of(policy), oracle=True, noise=0.0, seed=1)
         probe.install()
     trials = []
@@ -405,7 +405,7 @@ def _grasp_trial(policy, task: str, seed: int, max_seconds: float, probe=None) -
     }
 
 
-def _require_token(policy, what: str) -> None:
+def _require_estimator(policy, what: str) -> None:
     """Refuse, naming ``what``, a policy without a target estimator (``ModelConfig.estimator``
     None, or a reference policy without a model)."""
     action = getattr(getattr(policy, "model", None), "action", None)
@@ -416,7 +416,7 @@ def _require_token(policy, what: str) -> None:
         )
 
 
-def target_token_study(
+def estimate_study(
     policy,
     tasks: list[str],
     seeds: int = 5,
@@ -446,7 +446,7 @@ def target_token_study(
     ``along_cm_by_time``)."""
     if isinstance(policy, (str, Path)):
         policy = load_any_policy(policy)
-    _require_token(policy, "target_token_study")
+    _require_estimator(policy, "estimate_study")
     norm = target_norm or target_norm_of(policy)
     seeds_ = [EVAL_SEED_OFFSET + i for i in range(seeds)]
 

@@ -365,11 +365,11 @@ def _fit_condition(base: dict, overrides: dict) -> dict:
     return out
 
 
-def drop_retired(d: dict, what: str = "this checkpoint") -> dict:
-    """``d`` without the retired levers (``RETIRED_FIELDS``), in place: one at its neutral value
-    is dropped, one in use is refused, naming ``what`` holds it and the commit that still runs
-    it (docs/levers.md)."""
-    for field, neutral in RETIRED_FIELDS.items():
+def drop_retired(d: dict, what: str = "this checkpoint", retired: dict | None = None) -> dict:
+    """``d`` without the retired levers (``retired``, by default the model's
+    ``RETIRED_FIELDS``), in place: one at its neutral value is dropped, one in use is refused,
+    naming ``what`` holds it and the commit that still runs it (docs/levers.md)."""
+    for field, neutral in (RETIRED_FIELDS if retired is None else retired).items():
         value = d.pop(field, neutral)
         if value != neutral:
             _refuse(field, value, what)

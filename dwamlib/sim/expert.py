@@ -26,7 +26,6 @@ LEAD = 0.08  # s: the position servos lag the command by about this much
 CLOSE_STEPS = 8  # control steps with the gripper closing before lifting
 LIFT = 0.12  # m
 FINGERTIP_CLEARANCE = 0.013  # m: keep the grip point this far above the carrier's top
-RESYNC_TOLERANCE = 0.04  # m: relabelling re-plans when the arm is this far from the plan
 
 
 class ScriptedExpert:
@@ -37,17 +36,9 @@ class ScriptedExpert:
         env: MovingTargetEnv,
         *,
         max_attempts: int = 3,
-        miss_offset: np.ndarray | None = None,
     ):
-        """``miss_offset`` (3,) m: the first attempt aims this far off the target (the grasp
-        point shifted by it), so that it misses and the expert recovers: it lifts, opens,
-        climbs back and approaches again on the true target (recovery demonstrations;
-        ``CollectConfig.miss_first``). None: every attempt aims at the target."""
         self.env = env
         self.max_attempts = max_attempts
-        self.miss_offset = None if miss_offset is None else np.asarray(miss_offset, float)
-        if self.miss_offset is not None and self.miss_offset.shape != (3,):
-            raise ValueError(f"miss_offset must be a (3,) offset in m, got {self.miss_offset!r}")
         self._ik: DampedLeastSquaresIK | None = None
         self._ik_model = None
 
@@ -75,8 +66,6 @@ class ScriptedExpert:
         floor = env._carrier_state(env.time + dt).pos[2] + env.carrier_top + FINGERTIP_CLEARANCE
         g = pos.copy()
         g[2] = max(pos[2], floor)
-        if self.miss_offset is not None and self.attempts == 0:  # the deliberate miss
-            g = g + self.miss_offset
         return g, yaw
 
     def _grasp_yaw(self, target_yaw: float) -> float:
@@ -108,22 +97,6 @@ class ScriptedExpert:
         self._q = q
         self._last = np.r_[q, gripper]
         return self._last
-
-    def resync(self, tolerance: float = RESYNC_TOLERANCE) -> None:
-        """Re-plan from where the arm really is, for labelling states another policy reached
-        (on-policy relabelling): the planned grip point jumps to the real one when they are more
-        than ``tolerance`` m apart, and a target already held means lifting it."""
-        env = self.env
-        ee = env.ee_position()
-        rot = env.data.site_xmat[env._grip].reshape(3, 3)
-        yaw = math.atan2(rot[1, 0], rot[0, 0])  # down_rotation's yaw of the real hand
-        off_yaw = abs(math.remainder(yaw - self._yaw, 2 * math.pi)) > 0.3
-        if np.linalg.norm(self._p - ee) > tolerance or off_yaw:
-            self._q = env.state()[:7].astype(float)
-            self._p = ee
-            self._yaw = self._yaw + math.remainder(yaw - self._yaw, 2 * math.pi)
-        if env.grasped() and self.phase in ("approach", "descend", "retreat"):
-            self.phase, self._count, self._lift_from = "lift", 0, ee.copy()
 
     def act(self, observation: Observation | None = None) -> np.ndarray:
         """The next (8,) action: 7 joint targets + gripper (1 = open)."""

@@ -255,8 +255,7 @@ class LatentBatcher:
                 windows_per_episode,
                 seed=seed,
                 resample=resample_windows,
-                # past a start hold, and past a recovery demonstration's deliberate miss
-                first_step=np.maximum(first_step, dataset.train_from()),
+                first_step=first_step,  # past a start hold
             )
         )
         states, actions, privileged = [], [], []
@@ -274,7 +273,7 @@ class LatentBatcher:
         self._targets: list[np.ndarray] | None = None
         self.target_norm: Normalizer | None = None
         # the cache is keyed by episode digest, not index: the same episode in another dataset
-        # (linked demonstrations of a merged or relabelled one) has the same latents
+        # (the linked demonstrations of a merged one) has the same latents
         self._episodes = dataset.episode_digests()
         self.latents = LatentStore()
         self.reused = 0  # latents taken from the caches of other datasets

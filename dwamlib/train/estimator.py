@@ -30,7 +30,7 @@ from dwamlib.dataset import make_batch
 from dwamlib.fr3 import CONTROL_DT
 from dwamlib.model.dynamicwam import kinematic_input
 from dwamlib.model.inputs import Normalizer
-from dwamlib.utils.augment import shift_crop
+from dwamlib.utils.augment import random_shift
 from dwamlib.utils.io import atomic_write_bytes
 
 # a record whose truth lies this many standard deviations out in any field is a physics glitch,
@@ -195,13 +195,6 @@ def target_norm_of(policy) -> Normalizer:
             "target_norm= (e.g. LatentBatcher(...).target_norm after target_states())"
         )
     return Normalizer.from_dict(d)
-
-
-def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
-    """Each image (B, C, H, W; uint8 or float) shifted by up to ``pad`` pixels (edge-padded,
-    then cropped; ``shift_crop``)."""
-    off = torch.randint(0, 2 * pad + 1, (images.shape[0], 2), generator=generator)
-    return shift_crop(images, off[:, 0], off[:, 1], pad)
 
 
 def held_out_episodes(episode: torch.Tensor, share: float, generator: torch.Generator):

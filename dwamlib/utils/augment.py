@@ -16,3 +16,11 @@ def shift_crop(images: torch.Tensor, dy: torch.Tensor, dx: torch.Tensor, pad: in
     flat = images.reshape(b, -1, h, w)
     out = [flat[i].index_select(1, rows[i]).index_select(2, cols[i]) for i in range(b)]
     return torch.stack(out).reshape(images.shape)
+
+
+def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
+    """Each sample of ``images`` (B, ..., H, W; uint8 or float) shifted by up to ``pad`` pixels
+    (edge-padded, then cropped; ``shift_crop``), its offset (dy, dx) drawn from ``generator``
+    (one (B, 2) draw), the same for every frame of a sample: DrQ's random shift."""
+    off = torch.randint(0, 2 * pad + 1, (images.shape[0], 2), generator=generator)
+    return shift_crop(images, off[:, 0], off[:, 1], pad)

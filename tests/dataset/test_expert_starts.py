@@ -1,38 +1,41 @@
-"""The expert and the episode starts a collection records: the expert re-plans from its own
-states, a jittered start leaves home, a held start watches before it intercepts."""
+"""The episode starts a collection records: a held start watches before it intercepts; the
+retired collection levers are refused by name."""
+
+import json
 
 import numpy as np
 import pytest
 
-from dwamlib.dataset import CollectConfig
-from dwamlib.dataset.collect import start_pose
-from dwamlib.fr3 import HOME_Q
-from dwamlib.sim import make_env
-from dwamlib.sim.expert import ScriptedExpert
+from dwamlib.dataset import CollectConfig, DemoDataset
+from dwamlib.dataset.collect import collect_config_of
+from dwamlib.model.config import LEVER_COMMIT
+from dwamlib.motion import MotionConfig
 
 
-def test_expert_re_planning_from_its_own_states_still_succeeds():
-    env = make_env("line_cube", cameras=())
-    obs = env.reset(0)
-    expert = ScriptedExpert(env)
-    expert.reset()
-    while True:
-        expert.resync()
-        obs, info = env.step(expert.act(obs))
-        if info.done:
-            break
-    assert info.success
-    env.close()
-
-
-def test_start_jitter_varies_the_start_and_zero_keeps_home():
-    assert start_pose(3, 0.0) is None
-    a, b = start_pose(3, 0.2), start_pose(4, 0.2)
-    assert not np.allclose(a, b) and np.allclose(a, start_pose(3, 0.2))
-    env = make_env("line_cube", cameras=())
-    obs = env.reset(3, a)
-    assert np.allclose(obs.state[:7], a, atol=1e-6) and not np.allclose(obs.state[:7], HOME_Q)
-    env.close()
+def test_a_dataset_of_a_retired_collection_lever_names_its_commit(tmp_path):
+    """Start jitter and recovery demonstrations left with the lever study (docs/levers.md): a
+    manifest that used one, or an episode entry that is a recovery demonstration or a
+    relabelled rollout, is refused with the commit that still reads it; at their neutral
+    values nothing changes."""
+    manifest = {"cameras": ["head"], "image_size": [32, 32], "hold_start": 0.4}
+    assert collect_config_of(manifest) == CollectConfig((32, 32), ("head",), hold_start=0.4)
+    for lever in ({"miss_first": 0.05}, {"start_jitter": 0.15}):
+        with pytest.raises(ValueError, match=f"retired lever .*{LEVER_COMMIT}"):
+            collect_config_of({**manifest, **lever})
+    assert collect_config_of({**manifest, "start_jitter": 0.0}).hold_start == 0.4
+    entry = dict(name="line_cube_000000", task="line_cube", split="train", success=True, steps=9)
+    for old in ({"train_from": 4}, {"relabelled": True}):
+        (tmp_path / "manifest.json").write_text(
+            json.dumps(
+                {
+                    "motion": MotionConfig().to_dict(),
+                    "flow_camera": "head",
+                    "episodes": [{**entry, **old}],
+                }
+            )
+        )
+        with pytest.raises(ValueError, match=f"retired levers .*{LEVER_COMMIT}"):
+            DemoDataset(tmp_path, split="all")
 
 
 def test_a_held_start_demonstration_watches_then_intercepts():

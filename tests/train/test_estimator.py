@@ -15,7 +15,8 @@ from dwamlib.model.inputs import Normalizer
 from dwamlib.policy import Policy
 from dwamlib.rollout import estimator_rollouts
 from dwamlib.sim import make_env
-from dwamlib.train.estimator import EstimatorRecords, fit, random_shift
+from dwamlib.train.estimator import EstimatorRecords, fit
+from dwamlib.utils.augment import random_shift
 
 
 @pytest.fixture(scope="module")

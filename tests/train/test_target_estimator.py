@@ -127,13 +127,13 @@ def test_a_checkpoint_of_the_lever_study_loads_or_names_its_commit():
 
 
 def test_the_token_study_feeds_the_truth_and_measures_the_estimate(est_batcher, tmp_path):
-    from dwamlib.eval.diagnostics import target_token_study
+    from dwamlib.eval.diagnostics import estimate_study
 
     model, _ = fit_on_one_batch(est_batcher, steps=5)
     policy = est_batcher.policy(model)
     assert "target_norm" in policy.meta
     folder = policy.save(tmp_path / "p")
-    out = target_token_study(
+    out = estimate_study(
         folder, ["line_cube"], seeds=1, noises=(0.0, 0.5), max_seconds=1.0, partial=True, near=10.0
     )
     learned, exact, noisy = out["learned"], out["oracle"]["0.0"], out["oracle"]["0.5"]
@@ -164,7 +164,7 @@ def test_the_token_study_feeds_the_truth_and_measures_the_estimate(est_batcher, 
             EstimateProbe(policy, target_norm_of(policy), **bad)
     plain = est_batcher.policy(DynamicWAM(replace(est_batcher.cfg, estimator=None)))
     with pytest.raises(ValueError, match="target estimator"):
-        target_token_study(plain, ["line_cube"], 1)
+        estimate_study(plain, ["line_cube"], 1)
 
 
 def test_grasp_timing_with_the_truth_drives_on_the_true_target(est_batcher):

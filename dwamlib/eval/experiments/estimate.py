@@ -6,14 +6,14 @@ The full variant drives the synchronous protocol's trials three ways: with its o
 units (``oracle``, one row per sigma: the noise curve), and with the true position or the true
 velocity alone (``partial``): which of the estimate's errors costs the grasps. Every row also
 reports the estimate's error against the simulator's truth in closed loop
-(``dwamlib.eval.diagnostics.target_token_study``).
+(``dwamlib.eval.diagnostics.estimate_study``).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from dwamlib.eval.diagnostics import target_token_study
+from dwamlib.eval.diagnostics import estimate_study
 from dwamlib.eval.protocol import Protocol
 from dwamlib.eval.tables import Column, number
 from dwamlib.eval.tables import table as make_table
@@ -32,7 +32,7 @@ def inputs(runs: Path) -> dict:
 
 
 def run(protocol: Protocol, policy: Path) -> dict:
-    out = target_token_study(
+    out = estimate_study(
         policy,
         list(protocol.tasks),
         protocol.trials,
