@@ -95,7 +95,7 @@ class TargetEstimator(nn.Module):
     kinematic descriptors where the variant has kinematic tokens (``kinematic_input``): the
     renderings say where, the descriptors how fast. A deviation from the paper
     (docs/levers.md): the frozen VAE's latents localise the target worse than the pixels
-    (``results/probe.json``), so the action expert's state token reads this estimate."""
+    (``docs/lever_results/probe.json``), so the action expert's state token reads this estimate."""
 
     def __init__(self, cfg: ModelConfig, width: int = 64):
         super().__init__()
