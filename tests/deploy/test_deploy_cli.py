@@ -58,8 +58,13 @@ def test_execution_ablation_rows_and_summary(checkpoint, tmp_path):
     )
     res = execution.execution_ablation(checkpoint, protocol, progress=False)
     summ = res["execution"]
-    assert list(summ) == ["sync", "realcore", "rtc", "rtc_sg", "rtc_paper"]
+    assert list(summ) == [*execution.ROWS, "realcore+filter", "rtc+filter"]
     assert all(summ[m]["trials"] == 1 for m in summ)
+    # the filtered rows changed commands the unfiltered ones sent as they were, and each row
+    # carries its sign test against the row it changes
+    assert summ["realcore"]["limited"] == 0 < summ["realcore+filter"]["limited"]
+    assert summ["rtc+filter"]["vs"]["row"] == "rtc" and summ["rtc+filter"]["vs"]["pairs"] == 1
+    assert summ["rtc_sg"]["vs"]["row"] == "rtc" and "vs" not in summ["sync"]
     assert summ["sync"]["idle_ticks"] > summ["realcore"]["idle_ticks"] == 3
     assert summ["sync"]["timing_offset_ms"] == pytest.approx(150.0)
     assert summ["rtc"]["timing_offset_ms"] == 0.0
@@ -70,3 +75,6 @@ def test_execution_ablation_rows_and_summary(checkpoint, tmp_path):
     table = execution.table(summ)
     assert "RealCore + RTC (reference)" in table and "RealCore + RTC (paper)" in table
     assert "RealCore + RTC (stop-gradient)" in table
+    assert "RealCore + RTC (reference) + command filter" in table and "rtc: " in table
+    with pytest.raises(ValueError, match="filtered rows"):
+        execution.execution_ablation(checkpoint, protocol, executions=("sync",))

@@ -9,6 +9,12 @@ manipulation score, idle ticks, the perception-execution gap, the timing offset,
 jerk and the switch gap (``dwamlib.deploy.execution_metrics``). A guided query's injected latency
 is scaled by its cost relative to an unguided one, measured once on this machine (one PyTorch
 thread, like the trials) and kept beside the trials so that a rerun resumes them.
+
+Beside the paper's rows: ``rtc_sg`` (RTC with the stop-gradient guidance, no backward pass) and
+``realcore+filter`` / ``rtc+filter``, the same executions with the command filter a real arm's
+runtime applies (``SafetyLayer(limit_acceleration=True)``: the FR3's acceleration and jerk
+limits, ``dwamlib.fr3``). Every row but ``sync`` carries the exact sign test against the row it
+changes (``VERSUS``) on the same seeds.
 """
 
 from __future__ import annotations
@@ -21,12 +27,13 @@ import torch
 from dwamlib.deploy.executor import measure_guided_cost
 from dwamlib.eval.experiments.ablation import strip
 from dwamlib.eval.protocol import Protocol
-from dwamlib.eval.tables import MS, SR, TRIALS, Column, name, number, paper
+from dwamlib.eval.tables import MS, SR, TRIALS, Column, number, paper
 from dwamlib.eval.tables import table as _table
 from dwamlib.rollout import EvalConfig, evaluate, load_any_policy, summarise
 from dwamlib.rtc import EXECUTIONS, JOINS, RTCConfig
 from dwamlib.train.pipeline import policy_dirs
 from dwamlib.utils.io import atomic_write_json
+from dwamlib.utils.stats import paired_outcomes
 
 METRICS = (
     "idle_ticks",
@@ -39,6 +46,16 @@ METRICS = (
 )
 PAPER = {"sync": 37.50, "realcore": 42.08, "rtc_paper": 46.67}  # real-world, 12 tasks
 ROWS = ("sync", "realcore", "rtc", "rtc_sg", "rtc_paper")
+FILTERED = ("realcore", "rtc")  # rows run again with the command filter, as "<row>+filter"
+# the row each row is compared with by the paired sign test: what it changes
+VERSUS = {
+    "realcore": "sync",
+    "rtc": "realcore",
+    "rtc_sg": "rtc",
+    "rtc_paper": "rtc",
+    "realcore+filter": "realcore",
+    "rtc+filter": "rtc",
+}
 
 
 def _cost_key(guidance: str) -> str:
@@ -77,17 +94,24 @@ def execution_ablation(
     protocol: Protocol,
     *,
     executions: tuple[str, ...] = ROWS,
+    filtered: tuple[str, ...] = FILTERED,
     measured_latency: bool = False,
     guided_cost: float | None = None,
     file: str = "execution.jsonl",
     progress: bool = True,
 ) -> dict:
-    """{"latency": ..., "execution": {mode: summary + metrics}, "rows": [...]}.
+    """{"latency": ..., "execution": {row: summary + metrics}, "rows": [...]}.
 
     The latency injected per query is ``protocol.latency`` (``measured_latency=True``: each
     query's measured wall time instead). ``guided_cost``: a guided query's latency relative to an
-    unguided one (None: measured once per guidance mode, kept beside the trials).
+    unguided one (None: measured once per guidance mode, kept beside the trials). ``filtered``:
+    the executions (of ``executions``) run again with the command filter, as rows
+    ``"<execution>+filter"``. A row's ``vs`` is its sign test against ``VERSUS[row]`` where both
+    ran.
     """
+    unknown = sorted(set(filtered) - set(executions))
+    if unknown:
+        raise ValueError(f"filtered rows {unknown} are not among the executions {executions}")
 
     latency = None if measured_latency else protocol.latency
     rows_file = protocol.out / file
@@ -102,27 +126,33 @@ def execution_ablation(
             keep = rows_file.with_suffix(".guided_cost.json")
             costs[e] = guided_cost_of(policy_folder, keep, guidance[e])
     rows = []
-    for e in executions:
+    runs = [(e, e, False) for e in executions] + [(f"{e}+filter", e, True) for e in filtered]
+    for row, e, command_filter in runs:
         cfg = EvalConfig(
             clock="realtime",
             execution=e,
             latency=latency,
             max_seconds=protocol.max_seconds,
             guided_cost=costs[e],
+            command_filter=command_filter,
         )
         rows += evaluate(
-            {e: policy_folder},
+            {row: policy_folder},
             list(protocol.tasks),
             protocol.trials,
             cfg,
             out=rows_file,
             workers=protocol.workers,
             progress=progress,
-            desc=f"execution {e}",
+            desc=f"execution {row}",
         )
-    blocks = summarise(rows, by="name", extra=METRICS)
-    for e, b in blocks.items():  # the cost the guided rows paid in latency
-        b["guided_cost"] = costs.get(e)
+    blocks = summarise(rows, by="name", extra=METRICS + ("limited",))
+    by_row = {row: [r for r in rows if r["name"] == row] for row in blocks}
+    for row, b in blocks.items():  # the cost the guided rows paid in latency
+        b["guided_cost"] = costs.get(row.removesuffix("+filter"))
+        ref = VERSUS.get(row)
+        if ref in by_row:
+            b["vs"] = {"row": ref, **paired_outcomes(by_row[ref], by_row[row])}
     return {
         "policy": str(policy_folder),
         "latency": "measured" if latency is None else latency,
@@ -148,7 +178,7 @@ def table(result: dict) -> str:
     return _table(
         result,
         [
-            name("execution", EXECUTIONS),
+            Column("execution", _label),
             SR,
             TRIALS,
             MS,
@@ -157,12 +187,25 @@ def table(result: dict) -> str:
             Column("offset ms", number("timing_offset_ms", ".0f")),
             Column("switch gap rad", number("switch_gap", ".4f", "nan")),
             Column("boundary jerk rad/s^3", number("boundary_jerk", ".0f")),
+            Column("joint commands filtered", number("limited", ".1f")),
+            Column("vs (sign test: that row alone vs this alone)", _versus),
             paper(PAPER, "paper SR % (real world)"),
         ],
     )
 
 
-SUMMARY_EXTRA = ("idle_ticks", "boundary_jerk", "jerk", "switch_gap", "guided_cost")
+def _label(row: str, _: dict) -> str:
+    base = row.removesuffix("+filter")
+    label = EXECUTIONS.get(base, base)
+    return label if base == row else f"{label} + command filter"
+
+
+def _versus(_: str, block: dict) -> str:
+    v = block.get("vs")
+    return "" if v is None else f"{v['row']}: {v['a_only']} vs {v['b_only']}, p = {v['p']:.2g}"
+
+
+SUMMARY_EXTRA = ("idle_ticks", "boundary_jerk", "jerk", "switch_gap", "guided_cost", "vs")
 
 
 def summary(result: dict) -> dict:
