@@ -45,7 +45,9 @@ def test_reproduce_quick_writes_the_results_and_resumes(tmp_path):
     refs = s["references"]  # trained on the same demonstrations, the same protocol
     assert sorted(refs) == sorted(REFERENCES)
     assert all(b["trials"] == N for b in refs.values())
-    assert sorted(s["execution"]) == ["realcore", "rtc", "rtc_paper", "rtc_sg", "sync"]
+    rows = ["realcore", "realcore+filter", "rtc", "rtc+filter", "rtc_paper", "rtc_sg", "sync"]
+    assert sorted(s["execution"]) == rows
+    assert s["execution"]["rtc+filter"]["vs"]["row"] == "rtc"  # paired with what it changes
     assert s["execution"]["rtc"]["guided_cost"] > 1  # the guided rows paid for their VJP
     # the stop-gradient rows paid their own, smaller cost (no backward pass)
     assert s["execution"]["rtc_sg"]["guided_cost"] < s["execution"]["rtc"]["guided_cost"]
